@@ -1,0 +1,1 @@
+"""jax-interp-drive: interpretable latent-SAC driving in JAX."""
