@@ -1,0 +1,54 @@
+"""Typed configuration helpers shared by every module.
+
+Each module owns a ``default_config()`` returning an ``ml_collections.ConfigDict`` with the
+paper's defaults; ``ConfigDict`` locks the type of each field. Constructors accept overrides as a
+``ConfigDict``, a plain mapping or ``None`` and merge them with :func:`merge_config`, which refuses
+unknown keys by name instead of silently ignoring them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import ml_collections
+
+
+def merge_config(
+    defaults: ml_collections.ConfigDict,
+    overrides: Mapping[str, Any] | ml_collections.ConfigDict | None,
+    name: str = "config",
+) -> ml_collections.ConfigDict:
+    """Returns a copy of ``defaults`` updated with ``overrides``.
+
+    Raises:
+      ValueError: naming the first key of ``overrides`` that ``defaults`` does not have, or a
+        value whose type does not match the default's type.
+    """
+    merged = ml_collections.ConfigDict(defaults.to_dict(preserve_field_references=False))
+    if overrides is None:
+        return merged
+    if isinstance(overrides, ml_collections.ConfigDict):
+        overrides = overrides.to_dict()
+    _update(merged, overrides, name)
+    return merged
+
+
+def _update(target: ml_collections.ConfigDict, overrides: Mapping[str, Any], prefix: str) -> None:
+    for key, value in overrides.items():
+        path = f"{prefix}.{key}"
+        if key not in target:
+            known = ", ".join(sorted(target.keys()))
+            raise ValueError(f"unknown config key '{path}' (known keys: {known})")
+        current = target[key]
+        if isinstance(current, ml_collections.ConfigDict):
+            if not isinstance(value, Mapping | ml_collections.ConfigDict):
+                raise ValueError(f"config key '{path}' is a group; got {type(value).__name__}")
+            if isinstance(value, ml_collections.ConfigDict):
+                value = value.to_dict()
+            _update(current, value, path)
+            continue
+        try:
+            target[key] = value
+        except TypeError as error:
+            raise ValueError(f"bad value for config key '{path}': {error}") from None
