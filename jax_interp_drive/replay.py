@@ -1,0 +1,261 @@
+"""Host-side sequence replay: a numpy ring buffer of time steps sampled as fixed-length windows.
+
+Step convention (CONTRIBUTING.md): step ``t`` holds the observation ``o_t`` (one uint8 image per
+observation name), ``action[t]`` — the float32 action that *led to* ``o_t`` (zeros where
+``is_first[t]``), ``reward[t]`` — the float32 reward of that transition (0 where ``is_first[t]``),
+and the bool flags ``is_first`` (``o_t`` starts an episode), ``is_terminal`` (true terminal, no
+bootstrap) and ``is_truncated`` (time limit, bootstrap through it).
+
+Each step is stored once, in preallocated per-field arrays of shape ``(capacity, ...)``. A window
+of ``seq_len`` consecutive steps is the contiguous slice ``storage[s:s + seq_len]`` (a view, no
+per-window copy); ``sample`` gathers ``batch_size`` such windows into fresh ``(B, seq_len, ...)``
+arrays that the caller owns. A window never spans the ring's write head (it would join the newest
+steps to the oldest) and never wraps around the end of the storage arrays, so the ``seq_len - 1``
+steps at the physical start of the storage never end a window: a bias of ``(seq_len - 1) /
+capacity`` (1e-4 at the defaults) in exchange for storing each step once. Windows may cross
+episode boundaries; ``add`` enforces that the step after a terminal or truncated step has
+``is_first`` set, so ``is_first`` always marks where a window changes episode.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import ml_collections
+import numpy as np
+
+FLAG_KEYS = ("is_first", "is_terminal", "is_truncated")
+RESERVED_KEYS = ("action", "reward", *FLAG_KEYS)
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """Paper defaults: 1e5 stored steps."""
+    return ml_collections.ConfigDict({"capacity": 100_000})
+
+
+def available_memory_bytes() -> int:
+    """Bytes of memory available to new allocations (psutil if installed, else os.sysconf)."""
+    try:
+        import psutil
+    except ImportError:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    return int(psutil.virtual_memory().available)
+
+
+class SequenceReplay:
+    """Uniform replay of ``seq_len``-step windows over a ring buffer of single steps."""
+
+    def __init__(
+        self,
+        capacity: int,
+        seq_len: int,
+        observation_spec: Mapping[str, tuple[int, ...]],
+        action_dim: int,
+        seed: int | np.random.Generator,
+    ):
+        """Allocates the storage after checking that it fits in available memory.
+
+        Args:
+          capacity: number of steps stored; the oldest are overwritten beyond it.
+          seq_len: window length T+1 returned by ``sample``.
+          observation_spec: observation name -> uint8 image shape, e.g. ``{"camera": (64, 64, 3)}``.
+          action_dim: size A of the float32 action vector.
+          seed: an int seed or a numpy ``Generator`` (used directly, not copied).
+
+        Raises:
+          ValueError: a non-positive size, ``capacity < seq_len``, or a bad observation name/shape.
+          MemoryError: the storage would not fit; states the bytes needed and available.
+        """
+        if not isinstance(seq_len, int | np.integer) or seq_len < 1:
+            raise ValueError(f"seq_len must be a positive int, got {seq_len!r}")
+        if not isinstance(capacity, int | np.integer) or capacity < seq_len:
+            raise ValueError(f"capacity must be an int >= seq_len={seq_len}, got {capacity!r}")
+        if not isinstance(action_dim, int | np.integer) or action_dim < 1:
+            raise ValueError(f"action_dim must be a positive int, got {action_dim!r}")
+        if not observation_spec:
+            raise ValueError("observation_spec must name at least one observation")
+        self.capacity = int(capacity)
+        self.seq_len = int(seq_len)
+        self.action_dim = int(action_dim)
+        self.observation_spec = {name: _image_shape(name, shape) for name, shape in observation_spec.items()}
+        # field name -> (per-step shape, dtype)
+        self._fields: dict[str, tuple[tuple[int, ...], np.dtype]] = {
+            name: (shape, np.dtype(np.uint8)) for name, shape in self.observation_spec.items()
+        }
+        self._fields["action"] = ((self.action_dim,), np.dtype(np.float32))
+        self._fields["reward"] = ((), np.dtype(np.float32))
+        for flag in FLAG_KEYS:
+            self._fields[flag] = ((), np.dtype(np.bool_))
+        needed = self.nbytes
+        available = available_memory_bytes()
+        if needed > available:
+            raise MemoryError(
+                f"SequenceReplay(capacity={self.capacity}) needs {needed} bytes "
+                f"({needed / 2**30:.2f} GiB) but only {available} bytes "
+                f"({available / 2**30:.2f} GiB) are available; lower replay.capacity"
+            )
+        # np.zeros maps pages lazily: memory is committed as steps are written.
+        self._storage = {
+            key: np.zeros((self.capacity, *shape), dtype) for key, (shape, dtype) in self._fields.items()
+        }
+        self._rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        self._size = 0  # number of valid stored steps
+        self._head = 0  # index the next step is written to
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the storage arrays at full capacity."""
+        per_step = sum(int(np.prod(shape, dtype=np.int64)) * dtype.itemsize for shape, dtype in self._fields.values())
+        return self.capacity * per_step
+
+    def __len__(self) -> int:
+        """Number of steps currently stored."""
+        return self._size
+
+    def add(self, step: Mapping[str, Any]) -> None:
+        """Stores one time step (see the module docstring for the convention).
+
+        Arrays must have the exact dtype and shape of the spec (nothing is cast); ``reward`` may
+        also be a Python float and the flags Python bools.
+
+        Raises:
+          ValueError: a missing/unexpected key, a wrong dtype/shape, a non-finite action/reward,
+            or a step that breaks the convention (non-zero action/reward on a first step, or an
+            episode continuing after a terminal/truncated step or at the very first add).
+        """
+        missing = [key for key in self._fields if key not in step]
+        unexpected = [key for key in step if key not in self._fields]
+        if missing or unexpected:
+            raise ValueError(f"replay step keys mismatch: missing {missing}, unexpected {unexpected}")
+        values = {key: self._checked_value(key, step[key]) for key in self._fields}
+        if not (np.all(np.isfinite(values["action"])) and np.isfinite(values["reward"])):
+            raise ValueError(f"non-finite action {values['action']} or reward {values['reward']}")
+        if values["is_first"]:
+            if np.any(values["action"] != 0) or values["reward"] != 0:
+                raise ValueError("a step with is_first=True must have a zero action and zero reward")
+        elif self._size == 0:
+            raise ValueError("the first step added to an empty replay must have is_first=True")
+        else:
+            last = (self._head - 1) % self.capacity
+            if self._storage["is_terminal"][last] or self._storage["is_truncated"][last]:
+                raise ValueError("the step after a terminal or truncated step must have is_first=True")
+        for key, value in values.items():
+            self._storage[key][self._head] = value
+        self._head = (self._head + 1) % self.capacity
+        self._size = min(self._size + 1, self.capacity)
+
+    def can_sample(self) -> bool:
+        """Whether at least one complete window is stored."""
+        return self._num_windows()[0] > 0
+
+    def sample(self, batch_size: int) -> dict[str, np.ndarray]:
+        """Draws ``batch_size`` windows uniformly (with replacement) over all valid windows.
+
+        Returns:
+          Fresh arrays ``(B, seq_len, ...)``: images uint8 ``(B, L, H, W, C)``, ``action`` float32
+          ``(B, L, A)``, ``reward`` float32 ``(B, L)``, flags bool ``(B, L)``.
+        """
+        if not isinstance(batch_size, int | np.integer) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+        num_valid, excluded_start, num_excluded = self._num_windows()
+        if num_valid <= 0:
+            raise ValueError(f"cannot sample: {self._size} steps stored, a window needs {self.seq_len}")
+        starts = self._rng.integers(0, num_valid, size=batch_size)  # (B,)
+        starts[starts >= excluded_start] += num_excluded  # skip windows spanning the write head
+        indices = starts[:, None] + np.arange(self.seq_len)  # (B, L)
+        return {key: np.take(array, indices, axis=0) for key, array in self._storage.items()}
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed for an exact restore, including the sampling rng state.
+
+        ``data`` holds views of the stored steps (no copy): save them before adding more steps.
+        Values are numpy arrays, ints and JSON strings.
+        """
+        return {
+            "capacity": self.capacity,
+            "seq_len": self.seq_len,
+            "action_dim": self.action_dim,
+            "observation_spec": json.dumps({name: list(shape) for name, shape in self.observation_spec.items()}),
+            "size": self._size,
+            "head": self._head,
+            "rng_state": json.dumps(self._rng.bit_generator.state),
+            "data": {key: array[: self._size] for key, array in self._storage.items()},
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restores a ``state_dict()`` exactly (storage, write position and rng state).
+
+        Raises:
+          ValueError: naming the first entry whose value or shape differs from this replay's
+            configuration, or a missing entry.
+        """
+        expected_keys = {"capacity", "seq_len", "action_dim", "observation_spec", "size", "head", "rng_state", "data"}
+        missing = sorted(expected_keys - set(state))
+        if missing:
+            raise ValueError(f"replay state is missing entries {missing}")
+        for key, own in (("capacity", self.capacity), ("seq_len", self.seq_len), ("action_dim", self.action_dim)):
+            if int(state[key]) != own:
+                raise ValueError(f"replay state '{key}' is {state[key]}, this replay has {own}")
+        spec = {name: tuple(shape) for name, shape in json.loads(str(state["observation_spec"])).items()}
+        if spec != self.observation_spec:
+            raise ValueError(f"replay state observation_spec {spec} != this replay's {self.observation_spec}")
+        size, head = int(state["size"]), int(state["head"])
+        consistent = head == size if size < self.capacity else 0 <= head < self.capacity
+        if not (0 <= size <= self.capacity and consistent):
+            raise ValueError(f"replay state has inconsistent size={size}, head={head} for capacity {self.capacity}")
+        data = state["data"]
+        if set(data) != set(self._fields):
+            raise ValueError(f"replay state data has fields {sorted(data)}, expected {sorted(self._fields)}")
+        for key, (shape, dtype) in self._fields.items():
+            array = np.asarray(data[key])
+            if array.shape != (size, *shape) or array.dtype != dtype:
+                raise ValueError(
+                    f"replay state data['{key}'] is {array.dtype}{list(array.shape)}, "
+                    f"expected {dtype}{[size, *shape]}"
+                )
+        rng_state = json.loads(str(state["rng_state"]))
+        if rng_state.get("bit_generator") != self._rng.bit_generator.state["bit_generator"]:
+            raise ValueError(
+                f"replay state rng is {rng_state.get('bit_generator')}, "
+                f"this replay uses {self._rng.bit_generator.state['bit_generator']}"
+            )
+        for key in self._fields:
+            self._storage[key][:size] = data[key]
+            self._storage[key][size:] = 0
+        self._size, self._head = size, head
+        self._rng.bit_generator.state = rng_state
+
+    def _checked_value(self, key: str, value: Any) -> np.ndarray:
+        """Returns ``value`` as an array of the field's exact dtype/shape, or raises naming ``key``."""
+        shape, dtype = self._fields[key]
+        if key == "reward" and isinstance(value, float | int) and not isinstance(value, bool):
+            return np.asarray(value, np.float32)
+        if key in FLAG_KEYS and isinstance(value, bool):
+            return np.asarray(value)
+        if not isinstance(value, np.ndarray | np.generic):
+            raise ValueError(f"replay step '{key}' must be a numpy {dtype} array, got {type(value).__name__}")
+        if value.dtype != dtype or value.shape != shape:
+            raise ValueError(
+                f"replay step '{key}' is {value.dtype}{list(value.shape)}, expected {dtype}{list(shape)}"
+            )
+        return np.asarray(value)
+
+    def _num_windows(self) -> tuple[int, int, int]:
+        """(valid window count, first excluded start, excluded count) for the current fill."""
+        last_start = self._size - self.seq_len  # windows never wrap the physical array end
+        excluded_start = max(0, self._head - self.seq_len + 1)
+        excluded_end = min(self._head - 1, last_start)  # windows [s, s+L) containing head-1 and head
+        num_excluded = max(0, excluded_end - excluded_start + 1)
+        return last_start + 1 - num_excluded, excluded_start, num_excluded
+
+
+def _image_shape(name: str, shape: Any) -> tuple[int, ...]:
+    if name in RESERVED_KEYS:
+        raise ValueError(f"observation name '{name}' clashes with a reserved replay key {RESERVED_KEYS}")
+    shape = tuple(shape)
+    if not shape or not all(isinstance(dim, int | np.integer) and dim > 0 for dim in shape):
+        raise ValueError(f"observation '{name}' needs a shape of positive ints, got {shape}")
+    return tuple(int(dim) for dim in shape)

@@ -1,0 +1,228 @@
+"""Tests for the host-side sequence replay."""
+
+import copy
+
+import numpy as np
+import pytest
+
+from jax_interp_drive.replay import SequenceReplay, default_config
+
+SPEC = {"camera": (2, 2, 3), "lidar": (2, 2, 3)}
+
+
+def make_step(step_id: int, episode_id: int, is_first: bool, is_terminal=False, is_truncated=False):
+    """A step whose camera pixels encode its insertion id and episode id (base 256)."""
+    camera = np.zeros((2, 2, 3), np.uint8)
+    camera[0, 0] = [step_id % 256, (step_id // 256) % 256, step_id // 65536]
+    camera[0, 1] = [episode_id % 256, episode_id // 256, 0]
+    action = np.zeros(2, np.float32) if is_first else np.array([step_id, -step_id], np.float32)
+    return {
+        "camera": camera,
+        "lidar": np.full((2, 2, 3), step_id % 256, np.uint8),
+        "action": action,
+        "reward": np.float32(0.0 if is_first else 0.5 * step_id),
+        "is_first": is_first,
+        "is_terminal": is_terminal,
+        "is_truncated": is_truncated,
+    }
+
+
+def decode_ids(camera):
+    """(..., 2, 2, 3) uint8 -> step ids (...), episode ids (...)."""
+    pixels = camera.astype(np.int64)
+    step_ids = pixels[..., 0, 0, 0] + 256 * pixels[..., 0, 0, 1] + 65536 * pixels[..., 0, 0, 2]
+    episode_ids = pixels[..., 0, 1, 0] + 256 * pixels[..., 0, 1, 1]
+    return step_ids, episode_ids
+
+
+def fill_episodes(replay, num_steps, seed=0):
+    """Adds episodes of random length (1..9 steps) ending terminal or truncated; returns count."""
+    rng = np.random.default_rng(seed)
+    step_id, episode_id = 0, 0
+    while step_id < num_steps:
+        length = int(rng.integers(1, 10))
+        for t in range(length):
+            last = t == length - 1
+            terminal = last and bool(rng.integers(2))
+            replay.add(make_step(step_id, episode_id, t == 0, terminal, last and not terminal))
+            step_id += 1
+        episode_id += 1
+    return step_id
+
+
+def test_default_config_capacity():
+    assert default_config().capacity == 100_000
+
+
+def test_nbytes_hand_computed():
+    replay = SequenceReplay(10, 3, SPEC, action_dim=2, seed=0)
+    # per step: 2 images of 12 bytes + action 8 + reward 4 + 3 flags of 1 byte = 39
+    assert replay.nbytes == 10 * 39
+
+
+def test_sample_shapes_dtypes_and_contents():
+    replay = SequenceReplay(20, 4, SPEC, action_dim=2, seed=0)
+    assert not replay.can_sample()
+    for i in range(3):
+        replay.add(make_step(i, 0, i == 0))
+    assert not replay.can_sample()
+    with pytest.raises(ValueError, match="cannot sample"):
+        replay.sample(2)
+    replay.add(make_step(3, 0, False))
+    assert replay.can_sample() and len(replay) == 4
+    batch = replay.sample(5)
+    assert batch["camera"].shape == (5, 4, 2, 2, 3) and batch["camera"].dtype == np.uint8
+    assert batch["action"].shape == (5, 4, 2) and batch["action"].dtype == np.float32
+    assert batch["reward"].shape == (5, 4) and batch["reward"].dtype == np.float32
+    for flag in ("is_first", "is_terminal", "is_truncated"):
+        assert batch[flag].shape == (5, 4) and batch[flag].dtype == np.bool_
+    # only one window exists: steps 0..3
+    np.testing.assert_array_equal(decode_ids(batch["camera"])[0], np.tile(np.arange(4), (5, 1)))
+    np.testing.assert_array_equal(batch["action"][0, :, 0], [0, 1, 2, 3])
+    np.testing.assert_array_equal(batch["reward"][0], [0, 0.5, 1.0, 1.5])
+    np.testing.assert_array_equal(batch["is_first"][0], [True, False, False, False])
+
+
+def test_batch_is_a_copy_owned_by_caller():
+    replay = SequenceReplay(8, 2, SPEC, action_dim=2, seed=0)
+    fill_episodes(replay, 4)
+    batch = replay.sample(3)
+    before = batch["camera"].copy()
+    fill_episodes(replay, 8, seed=1)  # overwrites the whole ring
+    np.testing.assert_array_equal(batch["camera"], before)
+
+
+def test_windows_never_span_write_head_hand_computed():
+    replay = SequenceReplay(7, 3, SPEC, action_dim=2, seed=0)
+    for i in range(10):
+        replay.add(make_step(i, 0, i == 0))
+    # storage rows hold ids [7, 8, 9, 3, 4, 5, 6], head at row 3: valid starts are rows 0, 3, 4
+    step_ids = decode_ids(replay.sample(600)["camera"])[0]
+    windows, counts = np.unique(step_ids, axis=0, return_counts=True)
+    np.testing.assert_array_equal(windows, [[3, 4, 5], [4, 5, 6], [7, 8, 9]])
+    assert counts.min() > 150  # uniform: 200 expected each
+
+
+def test_uniform_over_windows():
+    replay = SequenceReplay(60, 5, SPEC, action_dim=2, seed=3)
+    for i in range(50):
+        replay.add(make_step(i, 0, i == 0))
+    first_ids = decode_ids(replay.sample(46_000)["camera"])[0][:, 0]
+    counts = np.bincount(first_ids, minlength=46)
+    assert counts.size == 46  # starts 0..45, none beyond
+    assert counts.min() > 800 and counts.max() < 1200  # 1000 expected each
+
+
+def test_windows_mark_every_episode_change_with_is_first():
+    replay = SequenceReplay(97, 11, SPEC, action_dim=2, seed=1)
+    fill_episodes(replay, 350)  # wraps the ring several times
+    batch = replay.sample(4000)
+    step_ids, episode_ids = decode_ids(batch["camera"])  # (B, L)
+    np.testing.assert_array_equal(np.diff(step_ids, axis=1), 1)  # consecutive, never across the head
+    changes = episode_ids[:, 1:] != episode_ids[:, :-1]
+    assert changes.any()
+    assert np.all(batch["is_first"][:, 1:][changes])
+    assert np.all(~batch["is_first"][:, 1:][~changes])
+    ended = batch["is_terminal"][:, :-1] | batch["is_truncated"][:, :-1]
+    np.testing.assert_array_equal(ended, changes)
+
+
+def test_same_seed_same_batches():
+    batches = []
+    for _ in range(2):
+        replay = SequenceReplay(50, 4, SPEC, action_dim=2, seed=7)
+        fill_episodes(replay, 80)
+        batches.append(replay.sample(16))
+    for key in batches[0]:
+        np.testing.assert_array_equal(batches[0][key], batches[1][key])
+
+
+def test_state_dict_restore_gives_identical_future_batches():
+    replay = SequenceReplay(50, 4, SPEC, action_dim=2, seed=7)
+    fill_episodes(replay, 70)
+    replay.sample(8)
+    state = copy.deepcopy(replay.state_dict())  # as a checkpoint would hold it
+    restored = SequenceReplay(50, 4, SPEC, action_dim=2, seed=12345)
+    restored.load_state_dict(state)
+    assert len(restored) == len(replay)
+    for round_ in range(3):
+        expected, got = replay.sample(16), restored.sample(16)
+        for key in expected:
+            np.testing.assert_array_equal(expected[key], got[key], err_msg=f"round {round_} {key}")
+        step = make_step(1000 + round_, 999, True)
+        replay.add(step)
+        restored.add(step)
+
+
+def test_state_dict_of_empty_replay_restores():
+    replay = SequenceReplay(10, 2, SPEC, action_dim=2, seed=0)
+    restored = SequenceReplay(10, 2, SPEC, action_dim=2, seed=1)
+    restored.load_state_dict(replay.state_dict())
+    assert len(restored) == 0 and not restored.can_sample()
+
+
+def test_load_state_dict_mismatch_raises():
+    replay = SequenceReplay(10, 2, SPEC, action_dim=2, seed=0)
+    fill_episodes(replay, 6)
+    state = replay.state_dict()
+    with pytest.raises(ValueError, match="'capacity' is 10"):
+        SequenceReplay(11, 2, SPEC, action_dim=2, seed=0).load_state_dict(state)
+    with pytest.raises(ValueError, match="observation_spec"):
+        SequenceReplay(10, 2, {"camera": (2, 2, 3), "lidar": (4, 4, 3)}, 2, seed=0).load_state_dict(state)
+    bad = dict(state, data=dict(state["data"], action=state["data"]["action"].astype(np.float64)))
+    with pytest.raises(ValueError, match=r"data\['action'\]"):
+        SequenceReplay(10, 2, SPEC, action_dim=2, seed=0).load_state_dict(bad)
+    with pytest.raises(ValueError, match="missing entries"):
+        SequenceReplay(10, 2, SPEC, action_dim=2, seed=0).load_state_dict({"capacity": 10})
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda s: s.pop("reward"), "missing \\['reward'\\]"),
+        (lambda s: s.update(extra=np.zeros(1)), "unexpected \\['extra'\\]"),
+        (lambda s: s.update(action=np.zeros(2, np.float64)), "'action' is float64"),
+        (lambda s: s.update(camera=np.zeros((2, 2, 4), np.uint8)), "'camera' is uint8\\[2, 2, 4\\]"),
+        (lambda s: s.update(camera=np.zeros((2, 2, 3), np.float32)), "'camera' is float32"),
+        (lambda s: s.update(is_terminal=1), "'is_terminal' must be a numpy bool"),
+        (lambda s: s.update(reward=np.float32(np.nan)), "non-finite"),
+    ],
+)
+def test_add_rejects_bad_steps(change, message):
+    replay = SequenceReplay(10, 2, SPEC, action_dim=2, seed=0)
+    replay.add(make_step(0, 0, True))
+    step = make_step(1, 0, False)
+    change(step)
+    with pytest.raises(ValueError, match=message):
+        replay.add(step)
+    assert len(replay) == 1  # nothing stored
+
+
+def test_add_enforces_step_convention():
+    replay = SequenceReplay(10, 2, SPEC, action_dim=2, seed=0)
+    with pytest.raises(ValueError, match="empty replay must have is_first"):
+        replay.add(make_step(0, 0, False))
+    bad_first = make_step(0, 0, True)
+    bad_first["action"] = np.ones(2, np.float32)
+    with pytest.raises(ValueError, match="zero action and zero reward"):
+        replay.add(bad_first)
+    replay.add(make_step(0, 0, True))
+    replay.add(make_step(1, 0, False, is_truncated=True))
+    with pytest.raises(ValueError, match="after a terminal or truncated step"):
+        replay.add(make_step(2, 0, False))
+    replay.add(make_step(2, 1, True))
+    assert len(replay) == 3
+
+
+def test_memory_error_states_bytes():
+    with pytest.raises(MemoryError, match=r"needs 123030000000000 bytes .* available"):
+        SequenceReplay(10**10, 11, {"camera": (64, 64, 3)}, action_dim=2, seed=0)
+
+
+def test_constructor_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="capacity"):
+        SequenceReplay(5, 11, SPEC, 2, seed=0)
+    with pytest.raises(ValueError, match="reserved"):
+        SequenceReplay(20, 2, {"reward": (2, 2, 3)}, 2, seed=0)
+    with pytest.raises(ValueError, match="positive ints"):
+        SequenceReplay(20, 2, {"camera": (0, 2, 3)}, 2, seed=0)
