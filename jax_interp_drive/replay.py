@@ -8,9 +8,9 @@ bootstrap) and ``is_truncated`` (time limit, bootstrap through it).
 
 Each step is stored once, in preallocated per-field arrays of shape ``(capacity, ...)``. A window
 of ``seq_len`` consecutive steps is the contiguous slice ``storage[s:s + seq_len]`` (a view, no
-per-window copy); ``sample`` gathers ``batch_size`` such windows into fresh ``(B, seq_len, ...)``
-arrays that the caller owns. A window never spans the ring's write head (it would join the newest
-steps to the oldest) and never wraps around the end of the storage arrays, so the ``seq_len - 1``
+per-window copy); ``sample`` copies ``batch_size`` such views into ``(B, seq_len, ...)`` batch
+arrays (fresh ones the caller owns, or a previous batch passed as ``out``). A window never spans
+the ring's write head (it would join the newest steps to the oldest) and never wraps around the end of the storage arrays, so the ``seq_len - 1``
 steps at the physical start of the storage never end a window: a bias of ``(seq_len - 1) /
 capacity`` (1e-4 at the defaults) in exchange for storing each step once. Windows may cross
 episode boundaries; ``add`` enforces that the step after a terminal or truncated step has
@@ -151,22 +151,31 @@ class SequenceReplay:
         """Whether at least one complete window is stored."""
         return self._num_windows()[0] > 0
 
-    def sample(self, batch_size: int) -> dict[str, np.ndarray]:
+    def sample(self, batch_size: int, out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         """Draws ``batch_size`` windows uniformly (with replacement) over all valid windows.
 
+        Args:
+          batch_size: number of windows B.
+          out: optionally a previous batch of the same shapes to overwrite in place (about 1.7x
+            faster: no fresh pages); only pass it once that batch is no longer in use.
+
         Returns:
-          Fresh arrays ``(B, seq_len, ...)``: images uint8 ``(B, L, H, W, C)``, ``action`` float32
-          ``(B, L, A)``, ``reward`` float32 ``(B, L)``, flags bool ``(B, L)``.
+          Arrays ``(B, seq_len, ...)``: images uint8 ``(B, L, H, W, C)``, ``action`` float32
+          ``(B, L, A)``, ``reward`` float32 ``(B, L)``, flags bool ``(B, L)``; fresh unless ``out``.
         """
         if not isinstance(batch_size, int | np.integer) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
         num_valid, excluded_start, num_excluded = self._num_windows()
         if num_valid <= 0:
             raise ValueError(f"cannot sample: {self._size} steps stored, a window needs {self.seq_len}")
+        batch = self._batch_buffers(batch_size) if out is None else self._checked_out(batch_size, out)
         starts = self._rng.integers(0, num_valid, size=batch_size)  # (B,)
         starts[starts >= excluded_start] += num_excluded  # skip windows spanning the write head
-        indices = starts[:, None] + np.arange(self.seq_len)  # (B, L)
-        return {key: np.take(array, indices, axis=0) for key, array in self._storage.items()}
+        for key, array in self._storage.items():
+            target = batch[key]  # (B, L, ...)
+            for row, start in enumerate(starts.tolist()):
+                target[row] = array[start : start + self.seq_len]  # a window view, copied once
+        return batch
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed for an exact restore, including the sampling rng state.
@@ -227,6 +236,21 @@ class SequenceReplay:
             self._storage[key][size:] = 0
         self._size, self._head = size, head
         self._rng.bit_generator.state = rng_state
+
+    def _batch_buffers(self, batch_size: int) -> dict[str, np.ndarray]:
+        return {
+            key: np.empty((batch_size, self.seq_len, *shape), dtype) for key, (shape, dtype) in self._fields.items()
+        }
+
+    def _checked_out(self, batch_size: int, out: Mapping[str, np.ndarray]) -> Mapping[str, np.ndarray]:
+        """Returns ``out`` if it matches a batch of ``batch_size`` windows, else raises naming the field."""
+        if set(out) != set(self._fields):
+            raise ValueError(f"sample out= has fields {sorted(out)}, expected {sorted(self._fields)}")
+        for key, (shape, dtype) in self._fields.items():
+            expected = (batch_size, self.seq_len, *shape)
+            if not isinstance(out[key], np.ndarray) or out[key].shape != expected or out[key].dtype != dtype:
+                raise ValueError(f"sample out['{key}'] must be a {dtype} array of shape {expected}")
+        return out
 
     def _checked_value(self, key: str, value: Any) -> np.ndarray:
         """Returns ``value`` as an array of the field's exact dtype/shape, or raises naming ``key``."""

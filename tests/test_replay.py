@@ -226,3 +226,20 @@ def test_constructor_rejects_bad_arguments():
         SequenceReplay(20, 2, {"reward": (2, 2, 3)}, 2, seed=0)
     with pytest.raises(ValueError, match="positive ints"):
         SequenceReplay(20, 2, {"camera": (0, 2, 3)}, 2, seed=0)
+
+
+def test_sample_into_out_matches_fresh_sample_and_validates():
+    replays = [SequenceReplay(40, 3, SPEC, action_dim=2, seed=5) for _ in range(2)]
+    for replay in replays:
+        fill_episodes(replay, 40)
+    out = replays[1].sample(6)
+    replays[0].sample(6)
+    fresh = replays[0].sample(6)
+    reused = replays[1].sample(6, out=out)
+    assert reused is out
+    for key in fresh:
+        np.testing.assert_array_equal(fresh[key], reused[key])
+    with pytest.raises(ValueError, match=r"out\['camera'\] must be a uint8 array of shape \(4, 3, 2, 2, 3\)"):
+        replays[1].sample(4, out=out)
+    with pytest.raises(ValueError, match="out= has fields"):
+        replays[1].sample(6, out={"camera": out["camera"]})

@@ -1,0 +1,80 @@
+"""Prints SequenceReplay insert rate and batch sampling time.
+
+    python benchmarks/replay.py [--capacity 20000] [--batch-size 256] [--seq-len 11] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from jax_interp_drive.replay import SequenceReplay
+
+SENSORS = ("camera", "lidar", "birdeye")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--capacity", type=int, default=20_000, help="steps stored (paper: 100000)")
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--seq-len", type=int, default=11)
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--repeats", type=int, default=30, help="timed sample calls")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    args = parser.parse_args()
+
+    shape = (args.image_size, args.image_size, 3)
+    replay = SequenceReplay(args.capacity, args.seq_len, {name: shape for name in SENSORS}, 2, args.seed)
+    rng = np.random.default_rng(args.seed)
+    image_pool = rng.integers(0, 256, (64, *shape), dtype=np.uint8)  # (64, S, S, 3) reused images
+    episode_length = 500
+
+    start = time.perf_counter()
+    for t in range(args.capacity):
+        is_first = t % episode_length == 0
+        replay.add(
+            {
+                **{name: image_pool[(t + k) % 64] for k, name in enumerate(SENSORS)},
+                "action": np.zeros(2, np.float32) if is_first else rng.uniform(-1, 1, 2).astype(np.float32),
+                "reward": np.float32(0.0 if is_first else 1.0),
+                "is_first": is_first,
+                "is_terminal": False,
+                "is_truncated": t % episode_length == episode_length - 1,
+            }
+        )
+    insert_seconds = time.perf_counter() - start
+
+    batch = replay.sample(args.batch_size)  # warm-up
+    fresh_ms, reused_ms = [], []
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        replay.sample(args.batch_size)
+        fresh_ms.append(1e3 * (time.perf_counter() - start))
+        start = time.perf_counter()
+        replay.sample(args.batch_size, out=batch)
+        reused_ms.append(1e3 * (time.perf_counter() - start))
+    batch_mb = sum(array.nbytes for array in batch.values()) / 2**20
+
+    figures = {
+        "capacity": args.capacity,
+        "replay_gib_at_capacity": replay.nbytes / 2**30,
+        "insert_steps_per_s": args.capacity / insert_seconds,
+        "batch": f"{args.batch_size}x{args.seq_len}x{len(SENSORS)}x{args.image_size}x{args.image_size}x3",
+        "batch_mib": batch_mb,
+        "sample_ms_median": float(np.median(fresh_ms)),
+        "sample_ms_p90": float(np.percentile(fresh_ms, 90)),
+        "sample_into_out_ms_median": float(np.median(reused_ms)),
+    }
+    if args.json:
+        print(json.dumps(figures))
+    else:
+        for key, value in figures.items():
+            print(f"{key:>26}: {value:.2f}" if isinstance(value, float) else f"{key:>26}: {value}")
+
+
+if __name__ == "__main__":
+    main()
