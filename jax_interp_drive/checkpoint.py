@@ -1,0 +1,268 @@
+"""Orbax checkpoints of the whole training state: agent pytree + host state, validated on restore.
+
+A checkpoint step directory holds three orbax items written together:
+  ``agent``     the agent pytree's non-empty array leaves, keyed by leaf index;
+  ``host``      the host state's non-empty numpy arrays (replay storage, ...);
+                (orbax refuses empty items: an item without arrays is left out, and
+                zero-size arrays live in the manifest alone);
+  ``manifest``  JSON: each agent leaf's path, shape, dtype and CRC-32; the host state's structure,
+                its arrays' shapes, dtypes and CRC-32s, and its scalar/string values.
+Saves are synchronous and atomic: orbax writes into ``<step>.orbax-checkpoint-tmp*`` and renames it
+to ``<step>`` only once everything is written; older checkpoints beyond ``max_to_keep`` are deleted
+only after that rename, and leftover tmp directories of interrupted saves are removed when a
+``Checkpointer`` opens the directory. Restore compares the stored manifest with the caller's
+template and the data with its checksums, and raises :class:`CheckpointError` naming the first
+mismatching leaf path; it never falls back to another checkpoint.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+FORMAT_VERSION = 1
+_ITEMS = ("agent", "host", "manifest")
+_JSON_SCALARS = (bool, int, float, str, type(None))
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, corrupt, truncated, or does not match the restore template."""
+
+
+class Checkpointer:
+    """Saves and restores ``(step, agent_state, host_state)`` under ``directory``."""
+
+    def __init__(self, directory: str | Path, max_to_keep: int = 3):
+        if not isinstance(max_to_keep, int) or max_to_keep < 1:
+            raise ValueError(f"max_to_keep must be a positive int, got {max_to_keep!r}")
+        self.directory = Path(directory).absolute()
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep,
+            enable_async_checkpointing=False,
+            cleanup_tmp_directories=True,
+            create=True,
+        )
+        self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
+
+    def latest_step(self) -> int | None:
+        """The newest complete checkpoint's step, or None if there is none."""
+        return self._manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        """Steps of all complete checkpoints, oldest first."""
+        return sorted(self._manager.all_steps())
+
+    def save(self, step: int, agent_state: Any, host_state: Mapping[str, Any]) -> None:
+        """Writes a checkpoint for ``step`` and returns once it is complete on disk.
+
+        Args:
+          step: non-negative training step, greater than every existing checkpoint's step.
+          agent_state: any pytree of jax/numpy arrays (e.g. the AgentState with optax states).
+          host_state: nested dict (str keys) of numpy arrays, ints, floats, bools, strings, None.
+
+        Raises:
+          ValueError: a step not above the latest checkpoint's, or an unsupported host_state value
+            (named by its path).
+        """
+        if not isinstance(step, int | np.integer) or isinstance(step, bool) or step < 0:
+            raise ValueError(f"checkpoint step must be a non-negative int, got {step!r}")
+        step = int(step)
+        latest = self._manager.latest_step()
+        if latest is not None and step <= latest:  # orbax would silently skip this save
+            raise ValueError(f"a checkpoint for step {latest} >= {step} already exists in {self.directory}")
+        agent_arrays, agent_manifest = {}, []
+        for index, (path, leaf) in enumerate(jax.tree_util.tree_flatten_with_path(agent_state)[0]):
+            array = np.asarray(jax.device_get(leaf))
+            key = f"leaf_{index:05d}"
+            agent_manifest.append({"path": jax.tree_util.keystr(path), "key": key, **_array_entry(array)})
+            if array.size:
+                agent_arrays[key] = array
+        host_arrays: dict[str, np.ndarray] = {}
+        host_manifest = _encode_host(host_state, "host_state", host_arrays)
+        manifest = {"format": FORMAT_VERSION, "step": step, "agent": agent_manifest, "host": host_manifest}
+        items = {"manifest": ocp.args.JsonSave(manifest)}
+        if agent_arrays:  # orbax refuses empty items
+            items["agent"] = ocp.args.StandardSave(agent_arrays)
+        if host_arrays:
+            items["host"] = ocp.args.StandardSave(host_arrays)
+        if not self._manager.save(step, args=ocp.args.Composite(**items)):
+            raise RuntimeError(f"orbax declined to save step {step} in {self.directory}")
+        self._manager.wait_until_finished()
+
+    def restore(self, agent_template: Any, step: int | None = None) -> tuple[int, Any, dict[str, Any]]:
+        """Loads checkpoint ``step`` (default: the latest) into the structure of ``agent_template``.
+
+        Args:
+          agent_template: a pytree with the expected structure, shapes and dtypes (e.g. a freshly
+            initialised agent state); its leaf types decide the restored types (jax.Array leaves
+            come back as jax arrays on the default device, numpy leaves as numpy).
+
+        Returns:
+          ``(step, agent_state, host_state)``.
+
+        Raises:
+          CheckpointError: no checkpoint, a corrupt or truncated one, or a tree structure, shape or
+            dtype that differs from the template (the message names the leaf path).
+        """
+        steps = self.all_steps()
+        if step is None:
+            if not steps:
+                raise CheckpointError(f"no checkpoint found in {self.directory}")
+            step = steps[-1]
+        elif step not in steps:
+            raise CheckpointError(f"no checkpoint for step {step} in {self.directory} (have {steps})")
+        where = f"checkpoint step {step} in {self.directory}"
+        try:
+            manifest = self._manager.restore(step, args=ocp.args.Composite(manifest=ocp.args.JsonRestore()))[
+                "manifest"
+            ]
+        except Exception as error:  # orbax/tensorstore raise many types for damaged files
+            raise CheckpointError(f"{where} is corrupt or truncated: cannot read its manifest ({error})") from error
+        if not isinstance(manifest, Mapping) or manifest.get("format") != FORMAT_VERSION:
+            raise CheckpointError(f"{where} has no valid manifest (format {FORMAT_VERSION} expected)")
+        template_leaves, treedef = jax.tree_util.tree_flatten_with_path(agent_template)
+        _check_template(manifest["agent"], template_leaves, where)
+        restore_args = {}
+        if any(_size(entry) for entry in manifest["agent"]):
+            restore_args["agent"] = ocp.args.StandardRestore()
+        if _host_array_entries(manifest["host"]):
+            restore_args["host"] = ocp.args.StandardRestore()
+        try:
+            restored = self._manager.restore(step, args=ocp.args.Composite(**restore_args)) if restore_args else {}
+        except Exception as error:
+            raise CheckpointError(f"{where} is corrupt or truncated: {error}") from error
+        agent_arrays = restored.get("agent") or {}
+        host_arrays = restored.get("host") or {}
+        agent_leaves = []
+        for entry, (_, template_leaf) in zip(manifest["agent"], template_leaves, strict=True):
+            array = _verified_array(entry, agent_arrays, f"{where}: agent leaf {entry['path']}")
+            agent_leaves.append(_like(template_leaf, array))
+        host_state = _decode_host(manifest["host"], host_arrays, where)
+        return step, jax.tree_util.tree_unflatten(treedef, agent_leaves), host_state
+
+    def close(self) -> None:
+        """Releases the orbax manager."""
+        self._manager.close()
+
+    def __enter__(self) -> Checkpointer:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+
+def _array_entry(array: np.ndarray) -> dict[str, Any]:
+    """Manifest entry for one array: shape, dtype and a CRC-32 of its bytes."""
+    flat_bytes = np.ascontiguousarray(array).reshape(-1).view(np.uint8)  # no copy if contiguous
+    return {
+        "shape": list(array.shape),
+        "dtype": array.dtype.name,
+        "crc32": zlib.crc32(flat_bytes) if array.size else 0,
+    }
+
+
+def _size(entry: Mapping[str, Any]) -> int:
+    return int(np.prod(entry["shape"], dtype=np.int64))
+
+
+def _encode_host(value: Any, path: str, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Manifest node for a host value; non-empty arrays go to ``arrays`` under a fresh key."""
+    if isinstance(value, Mapping):
+        children = {}
+        for key, child in value.items():
+            if not isinstance(key, str):
+                raise ValueError(f"{path} has a non-string key {key!r}; host_state keys must be strings")
+            children[key] = _encode_host(child, f"{path}['{key}']", arrays)
+        return {"dict": children}
+    if isinstance(value, np.ndarray | np.generic):
+        array = np.asarray(value)
+        if array.dtype.kind not in "biufc":
+            raise ValueError(f"{path} has dtype {array.dtype}; only bool/int/float/complex arrays are saved")
+        key = ""
+        if array.size:
+            key = f"array_{len(arrays):05d}"
+            arrays[key] = array
+        return {"array": key, "scalar": isinstance(value, np.generic), **_array_entry(array)}
+    if isinstance(value, _JSON_SCALARS):
+        return {"value": value}
+    raise ValueError(
+        f"{path} is a {type(value).__name__}; host_state holds numpy arrays, ints, floats, bools, "
+        "strings, None and dicts of them (encode anything else as JSON text)"
+    )
+
+
+def _host_array_entries(node: Mapping[str, Any]) -> list[Mapping[str, Any]]:
+    if "dict" in node:
+        return [entry for child in node["dict"].values() for entry in _host_array_entries(child)]
+    return [node] if node.get("array") else []
+
+
+def _decode_host(node: Mapping[str, Any], arrays: Mapping[str, np.ndarray], where: str, path="host_state") -> Any:
+    if "dict" in node:
+        return {key: _decode_host(child, arrays, where, f"{path}['{key}']") for key, child in node["dict"].items()}
+    if "array" in node:
+        array = _verified_array(dict(node, key=node["array"]), arrays, f"{where}: {path}")
+        return array[()] if node["scalar"] else array
+    return node["value"]
+
+
+def _verified_array(entry: Mapping[str, Any], arrays: Mapping[str, np.ndarray], what: str) -> np.ndarray:
+    """The stored array for a manifest entry, checked against its shape, dtype and checksum."""
+    shape, dtype = tuple(entry["shape"]), _dtype(entry["dtype"])
+    if not _size(entry):
+        return np.zeros(shape, dtype)
+    if entry["key"] not in arrays:
+        raise CheckpointError(f"{what} is missing from the stored arrays (truncated checkpoint)")
+    array = np.asarray(arrays[entry["key"]])
+    if array.shape != shape or array.dtype != dtype:
+        raise CheckpointError(f"{what} is stored as {array.dtype}{list(array.shape)}, manifest says {dtype}{list(shape)}")
+    if _array_entry(array)["crc32"] != entry["crc32"]:
+        raise CheckpointError(f"{what} fails its checksum: the checkpoint is corrupt")
+    return array
+
+
+def _check_template(entries: list[Mapping[str, Any]], template_leaves: list, where: str) -> None:
+    """Raises naming the first leaf path whose presence, shape or dtype differs from the template."""
+    stored_paths = [entry["path"] for entry in entries]
+    template_paths = [jax.tree_util.keystr(path) for path, _ in template_leaves]
+    if stored_paths != template_paths:
+        missing = [path for path in template_paths if path not in stored_paths]
+        unexpected = [path for path in stored_paths if path not in template_paths]
+        raise CheckpointError(
+            f"{where} has another tree structure than the template: template leaves missing from the "
+            f"checkpoint {missing[:5]}, checkpoint leaves not in the template {unexpected[:5]}"
+            + ("" if missing or unexpected else " (same leaves in another order)")
+        )
+    for entry, (path, leaf) in zip(entries, template_leaves, strict=True):
+        shape, dtype = tuple(np.shape(leaf)), _dtype(_leaf_dtype(leaf))
+        if tuple(entry["shape"]) != shape or _dtype(entry["dtype"]) != dtype:
+            raise CheckpointError(
+                f"{where}: leaf {jax.tree_util.keystr(path)} is {entry['dtype']}{entry['shape']} "
+                f"in the checkpoint but {dtype}{list(shape)} in the template (another config?)"
+            )
+
+
+def _dtype(name: Any) -> np.dtype:
+    """A numpy dtype from its name, including JAX's extra types (bfloat16, ...)."""
+    return jax.numpy.dtype(name)
+
+
+def _leaf_dtype(leaf: Any) -> np.dtype:
+    return leaf.dtype if hasattr(leaf, "dtype") else np.asarray(leaf).dtype
+
+
+def _like(template_leaf: Any, array: np.ndarray) -> Any:
+    """``array`` as the template leaf's kind: jax array, numpy array/scalar, or Python scalar."""
+    if isinstance(template_leaf, jax.Array | jax.ShapeDtypeStruct):
+        return jax.numpy.asarray(array)
+    if isinstance(template_leaf, np.generic):
+        return array[()]
+    if isinstance(template_leaf, bool | int | float | complex):
+        return array.item()
+    return array
