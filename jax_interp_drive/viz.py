@@ -1,0 +1,246 @@
+"""Pictures for people: frame grids, MP4s, failure and prediction strips, learning curves.
+
+Host-side numpy/imageio/matplotlib only (no jax). Frame inputs are dicts ``name -> (N, H, W, 3)``
+arrays, either uint8 or float in [0, 1] (decoder outputs; values outside are clipped for display,
+NaN raises). All panels of one picture share ``(H, W)``. Panels are separated by ``pad`` pixels and
+groups of panels by ``GROUP_GAP_FACTOR * pad`` pixels, both of colour ``BACKGROUND`` (white).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import imageio.v2 as imageio
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+SENSOR_NAMES = ("camera", "lidar", "birdeye")
+BACKGROUND = 255
+GROUP_GAP_FACTOR = 3
+
+
+def frame_grid(
+    true_frames: Mapping[str, np.ndarray],
+    decoded_frames: Mapping[str, np.ndarray],
+    names: Sequence[str] = SENSOR_NAMES,
+    blocks_per_row: int = 4,
+    pad: int = 2,
+) -> np.ndarray:
+    """The paper's figure: per sampled frame a block with the true row above the decoded row.
+
+    Each block is ``2 x len(names)`` panels (left to right in ``names`` order); blocks are laid
+    out ``blocks_per_row`` to a row, frame 0 at the top left.
+
+    Returns:
+      uint8 ``(rows*(2H+pad) + (rows-1)*gap, cols*(K*W+(K-1)*pad) + (cols-1)*gap, 3)`` with
+      ``K = len(names)``, ``cols = min(N, blocks_per_row)``, ``rows = ceil(N / cols)``,
+      ``gap = GROUP_GAP_FACTOR * pad``.
+    """
+    true, decoded = _paired_frames(true_frames, decoded_frames, names)
+    if blocks_per_row < 1:
+        raise ValueError(f"blocks_per_row must be positive, got {blocks_per_row}")
+    num_frames = true[0].shape[0]
+    blocks = [
+        _tile([[frames[i] for frames in true], [frames[i] for frames in decoded]], pad) for i in range(num_frames)
+    ]
+    columns = min(num_frames, blocks_per_row)
+    blank = np.full_like(blocks[0], BACKGROUND)
+    blocks += [blank] * (-num_frames % columns)
+    rows = [blocks[start : start + columns] for start in range(0, len(blocks), columns)]
+    return _tile(rows, GROUP_GAP_FACTOR * pad)
+
+
+def side_by_side(
+    true_frames: Mapping[str, np.ndarray],
+    decoded_frames: Mapping[str, np.ndarray],
+    names: Sequence[str] = SENSOR_NAMES,
+    pad: int = 2,
+) -> np.ndarray:
+    """Video frames: true panels (``names`` order) on the left, decoded panels on the right.
+
+    Returns:
+      uint8 ``(N, H, 2*(K*W + (K-1)*pad) + gap, 3)``, ``gap = GROUP_GAP_FACTOR * pad``.
+    """
+    true, decoded = _paired_frames(true_frames, decoded_frames, names)
+    return np.stack(
+        [
+            _tile([[_tile([[frames[i] for frames in group]], pad) for group in (true, decoded)]], GROUP_GAP_FACTOR * pad)
+            for i in range(true[0].shape[0])
+        ]
+    )
+
+
+def prediction_strip(
+    actual_seq: Mapping[str, np.ndarray],
+    predicted_seq: Mapping[str, np.ndarray],
+    names: Sequence[str] = SENSOR_NAMES,
+    pad: int = 2,
+) -> np.ndarray:
+    """Open-loop imagination beside reality: time runs left to right.
+
+    For each name (top to bottom) a pair of rows: what happened, then the decoded prior
+    prediction for the same steps.
+
+    Returns:
+      uint8 ``(K*(2H+pad) + (K-1)*gap, T*W + (T-1)*pad, 3)``.
+    """
+    actual, predicted = _paired_frames(actual_seq, predicted_seq, names)
+    pairs = [_tile([list(top), list(bottom)], pad) for top, bottom in zip(actual, predicted, strict=True)]
+    return _tile([[pair] for pair in pairs], GROUP_GAP_FACTOR * pad)
+
+
+def failure_strip(
+    true_seq: Mapping[str, np.ndarray],
+    decoded_seq: Mapping[str, np.ndarray],
+    last_k: int,
+    names: Sequence[str] = SENSOR_NAMES,
+    pad: int = 2,
+) -> np.ndarray:
+    """The last ``last_k`` frames before a collision (all if the episode is shorter), true vs decoded.
+
+    Same layout as :func:`prediction_strip`: per name a true row above a decoded row.
+    """
+    if last_k < 1:
+        raise ValueError(f"last_k must be positive, got {last_k}")
+    return prediction_strip(
+        {name: np.asarray(true_seq[name])[-last_k:] for name in names if name in true_seq},
+        {name: np.asarray(decoded_seq[name])[-last_k:] for name in names if name in decoded_seq},
+        names,
+        pad,
+    )
+
+
+def save_png(path: str | Path, image: np.ndarray) -> Path:
+    """Writes a uint8 ``(H, W, 3)`` or ``(H, W)`` image as PNG (parent folders created)."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[-1] != 3):
+        raise ValueError(f"save_png needs a uint8 (H, W, 3) or (H, W) image, got {image.dtype}{list(image.shape)}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.imwrite(path, image, format="PNG")
+    return path
+
+
+def write_mp4(path: str | Path, frames: np.ndarray, fps: float) -> Path:
+    """Encodes uint8 ``(N, H, W, 3)`` frames as H.264 MP4 (yuv420p).
+
+    Odd heights/widths are padded by one black row/column at the bottom/right (yuv420p needs
+    even sizes) instead of being resampled.
+    """
+    frames = np.asarray(frames)
+    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] < 1:
+        raise ValueError(f"write_mp4 needs uint8 (N>=1, H, W, 3) frames, got {frames.dtype}{list(frames.shape)}")
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    _, height, width, _ = frames.shape
+    frames = np.pad(frames, ((0, 0), (0, height % 2), (0, width % 2), (0, 0)))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with imageio.get_writer(
+        path, format="FFMPEG", fps=fps, codec="libx264", pixelformat="yuv420p", quality=8,
+        macro_block_size=2, ffmpeg_log_level="error",
+    ) as writer:
+        for frame in frames:
+            writer.append_data(frame)
+    return path
+
+
+def plot_learning_curves(
+    curves: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    path: str | Path,
+    title: str = "",
+    ylabel: str = "average return",
+) -> Figure:
+    """Mean over seeds with a shaded ±1 std band, one line per method; writes PNG and SVG.
+
+    Args:
+      curves: method -> (steps ``(S,)``, returns ``(seeds, S)``), all finite.
+      path: output path; its suffix is replaced by ``.png`` and ``.svg``.
+
+    Returns:
+      The matplotlib Figure (its axes hold one line per method, in ``curves`` order).
+    """
+    if not curves:
+        raise ValueError("plot_learning_curves needs at least one method")
+    figure = Figure(figsize=(6.4, 4.0), dpi=120)
+    FigureCanvasAgg(figure)
+    axes = figure.add_subplot()
+    for method, (steps, returns) in curves.items():
+        steps, returns = np.asarray(steps, np.float64), np.asarray(returns, np.float64)
+        if steps.ndim != 1 or returns.ndim != 2 or returns.shape[1] != steps.shape[0] or returns.shape[0] < 1:
+            raise ValueError(
+                f"curve {method!r}: need steps (S,) and returns (seeds, S), got {list(steps.shape)} and "
+                f"{list(returns.shape)}"
+            )
+        if not (np.all(np.isfinite(steps)) and np.all(np.isfinite(returns))):
+            raise ValueError(f"curve {method!r} has non-finite steps or returns")
+        mean, std = returns.mean(axis=0), returns.std(axis=0)  # (S,)
+        (line,) = axes.plot(steps, mean, label=f"{method} (n={returns.shape[0]})")
+        axes.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.25, linewidth=0)
+    axes.set_xlabel("environment steps")
+    axes.set_ylabel(ylabel)
+    if title:
+        axes.set_title(title)
+    axes.grid(alpha=0.3)
+    axes.legend()
+    figure.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for suffix in (".png", ".svg"):
+        figure.savefig(path.with_suffix(suffix))
+    return figure
+
+
+def to_uint8(name: str, frames: np.ndarray) -> np.ndarray:
+    """uint8 frames unchanged; float frames in [0, 1] clipped and rounded to uint8."""
+    frames = np.asarray(frames)
+    if frames.dtype == np.uint8:
+        return frames
+    if frames.dtype.kind != "f":
+        raise ValueError(f"frames '{name}' must be uint8 or float in [0, 1], got {frames.dtype}")
+    if not np.all(np.isfinite(frames)):
+        raise ValueError(f"frames '{name}' contain NaN or inf")
+    return np.round(np.clip(frames, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def _paired_frames(
+    top: Mapping[str, np.ndarray], bottom: Mapping[str, np.ndarray], names: Sequence[str]
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Validated uint8 frame stacks ``[(N, H, W, 3)] * K`` for both inputs, in ``names`` order."""
+    if not names:
+        raise ValueError("names must list at least one image")
+    stacks = []
+    for label, frames in (("true", top), ("decoded", bottom)):
+        missing = [name for name in names if name not in frames]
+        if missing:
+            raise ValueError(f"{label} frames lack {missing} (have {sorted(frames)})")
+        stacks.append([to_uint8(name, frames[name]) for name in names])
+    shape = stacks[0][0].shape
+    for label, group in zip(("true", "decoded"), stacks, strict=True):
+        for name, frames in zip(names, group, strict=True):
+            if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] < 1:
+                raise ValueError(f"{label} frames '{name}' must be (N>=1, H, W, 3), got {list(frames.shape)}")
+            if frames.shape != shape:
+                raise ValueError(
+                    f"{label} frames '{name}' have shape {list(frames.shape)}, "
+                    f"but {names[0]} has {list(shape)}; all must match"
+                )
+    return stacks[0], stacks[1]
+
+
+def _tile(rows: list[list[np.ndarray]], pad: int) -> np.ndarray:
+    """Places equally sized ``(h, w, 3)`` panels in a grid, ``pad`` background pixels between them."""
+    if pad < 0:
+        raise ValueError(f"pad must be non-negative, got {pad}")
+    height, width, channels = rows[0][0].shape
+    num_columns = max(len(row) for row in rows)
+    canvas = np.full(
+        (len(rows) * (height + pad) - pad, num_columns * (width + pad) - pad, channels), BACKGROUND, np.uint8
+    )
+    for r, row in enumerate(rows):
+        for c, panel in enumerate(row):
+            top, left = r * (height + pad), c * (width + pad)
+            canvas[top : top + height, left : left + width] = panel
+    return canvas
