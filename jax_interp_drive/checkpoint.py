@@ -123,7 +123,9 @@ class Checkpointer:
                 "manifest"
             ]
         except Exception as error:  # orbax/tensorstore raise many types for damaged files
-            raise CheckpointError(f"{where} is corrupt or truncated: cannot read its manifest ({error})") from error
+            raise CheckpointError(
+                f"{where} is corrupt or truncated: cannot read its manifest ({error})"
+            ) from error
         if not isinstance(manifest, Mapping) or manifest.get("format") != FORMAT_VERSION:
             raise CheckpointError(f"{where} has no valid manifest (format {FORMAT_VERSION} expected)")
         template_leaves, treedef = jax.tree_util.tree_flatten_with_path(agent_template)
@@ -134,7 +136,9 @@ class Checkpointer:
         if _host_array_entries(manifest["host"]):
             restore_args["host"] = ocp.args.StandardRestore()
         try:
-            restored = self._manager.restore(step, args=ocp.args.Composite(**restore_args)) if restore_args else {}
+            restored = {}
+            if restore_args:
+                restored = self._manager.restore(step, args=ocp.args.Composite(**restore_args))
         except Exception as error:
             raise CheckpointError(f"{where} is corrupt or truncated: {error}") from error
         agent_arrays = restored.get("agent") or {}
@@ -203,9 +207,13 @@ def _host_array_entries(node: Mapping[str, Any]) -> list[Mapping[str, Any]]:
     return [node] if node.get("array") else []
 
 
-def _decode_host(node: Mapping[str, Any], arrays: Mapping[str, np.ndarray], where: str, path="host_state") -> Any:
+def _decode_host(
+    node: Mapping[str, Any], arrays: Mapping[str, np.ndarray], where: str, path: str = "host_state"
+) -> Any:
     if "dict" in node:
-        return {key: _decode_host(child, arrays, where, f"{path}['{key}']") for key, child in node["dict"].items()}
+        return {
+            key: _decode_host(child, arrays, where, f"{path}['{key}']") for key, child in node["dict"].items()
+        }
     if "array" in node:
         array = _verified_array(dict(node, key=node["array"]), arrays, f"{where}: {path}")
         return array[()] if node["scalar"] else array
@@ -221,7 +229,9 @@ def _verified_array(entry: Mapping[str, Any], arrays: Mapping[str, np.ndarray], 
         raise CheckpointError(f"{what} is missing from the stored arrays (truncated checkpoint)")
     array = np.asarray(arrays[entry["key"]])
     if array.shape != shape or array.dtype != dtype:
-        raise CheckpointError(f"{what} is stored as {array.dtype}{list(array.shape)}, manifest says {dtype}{list(shape)}")
+        raise CheckpointError(
+            f"{what} is stored as {array.dtype}{list(array.shape)}, manifest says {dtype}{list(shape)}"
+        )
     if _array_entry(array)["crc32"] != entry["crc32"]:
         raise CheckpointError(f"{what} fails its checksum: the checkpoint is corrupt")
     return array

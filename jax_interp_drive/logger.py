@@ -73,7 +73,7 @@ class MetricsLogger:
         self._closed = False
 
     def write(self, step: int, metrics: Mapping[str, Any], prefix: str = "") -> None:
-        """Logs scalar ``metrics`` at ``step``; names become ``f"{prefix}/{name}"`` if ``prefix``.
+        """Logs scalar ``metrics`` at ``step``; a ``prefix`` "eval" or "eval/" makes names "eval/<name>".
 
         Raises:
           ValueError: a bad step, an empty/reserved name, or a value that is not a real scalar.
@@ -86,7 +86,7 @@ class MetricsLogger:
         for name, value in metrics.items():
             if not isinstance(name, str) or not name:
                 raise ValueError(f"metric names must be non-empty strings, got {name!r}")
-            full_name = f"{prefix}/{name}" if prefix else name
+            full_name = f"{prefix.rstrip('/')}/{name}" if prefix else name
             if full_name in _RESERVED:
                 raise ValueError(f"metric name {full_name!r} is reserved for the record itself")
             record[full_name] = _scalar(full_name, value)
@@ -94,7 +94,9 @@ class MetricsLogger:
         self._file.flush()
         for name, value in record.items():
             if name not in _RESERVED:
-                self._writer.add_scalar(name, float(value), global_step=record["step"], walltime=record["wall_time"])
+                self._writer.add_scalar(
+                    name, float(value), global_step=record["step"], walltime=record["wall_time"]
+                )
 
     def close(self) -> None:
         """Flushes and closes the files (idempotent)."""

@@ -10,11 +10,12 @@ Each step is stored once, in preallocated per-field arrays of shape ``(capacity,
 of ``seq_len`` consecutive steps is the contiguous slice ``storage[s:s + seq_len]`` (a view, no
 per-window copy); ``sample`` copies ``batch_size`` such views into ``(B, seq_len, ...)`` batch
 arrays (fresh ones the caller owns, or a previous batch passed as ``out``). A window never spans
-the ring's write head (it would join the newest steps to the oldest) and never wraps around the end of the storage arrays, so the ``seq_len - 1``
-steps at the physical start of the storage never end a window: a bias of ``(seq_len - 1) /
-capacity`` (1e-4 at the defaults) in exchange for storing each step once. Windows may cross
-episode boundaries; ``add`` enforces that the step after a terminal or truncated step has
-``is_first`` set, so ``is_first`` always marks where a window changes episode.
+the ring's write head (it would join the newest steps to the oldest) and never wraps around the
+end of the storage arrays, so the ``seq_len - 1`` steps at the physical start of the storage
+never end a window: a bias of ``(seq_len - 1) / capacity`` (1e-4 at the defaults) in exchange
+for storing each step once. Windows may cross episode boundaries; ``add`` enforces that the
+step after a terminal or truncated step has ``is_first`` set, so ``is_first`` always marks where
+a window changes episode.
 """
 
 from __future__ import annotations
@@ -108,7 +109,9 @@ class SequenceReplay:
     @property
     def nbytes(self) -> int:
         """Bytes of the storage arrays at full capacity."""
-        per_step = sum(int(np.prod(shape, dtype=np.int64)) * dtype.itemsize for shape, dtype in self._fields.values())
+        per_step = sum(
+            int(np.prod(shape, dtype=np.int64)) * dtype.itemsize for shape, dtype in self._fields.values()
+        )
         return self.capacity * per_step
 
     def __len__(self) -> int:
@@ -187,7 +190,7 @@ class SequenceReplay:
             "capacity": self.capacity,
             "seq_len": self.seq_len,
             "action_dim": self.action_dim,
-            "observation_spec": json.dumps({name: list(shape) for name, shape in self.observation_spec.items()}),
+            "observation_spec": json.dumps({k: list(dims) for k, dims in self.observation_spec.items()}),
             "size": self._size,
             "head": self._head,
             "rng_state": json.dumps(self._rng.bit_generator.state),
@@ -201,11 +204,11 @@ class SequenceReplay:
           ValueError: naming the first entry whose value or shape differs from this replay's
             configuration, or a missing entry.
         """
-        expected_keys = {"capacity", "seq_len", "action_dim", "observation_spec", "size", "head", "rng_state", "data"}
-        missing = sorted(expected_keys - set(state))
+        missing = sorted(set(self.state_dict()) - set(state))
         if missing:
             raise ValueError(f"replay state is missing entries {missing}")
-        for key, own in (("capacity", self.capacity), ("seq_len", self.seq_len), ("action_dim", self.action_dim)):
+        for key in ("capacity", "seq_len", "action_dim"):
+            own = getattr(self, key)
             if int(state[key]) != own:
                 raise ValueError(f"replay state '{key}' is {state[key]}, this replay has {own}")
         spec = {name: tuple(shape) for name, shape in json.loads(str(state["observation_spec"])).items()}
@@ -214,7 +217,9 @@ class SequenceReplay:
         size, head = int(state["size"]), int(state["head"])
         consistent = head == size if size < self.capacity else 0 <= head < self.capacity
         if not (0 <= size <= self.capacity and consistent):
-            raise ValueError(f"replay state has inconsistent size={size}, head={head} for capacity {self.capacity}")
+            raise ValueError(
+                f"replay state has inconsistent size={size}, head={head} for capacity {self.capacity}"
+            )
         data = state["data"]
         if set(data) != set(self._fields):
             raise ValueError(f"replay state data has fields {sorted(data)}, expected {sorted(self._fields)}")
@@ -239,7 +244,8 @@ class SequenceReplay:
 
     def _batch_buffers(self, batch_size: int) -> dict[str, np.ndarray]:
         return {
-            key: np.empty((batch_size, self.seq_len, *shape), dtype) for key, (shape, dtype) in self._fields.items()
+            key: np.empty((batch_size, self.seq_len, *shape), dtype)
+            for key, (shape, dtype) in self._fields.items()
         }
 
     def _checked_out(self, batch_size: int, out: Mapping[str, np.ndarray]) -> Mapping[str, np.ndarray]:

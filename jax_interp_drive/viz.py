@@ -42,8 +42,9 @@ def frame_grid(
     if blocks_per_row < 1:
         raise ValueError(f"blocks_per_row must be positive, got {blocks_per_row}")
     num_frames = true[0].shape[0]
-    blocks = [
-        _tile([[frames[i] for frames in true], [frames[i] for frames in decoded]], pad) for i in range(num_frames)
+    blocks = [  # (2H+pad, K*W+(K-1)*pad, 3) each
+        _tile([[frames[i] for frames in true], [frames[i] for frames in decoded]], pad)
+        for i in range(num_frames)
     ]
     columns = min(num_frames, blocks_per_row)
     blank = np.full_like(blocks[0], BACKGROUND)
@@ -64,12 +65,12 @@ def side_by_side(
       uint8 ``(N, H, 2*(K*W + (K-1)*pad) + gap, 3)``, ``gap = GROUP_GAP_FACTOR * pad``.
     """
     true, decoded = _paired_frames(true_frames, decoded_frames, names)
-    return np.stack(
-        [
-            _tile([[_tile([[frames[i] for frames in group]], pad) for group in (true, decoded)]], GROUP_GAP_FACTOR * pad)
-            for i in range(true[0].shape[0])
-        ]
-    )
+    frames_out = []
+    for i in range(true[0].shape[0]):
+        # true and decoded groups, each (H, K*W + (K-1)*pad, 3)
+        groups = [_tile([[frames[i] for frames in group]], pad) for group in (true, decoded)]
+        frames_out.append(_tile([groups], GROUP_GAP_FACTOR * pad))
+    return np.stack(frames_out)
 
 
 def prediction_strip(
@@ -116,7 +117,9 @@ def save_png(path: str | Path, image: np.ndarray) -> Path:
     """Writes a uint8 ``(H, W, 3)`` or ``(H, W)`` image as PNG (parent folders created)."""
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[-1] != 3):
-        raise ValueError(f"save_png needs a uint8 (H, W, 3) or (H, W) image, got {image.dtype}{list(image.shape)}")
+        raise ValueError(
+            f"save_png needs a uint8 (H, W, 3) or (H, W) image, got {image.dtype}{list(image.shape)}"
+        )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     imageio.imwrite(path, image, format="PNG")
@@ -131,7 +134,9 @@ def write_mp4(path: str | Path, frames: np.ndarray, fps: float) -> Path:
     """
     frames = np.asarray(frames)
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] < 1:
-        raise ValueError(f"write_mp4 needs uint8 (N>=1, H, W, 3) frames, got {frames.dtype}{list(frames.shape)}")
+        raise ValueError(
+            f"write_mp4 needs uint8 (N>=1, H, W, 3) frames, got {frames.dtype}{list(frames.shape)}"
+        )
     if not fps > 0:
         raise ValueError(f"fps must be positive, got {fps}")
     _, height, width, _ = frames.shape

@@ -33,8 +33,9 @@ def test_write_and_read_back(tmp_path):
     with MetricsLogger(tmp_path) as logger:
         logger.write(10, {"loss": 0.5, "episodes": 3, "alpha": np.float32(0.25), "q": jnp.asarray(2.0)})
         logger.write(20, {"return": -1.5, "length": np.int64(40)}, prefix="eval")
+        logger.write(30, {"return": 2.0}, prefix="eval/")
     records = read_metrics(tmp_path)
-    assert len(records) == 2
+    assert len(records) == 3 and records[2]["eval/return"] == 2.0
     assert records[0]["step"] == 10 and isinstance(records[0]["wall_time"], float)
     assert records[0]["loss"] == 0.5 and records[0]["alpha"] == 0.25 and records[0]["q"] == 2.0
     assert records[0]["episodes"] == 3 and isinstance(records[0]["episodes"], int)
