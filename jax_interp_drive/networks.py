@@ -1,0 +1,236 @@
+"""Flax Linen networks: per-sensor encoders, sub-pixel decoders, Gaussian heads, twin critic, actor.
+
+Every module takes ``dtype``: the compute dtype (``jnp.float32`` or ``jnp.bfloat16``). Parameters
+are always float32; matmuls and convolutions accumulate in float32
+(``preferred_element_type``); distribution parameters are returned in float32.
+
+Image sizes: ``Encoder64``/``Decoder64`` work for ``image_size = 4 · 2**k`` with ``1 <= k <= 4``
+(8, 16, 32, 64). At 64 they are the paper's networks; smaller sizes use the first ``k`` stride-2
+encoder layers and the last ``k`` stride-2 decoder layers of the paper's stacks.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import distrax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# The paper's stride-2 stacks (kernel size, output channels).
+ENCODER_LAYERS = ((5, 32), (3, 64), (3, 128), (3, 256))
+DECODER_LAYERS = ((3, 128), (3, 64), (3, 32), (5, 3))
+BASE_SIZE = 4  # spatial size of the 4×4 VALID layer at the bottom of both stacks
+
+_f32_dot = functools.partial(jax.lax.dot_general, preferred_element_type=jnp.float32)
+_f32_conv = functools.partial(jax.lax.conv_general_dilated, preferred_element_type=jnp.float32)
+
+
+def compute_dtype(name: str) -> Any:
+    """Maps a config string ("float32" | "bfloat16") to a jnp dtype."""
+    dtypes = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+    if name not in dtypes:
+        raise ValueError(f"compute_dtype must be one of {sorted(dtypes)}, got {name!r}")
+    return dtypes[name]
+
+
+def num_stride_layers(image_size: int) -> int:
+    """Number of stride-2 layers for ``image_size = 4 · 2**k``; raises ValueError otherwise."""
+    k = int(np.log2(image_size // BASE_SIZE)) if image_size >= 2 * BASE_SIZE else 0
+    if not 1 <= k <= len(ENCODER_LAYERS) or BASE_SIZE * 2**k != image_size:
+        raise ValueError(f"image_size must be one of 8, 16, 32, 64; got {image_size}")
+    return k
+
+
+def _dense(features: int, dtype: Any, name: str | None = None) -> nn.Dense:
+    return nn.Dense(features, dtype=dtype, dot_general=_f32_dot, name=name)
+
+
+class Encoder64(nn.Module):
+    """uint8 image (..., S, S, C) -> feature (..., feature_dim); paper conv stack, leaky_relu."""
+
+    image_size: int = 64
+    feature_dim: int = 256
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, image: jax.Array) -> jax.Array:
+        if image.shape[-3:-1] != (self.image_size, self.image_size):
+            raise ValueError(f"Encoder64 expects (..., {self.image_size}, {self.image_size}, C), got {image.shape}")
+        lead = image.shape[:-3]
+        x = image.reshape((-1,) + image.shape[-3:]).astype(self.dtype) / 255.0  # (N, S, S, C)
+        for kernel, channels in ENCODER_LAYERS[: num_stride_layers(self.image_size)]:
+            x = nn.Conv(channels, (kernel, kernel), strides=2, padding="SAME", dtype=self.dtype,
+                        conv_general_dilated=_f32_conv)(x)
+            x = nn.leaky_relu(x).astype(self.dtype)
+        x = nn.Conv(self.feature_dim, (BASE_SIZE, BASE_SIZE), padding="VALID", dtype=self.dtype,
+                    conv_general_dilated=_f32_conv)(x)  # (N, 1, 1, F)
+        x = nn.leaky_relu(x)
+        return x.reshape(lead + (self.feature_dim,)).astype(jnp.float32)
+
+
+def subpixel_kernel(kernel: jax.Array, stride: int = 2) -> tuple[jax.Array, tuple[int, int]]:
+    """Rewrites a SAME stride-``stride`` conv-transpose kernel as one ordinary conv kernel.
+
+    ``kernel`` is (k, k, C_in, C_out) as ``nn.ConvTranspose`` (``transpose_kernel=False``) holds
+    it. Output phase ``r`` of ``y[s·q + r] = Σ_d x[q + d] · K[s·d − r + pad_a]`` becomes output
+    channel block ``r`` of an ordinary correlation over offsets ``d ∈ [d_lo, d_hi]``. Returns the
+    (D, D, C_in, s·s·C_out) kernel, channels ordered (r_h, r_w, C_out), and the (low, high)
+    spatial padding ``(−d_lo, d_hi)`` of that correlation.
+    """
+    k = kernel.shape[0]
+    pad_a = k - 1 if stride > k - 1 else int(np.ceil((k + stride - 2) / 2))  # as lax.conv_transpose
+    d_lo = -((pad_a) // stride)
+    d_hi = (k - 1 + stride - 1 - pad_a) // stride
+    offsets = np.arange(d_lo, d_hi + 1)  # (D,)
+    taps = stride * offsets[:, None] - np.arange(stride)[None, :] + pad_a  # (D, s): tap per offset, phase
+    valid = (taps >= 0) & (taps < k)
+    taps = np.clip(taps, 0, k - 1)
+    # (D, s, D, s, C_in, C_out): kernel tap for (offset_h, phase_h, offset_w, phase_w)
+    gathered = kernel[taps[:, :, None, None], taps[None, None, :, :]]
+    mask = (valid[:, :, None, None] & valid[None, None, :, :]).astype(kernel.dtype)
+    gathered = gathered * mask[..., None, None]
+    D, c_in, c_out = len(offsets), kernel.shape[2], kernel.shape[3]
+    combined = gathered.transpose(0, 2, 4, 1, 3, 5).reshape(D, D, c_in, stride * stride * c_out)
+    return combined, (-d_lo, d_hi)
+
+
+def depth_to_space(x: jax.Array, stride: int = 2) -> jax.Array:
+    """(N, H, W, s·s·C) with channels ordered (r_h, r_w, C) -> (N, s·H, s·W, C)."""
+    n, h, w, c = x.shape
+    c_out = c // (stride * stride)
+    x = x.reshape(n, h, w, stride, stride, c_out).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(n, h * stride, w * stride, c_out)
+
+
+class SubPixelConvTranspose(nn.Module):
+    """Exactly ``nn.ConvTranspose(features, (k, k), strides=2, padding="SAME")`` (same params),
+    computed as one ordinary convolution followed by depth-to-space (fast on XLA:CPU)."""
+
+    features: int
+    kernel_size: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:  # (N, H, W, C_in) -> (N, 2H, 2W, features)
+        k = self.kernel_size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        combined, (low, high) = subpixel_kernel(kernel)
+        y = _f32_conv(x.astype(self.dtype), combined.astype(self.dtype), window_strides=(1, 1),
+                      padding=((low, high), (low, high)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        return depth_to_space(y) + bias  # float32
+
+
+class VectorConvTranspose(nn.Module):
+    """Exactly ``nn.ConvTranspose(features, (k, k), padding="VALID")`` on a 1×1 input, i.e. a
+    vector (..., C_in) -> (N, k, k, features), computed as one matmul."""
+
+    features: int
+    kernel_size: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:  # (N, C_in) -> (N, k, k, features)
+        k = self.kernel_size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        flipped = kernel[::-1, ::-1].astype(self.dtype)  # a 1×1 input sees the kernel reversed
+        y = jnp.einsum("nc,hwcf->nhwf", x.astype(self.dtype), flipped, preferred_element_type=jnp.float32)
+        return y + bias
+
+
+class Decoder64(nn.Module):
+    """Latent (..., z) -> image mean (..., S, S, 3) float32 (unbounded; the likelihood's loc)."""
+
+    image_size: int = 64
+    channels: int = 3
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, latent: jax.Array) -> jax.Array:
+        lead = latent.shape[:-1]
+        x = latent.reshape(-1, latent.shape[-1])  # (N, z)
+        x = VectorConvTranspose(256, BASE_SIZE, dtype=self.dtype)(x)  # (N, 4, 4, 256)
+        layers = DECODER_LAYERS[len(DECODER_LAYERS) - num_stride_layers(self.image_size):]
+        for index, (kernel, channels) in enumerate(layers):
+            x = nn.leaky_relu(x).astype(self.dtype)
+            last = index == len(layers) - 1
+            x = SubPixelConvTranspose(self.channels if last else channels, kernel, dtype=self.dtype)(x)
+        return x.reshape(lead + x.shape[1:]).astype(jnp.float32)
+
+
+class GaussianHead(nn.Module):
+    """x (..., in) -> (mean, std) each (..., size): Dense → Dense (leaky_relu) → 2·size;
+    std = softplus + 1e-5."""
+
+    size: int
+    hidden_dim: int = 256
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        x = x.astype(self.dtype)
+        for _ in range(2):
+            x = nn.leaky_relu(_dense(self.hidden_dim, self.dtype)(x)).astype(self.dtype)
+        out = _dense(2 * self.size, self.dtype)(x).astype(jnp.float32)
+        mean, raw_std = jnp.split(out, 2, axis=-1)
+        return mean, jax.nn.softplus(raw_std) + 1e-5
+
+
+class Critic(nn.Module):
+    """Q(z, a): concat → Dense → Dense (relu) → 1; returns (...,)."""
+
+    hidden_dim: int = 256
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, latent: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([latent, action], axis=-1).astype(self.dtype)
+        for _ in range(2):
+            x = nn.relu(_dense(self.hidden_dim, self.dtype)(x)).astype(self.dtype)
+        return _dense(1, self.dtype)(x).astype(jnp.float32)[..., 0]
+
+
+class TwinCritic(nn.Module):
+    """An ensemble of ``num_critics`` independent critics: (z, a) -> Q (num_critics, ...)."""
+
+    hidden_dim: int = 256
+    num_critics: int = 2
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, latent: jax.Array, action: jax.Array) -> jax.Array:
+        ensemble = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
+                           in_axes=None, out_axes=0, axis_size=self.num_critics)
+        return ensemble(self.hidden_dim, self.dtype)(latent, action)
+
+
+def tanh_gaussian(mean: jax.Array, log_std: jax.Array) -> distrax.Distribution:
+    """Tanh-squashed diagonal Gaussian over the last axis."""
+    base = distrax.MultivariateNormalDiag(mean, jnp.exp(log_std))
+    return distrax.Transformed(base, distrax.Block(distrax.Tanh(), 1))
+
+
+class Actor(nn.Module):
+    """z (..., z) -> tanh-squashed Gaussian policy (state-dependent, clipped log-std)."""
+
+    action_dim: int
+    hidden_dim: int = 256
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, latent: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Returns the pre-tanh (mean, log_std), each (..., action_dim), float32."""
+        x = latent.astype(self.dtype)
+        for _ in range(2):
+            x = nn.relu(_dense(self.hidden_dim, self.dtype)(x)).astype(self.dtype)
+        out = _dense(2 * self.action_dim, self.dtype)(x).astype(jnp.float32)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+

@@ -1,0 +1,123 @@
+"""Networks: shapes, dtypes, sub-pixel decoder == ConvTranspose, actor log-prob numerics."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jax_interp_drive.networks import (Actor, Decoder64, Encoder64, GaussianHead, SubPixelConvTranspose,
+                                       TwinCritic, VectorConvTranspose, compute_dtype, tanh_gaussian)
+
+KEY = jax.random.PRNGKey(0)
+
+
+def _perturbed(params, key):
+    return jax.tree.map(lambda p: p + 0.1 * jax.random.normal(key, p.shape), params)
+
+
+@pytest.mark.parametrize("kernel,height", [(3, 4), (5, 8), (3, 1), (4, 3)])
+def test_subpixel_matches_conv_transpose(kernel, height):
+    x = jax.random.normal(KEY, (2, height, height, 5))  # (N, H, W, C_in)
+    reference = nn.ConvTranspose(6, (kernel, kernel), strides=(2, 2), padding="SAME")
+    params = _perturbed(reference.init(KEY, x), jax.random.PRNGKey(1))  # nonzero bias too
+    expected = reference.apply(params, x)
+    ours = SubPixelConvTranspose(6, kernel)
+    assert jax.tree.map(jnp.shape, ours.init(KEY, x)) == jax.tree.map(jnp.shape, params)
+    np.testing.assert_allclose(ours.apply(params, x), expected, atol=1e-5)
+    # Same function ⇒ same gradients with respect to the shared parameters.
+    loss = lambda module: lambda p: jnp.sum(jnp.sin(module.apply(p, x)))
+    grads_ref, grads_ours = jax.grad(loss(reference))(params), jax.grad(loss(ours))(params)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-4), grads_ref, grads_ours)
+
+
+def test_vector_conv_transpose_matches_valid_conv_transpose():
+    x = jax.random.normal(KEY, (3, 7))
+    reference = nn.ConvTranspose(5, (4, 4), padding="VALID")
+    params = _perturbed(reference.init(KEY, x[:, None, None, :]), jax.random.PRNGKey(2))
+    expected = reference.apply(params, x[:, None, None, :])  # (3, 4, 4, 5)
+    np.testing.assert_allclose(VectorConvTranspose(5, 4).apply(params, x), expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("size", [16, 32, 64])
+def test_encoder_decoder_shapes(size):
+    images = jnp.zeros((2, 3, size, size, 3), jnp.uint8)
+    encoder = Encoder64(size, 24)
+    features = encoder.apply(encoder.init(KEY, images), images)
+    assert features.shape == (2, 3, 24) and features.dtype == jnp.float32
+    decoder = Decoder64(size)
+    latent = jnp.ones((2, 3, 10))
+    decoded = decoder.apply(decoder.init(KEY, latent), latent)
+    assert decoded.shape == (2, 3, size, size, 3) and decoded.dtype == jnp.float32
+
+
+def test_paper_encoder_decoder_parameter_shapes():
+    encoder_params = Encoder64(64, 256).init(KEY, jnp.zeros((1, 64, 64, 3), jnp.uint8))["params"]
+    kernels = [encoder_params[f"Conv_{i}"]["kernel"].shape for i in range(5)]
+    assert kernels == [(5, 5, 3, 32), (3, 3, 32, 64), (3, 3, 64, 128), (3, 3, 128, 256), (4, 4, 256, 256)]
+    decoder_params = Decoder64(64).init(KEY, jnp.zeros((1, 288)))["params"]
+    assert decoder_params["VectorConvTranspose_0"]["kernel"].shape == (4, 4, 288, 256)
+    kernels = [decoder_params[f"SubPixelConvTranspose_{i}"]["kernel"].shape for i in range(4)]
+    assert kernels == [(3, 3, 256, 128), (3, 3, 128, 64), (3, 3, 64, 32), (5, 5, 32, 3)]
+
+
+def test_bad_sizes_and_dtypes_raise():
+    with pytest.raises(ValueError, match="image_size"):
+        Encoder64(48).init(KEY, jnp.zeros((1, 48, 48, 3), jnp.uint8))
+    with pytest.raises(ValueError, match="expects"):
+        Encoder64(16).init(KEY, jnp.zeros((1, 32, 32, 3), jnp.uint8))
+    with pytest.raises(ValueError, match="compute_dtype"):
+        compute_dtype("float16")
+
+
+def test_bfloat16_compute_keeps_float32_params_and_outputs():
+    images = jax.random.randint(KEY, (4, 16, 16, 3), 0, 255).astype(jnp.uint8)
+    params = Encoder64(16, 32).init(KEY, images)
+    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves(params))
+    full = Encoder64(16, 32).apply(params, images)
+    half = Encoder64(16, 32, jnp.bfloat16).apply(params, images)
+    assert half.dtype == jnp.float32
+    np.testing.assert_allclose(half, full, atol=0.05 * float(jnp.abs(full).max()))
+
+
+def test_gaussian_head_positive_std():
+    head = GaussianHead(5, 16)
+    x = 10.0 * jax.random.normal(KEY, (7, 3))
+    mean, std = head.apply(head.init(KEY, x), x)
+    assert mean.shape == std.shape == (7, 5)
+    assert bool(jnp.all(std >= 1e-5))
+
+
+def test_twin_critic_has_independent_members():
+    critic = TwinCritic(16)
+    latent, action = jax.random.normal(KEY, (4, 6)), jnp.zeros((4, 2))
+    params = critic.init(KEY, latent, action)
+    assert all(leaf.shape[0] == 2 for leaf in jax.tree.leaves(params))
+    q = critic.apply(params, latent, action)
+    assert q.shape == (2, 4)
+    assert not np.allclose(q[0], q[1])
+
+
+def test_actor_log_prob_matches_hand_computation():
+    actor = Actor(2, 16)
+    latent = jax.random.normal(KEY, (5, 6))
+    params = actor.init(KEY, latent)
+    mean, log_std = actor.apply(params, latent)
+    assert mean.shape == log_std.shape == (5, 2)
+    action, log_prob = tanh_gaussian(mean, log_std).sample_and_log_prob(seed=jax.random.PRNGKey(3))
+    pre_tanh = jnp.arctanh(action)
+    base = jnp.sum(-0.5 * ((pre_tanh - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi), -1)
+    expected = base - jnp.sum(jnp.log(1.0 - action**2), -1)
+    np.testing.assert_allclose(log_prob, expected, rtol=1e-4, atol=1e-3)
+    assert bool(jnp.all(jnp.abs(action) < 1.0))
+    # Saturated pre-tanh values still give a finite log-prob (no inversion of tanh needed).
+    _, far_log_prob = tanh_gaussian(jnp.full((1, 2), 30.0), jnp.zeros((1, 2))).sample_and_log_prob(seed=KEY)
+    assert bool(jnp.all(jnp.isfinite(far_log_prob)))
+
+
+def test_actor_clips_log_std():
+    actor = Actor(1, 4, log_std_min=-1.0, log_std_max=0.5)
+    latent = 1000.0 * jax.random.normal(KEY, (50, 3))
+    _, log_std = actor.apply(actor.init(KEY, latent), latent)
+    assert float(log_std.min()) >= -1.0 and float(log_std.max()) <= 0.5
+    assert float(log_std.min()) == -1.0 or float(log_std.max()) == 0.5
