@@ -179,6 +179,16 @@ def test_stop_lines_coloured_by_state(rig):
         birdeye = rig.render(EGO, NO_VEHICLES, NO_ROUTE, line, np.array([state], np.int8))["birdeye"]
         rows, cols = np.nonzero(is_colour(birdeye, sensors.STOP_LINE_RGB[state]))
         assert len(rows) >= 4 and abs(rows.mean() - 24) <= 1 and abs(cols.mean() - 32) <= 1
+    # On the camera's road, 7.5 m ahead of the camera: rows ~35-36.5, across the lane.
+    camera = rig.render(EGO, NO_VEHICLES, NO_ROUTE, line, np.array([2], np.int8))["camera"]
+    def magenta(image):  # the red-state colour, possibly blended with the road at its edges
+        r, g, b = np.moveaxis(image.astype(int), -1, 0)
+        return (r - g > 80) & (b - g > 80)
+
+    rows, cols = np.nonzero(magenta(camera))
+    assert len(rows) >= 5 and 34 <= rows.min() and rows.max() <= 37 and abs(cols.mean() - 31.5) <= 2
+    behind = rig.render(EGO, NO_VEHICLES, NO_ROUTE, -line, np.array([2], np.int8))["camera"]
+    assert not np.any(magenta(behind))
 
 
 def test_striped_and_continuous_markings(rig):

@@ -286,13 +286,15 @@ def _fixed(points: np.ndarray) -> np.ndarray:
 
 def _clip_near(points: np.ndarray, near: float) -> np.ndarray:
     """Clips a planar polygon (k, 3) in camera coordinates to ``z >= near`` (Sutherland-Hodgman)."""
+    depth = points[:, 2].tolist()
     kept = []
-    for current, following in zip(points, np.roll(points, -1, axis=0)):
-        if current[2] >= near:
+    for k, current in enumerate(points):
+        following = (k + 1) % len(points)
+        if depth[k] >= near:
             kept.append(current)
-        if (current[2] >= near) != (following[2] >= near):
-            t = (near - current[2]) / (following[2] - current[2])
-            kept.append(current + t * (following - current))
+        if (depth[k] >= near) != (depth[following] >= near):
+            t = (near - depth[k]) / (depth[following] - depth[k])
+            kept.append(current + t * (points[following] - current))
     return np.array(kept).reshape(-1, 3)
 
 
@@ -469,7 +471,7 @@ class SensorRig:
         if len(route):
             route_px = _fixed(route @ canvas_from_world[:2, :2].T + canvas_from_world[:2, 2])
         images = {
-            "birdeye": self._birdeye(labels, ego_px, boxes_px, route_px, canvas_from_world,
+            "birdeye": self._birdeye(ego[:2], labels, ego_px, boxes_px, route_px, canvas_from_world,
                                      stop_lines, stop_states),
             "lidar": self._lidar(labels, boxes_px, route_px),
             "camera": self._camera(ego, others, stop_lines, stop_states),
@@ -491,12 +493,14 @@ class SensorRig:
         thickness = _line_thickness(self.config.route_width_m * self.fine_ppm)
         cv2.polylines(canvas, [route_px], False, colour, thickness, cv2.LINE_8, _FIXED_SHIFT)
 
-    def _birdeye(self, labels, ego_px, boxes_px, route_px, canvas_from_world, stop_lines,
+    def _birdeye(self, ego_xy, labels, ego_px, boxes_px, route_px, canvas_from_world, stop_lines,
                  stop_states) -> np.ndarray:
         canvas = cv2.LUT(cv2.cvtColor(labels, cv2.COLOR_GRAY2RGB), self._birdeye_palette)
         if route_px is not None:  # canvas: (Sf, Sf, 3)
             self._draw_route(canvas, route_px, BIRDEYE_ROUTE_RGB)
-        line_px = stop_lines @ canvas_from_world[:2, :2].T + canvas_from_world[:2, 2]  # (M, 2, 2)
+        near = np.hypot(*(stop_lines.mean(axis=1) - ego_xy).T) <= self.config.view_m
+        stop_lines, stop_states = stop_lines[near], stop_states[near]
+        line_px = stop_lines @ canvas_from_world[:2, :2].T + canvas_from_world[:2, 2]  # (m, 2, 2)
         thickness = _line_thickness(self.config.stop_line_width_m * self.fine_ppm)
         for segment, state in zip(_fixed(line_px).tolist(), stop_states.tolist()):
             cv2.line(canvas, segment[0], segment[1], STOP_LINE_RGB[state], thickness,
@@ -545,6 +549,8 @@ class SensorRig:
         canvas[: self._sky_rows] = CAMERA_SKY_RGB  # canvas: (Sf, Sf, 3)
         to_ground = ground_from_world[:2]
 
+        near = np.hypot(*(stop_lines.mean(axis=1) - ego[:2]).T) <= c.camera_max_distance_m
+        stop_lines, stop_states = stop_lines[near], stop_states[near]
         if len(stop_lines):
             along = stop_lines[:, 1] - stop_lines[:, 0]  # (M, 2)
             normal = np.stack([-along[:, 1], along[:, 0]], -1)
@@ -556,8 +562,9 @@ class SensorRig:
             )
             quads = quads @ to_ground[:, :2].T + to_ground[:, 2]
             camera = self._to_camera(np.concatenate([quads, np.zeros((*quads.shape[:2], 1))], -1))
-            for quad, state in zip(camera, stop_states):
-                self._fill_camera_polygon(canvas, quad, STOP_LINE_RGB[int(state)])
+            seen = np.any(camera[:, :, 2] >= _CAMERA_NEAR_M, axis=1)  # (m,) not wholly behind
+            for quad, state in zip(camera[seen], stop_states[seen].tolist()):
+                self._fill_camera_polygon(canvas, quad, STOP_LINE_RGB[state])
 
         others = others[np.hypot(others[:, 0] - ego[0], others[:, 1] - ego[1])
                         <= c.camera_max_distance_m]
