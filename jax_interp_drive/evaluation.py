@@ -1,0 +1,221 @@
+"""Evaluation episodes, their metrics, and the interpretability metric e.
+
+The paper evaluates every simulator tick (no action repeat) with the same stochastic policy as in
+training; `deterministic=True` takes the mean action instead. The mask error of the paper is
+
+    e = mean over frames of sum(|decoded_mask - true_mask|) / (W * H * C)
+
+with both masks scaled to [0, 1].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from collections.abc import Mapping
+
+import jax
+import numpy as np
+
+MASK = "birdeye"
+
+
+def mask_error(decoded: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """Per-frame mask error: sum |decoded - true| / (W·H·C).
+
+    Args:
+      decoded: (..., H, W, C) float in [0, 1] (clipped here) or uint8.
+      true: (..., H, W, C) uint8 in [0, 255] or float in [0, 1].
+    Returns:
+      (...,) float64 errors in [0, 1].
+    """
+    if decoded.shape != true.shape:
+        raise ValueError(f"mask shapes differ: decoded {decoded.shape} vs true {true.shape}")
+    return np.abs(_unit(decoded) - _unit(true)).mean(axis=(-3, -2, -1))
+
+
+def _unit(image: np.ndarray) -> np.ndarray:
+    """Images as float64 in [0, 1]: uint8 divided by 255, floats clipped."""
+    if image.dtype == np.uint8:
+        return image.astype(np.float64) / 255.0
+    return np.clip(image.astype(np.float64), 0.0, 1.0)
+
+
+@dataclasses.dataclass
+class Episode:
+    """What one evaluation episode recorded (frames only where asked for)."""
+
+    ret: float
+    discounted_return: float
+    length: int
+    collision: bool
+    route_completed: bool
+    route_progress: float
+    mask_errors: list[float]
+    true_frames: dict[str, list[np.ndarray]]       # name -> [(H, W, 3) uint8], all or the last few
+    decoded_frames: dict[str, list[np.ndarray]]    # name -> [(H, W, 3) uint8], aligned with them
+    latents: list[np.ndarray]                      # [(z,)] filtered latents (recorded episodes)
+    actions: list[np.ndarray]                      # [(A,)] action taken after each latent
+
+
+def run_episode(algo, state, env, key: jax.Array, seed: int, *,
+                deterministic: bool = False, gamma: float = 0.99,
+                record: bool = False, keep_last: int = 8) -> Episode:
+    """Runs one episode of `algo` (a module with the agent API) with online filtering.
+
+    Every frame is decoded when the algorithm has a decoder (`algo.decode`). With `record` every frame (true and decoded), latent and action is kept for figures and videos;
+    otherwise only the last `keep_last` frames are, so a collision can still be shown.
+    """
+    obs, _ = env.reset(seed=seed)
+    filter_state = algo.initial_filter_state(state)
+    has_decoder = hasattr(algo, "decode")
+    prev_action = np.zeros(env.action_space.shape, np.float32)
+    is_first = True
+    ep = Episode(0.0, 0.0, 0, False, False, 0.0, [], {}, {}, [], [])
+    discount = 1.0
+    while True:
+        key, act_key = jax.random.split(key)
+        action, filter_state = algo.act(state, filter_state, obs, prev_action, is_first,
+                                        act_key, deterministic=deterministic)
+        action = np.asarray(action)
+        decoded = {}
+        if has_decoder:
+            decoded = jax.device_get(algo.decode(state, filter_state.latent))
+            decoded = {name: np.asarray(image) for name, image in decoded.items()}
+        if MASK in decoded:
+            ep.mask_errors.append(float(mask_error(decoded[MASK], obs[MASK])))
+        for frames, images in ((ep.true_frames, obs), (ep.decoded_frames, decoded)):
+            for name, image in images.items():
+                kept = frames.setdefault(name, [])
+                kept.append(_to_uint8(image) if image.dtype != np.uint8 else image)
+                if not record and len(kept) > keep_last:
+                    kept.pop(0)
+        if record and has_decoder:
+            ep.latents.append(np.asarray(filter_state.latent))
+            ep.actions.append(action)
+        obs, reward, terminated, truncated, info = env.step(action)
+        ep.ret += float(reward)
+        ep.discounted_return += discount * float(reward)
+        discount *= gamma
+        ep.length += 1
+        ep.collision |= bool(info.get("collision", False))
+        ep.route_completed |= bool(info.get("route_completed", False))
+        ep.route_progress = float(info.get("route_progress", 0.0))
+        prev_action, is_first = action, False
+        if terminated or truncated:
+            return ep
+
+
+def _to_uint8(image: np.ndarray) -> np.ndarray:
+    return np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def summarize(episodes: list[Episode]) -> dict[str, float]:
+    """Average return, episode length, completion and collision rates, and e over all frames."""
+    errors = [e for ep in episodes for e in ep.mask_errors]
+    summary = {
+        "return": float(np.mean([ep.ret for ep in episodes])),
+        "return_std": float(np.std([ep.ret for ep in episodes])),
+        "discounted_return": float(np.mean([ep.discounted_return for ep in episodes])),
+        "episode_length": float(np.mean([ep.length for ep in episodes])),
+        "route_completion_rate": float(np.mean([ep.route_completed for ep in episodes])),
+        "route_progress": float(np.mean([ep.route_progress for ep in episodes])),
+        "collision_rate": float(np.mean([ep.collision for ep in episodes])),
+        "episodes": float(len(episodes)),
+    }
+    if errors:
+        summary["mask_error_e"] = float(np.mean(errors))
+        summary["mask_error_frames"] = float(len(errors))
+    return summary
+
+
+def evaluate(algo, state, env, key: jax.Array, *, episodes: int,
+             seed: int = 0, deterministic: bool = False, gamma: float = 0.99,
+             record_episodes: int = 0, keep_last: int = 8, min_mask_frames: int = 0
+             ) -> tuple[dict[str, float], list[Episode]]:
+    """Runs `episodes` episodes (more if needed to reach `min_mask_frames` frames for e).
+
+    Episode i is reset with seed `seed + i`, so every evaluation sees the same scenarios.
+    Returns the summary and the episodes (frames kept for the first `record_episodes`).
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    results: list[Episode] = []
+    index = 0
+    while index < episodes or (
+            results and results[0].mask_errors and
+            sum(len(ep.mask_errors) for ep in results) < min_mask_frames):
+        key, episode_key = jax.random.split(key)
+        results.append(run_episode(algo, state, env, episode_key, seed + index, deterministic=deterministic,
+                                   gamma=gamma, record=index < record_episodes,
+                                   keep_last=keep_last))
+        index += 1
+    return summarize(results), results
+
+
+def open_loop_prediction(algo, state, episode: Episode, start: int, horizon: int,
+                         key: jax.Array) -> tuple[Mapping[str, np.ndarray], Mapping[str, np.ndarray]]:
+    """Decodes the prior rollout from the filtered latent at `start` under the actions actually
+    taken, next to what happened.
+
+    Returns (actual, predicted): name -> (H, S, S, 3) uint8, H = min(horizon, frames left).
+    """
+    horizon = min(horizon, len(episode.latents) - start - 1)
+    if horizon < 1:
+        raise ValueError(f"no frames after step {start} to predict (episode of {len(episode.latents)})")
+    # actions[start + k] led from frame start+k to start+k+1: the inputs of the prior rollout.
+    actions = np.stack(episode.actions[start:start + horizon])           # (H, A)
+    latents = algo.predict(state, episode.latents[start], actions, key)  # (H, z)
+    predicted = jax.device_get(algo.decode(state, latents))
+    predicted = {name: _to_uint8(np.asarray(images)) for name, images in predicted.items()}
+    actual = {name: np.stack(frames[start + 1:start + 1 + horizon])
+              for name, frames in episode.true_frames.items() if name in predicted}
+    return actual, predicted
+
+
+def write_figures(out_dir, algo, state, episodes: list[Episode], cfg,
+                  key: jax.Array) -> list[str]:
+    """Writes the figures of an evaluation for people to look at.
+
+    From the first recorded episode (kept only for algorithms with a decoder):
+    - `frames.png`: sampled frames, true row above decoded row (camera | lidar | mask);
+    - `episode.mp4`: true and decoded panels side by side, one frame per tick;
+    - `prediction.png`: the prior rollout decoded from a filtered latent beside what happened.
+    From every episode that ended in a collision:
+    - `collision_<i>.png`: its last `cfg.failure_frames` frames, true above decoded.
+    Returns the paths written.
+    """
+    from jax_interp_drive import viz  # matplotlib/imageio only where figures are made
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for i, ep in enumerate(episodes):
+        if ep.collision and ep.decoded_frames:
+            true_seq, decoded_seq = _stacked(ep)
+            strip = viz.failure_strip(true_seq, decoded_seq, last_k=cfg.failure_frames)
+            written.append(viz.save_png(out / f"collision_{i}.png", strip))
+    recorded = [ep for ep in episodes if ep.latents]
+    if recorded:
+        ep = recorded[0]
+        true_seq, decoded_seq = _stacked(ep)
+        picks = np.sort(np.random.default_rng(0).choice(
+            ep.length, size=min(cfg.grid_frames, ep.length), replace=False))
+        written.append(viz.save_png(out / "frames.png", viz.frame_grid(
+            {n: f[picks] for n, f in true_seq.items()},
+            {n: f[picks] for n, f in decoded_seq.items()})))
+        written.append(viz.write_mp4(out / "episode.mp4", viz.side_by_side(true_seq, decoded_seq),
+                                     fps=cfg.video_fps))
+        if ep.length > 1:
+            start = max(0, min(ep.length // 2, ep.length - 1 - cfg.prediction_horizon))
+            actual, predicted = open_loop_prediction(algo, state, ep, start, cfg.prediction_horizon, key)
+            written.append(viz.save_png(out / "prediction.png",
+                                        viz.prediction_strip(actual, predicted)))
+    return [str(p) for p in written]
+
+
+def _stacked(ep: Episode) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """The episode's kept frames as arrays: name -> (N, H, W, 3) uint8, true and decoded."""
+    decoded = {n: np.stack(f) for n, f in ep.decoded_frames.items()}
+    true = {n: np.stack(f) for n, f in ep.true_frames.items()}
+    return true, decoded

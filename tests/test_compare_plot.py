@@ -1,0 +1,70 @@
+"""The comparison grid's command lines, and the figure and table from synthetic logs."""
+
+import numpy as np
+import pytest
+
+from experiments import compare, plot
+from jax_interp_drive.logger import MetricsLogger
+
+
+def _write_run(run_dir, evals):
+    with MetricsLogger(run_dir) as logger:
+        for step, ret, collision, e in evals:
+            logger.write(step, {"loss": 1.0}, prefix="train/")
+            logger.write(step, {"return": ret, "collision_rate": collision,
+                                "route_completion_rate": 1 - collision, "mask_error_e": e},
+                         prefix="eval/")
+
+
+def test_plot_table_numbers_on_partial_grid(tmp_path):
+    grid = tmp_path / "grid"
+    _write_run(grid / "latent_sac" / "seed0", [(100, 1.0, 1.0, 0.2), (200, 3.0, 0.0, 0.1)])
+    _write_run(grid / "latent_sac" / "seed1", [(100, 2.0, 1.0, 0.3), (200, 5.0, 1.0, 0.05),
+                                               (300, 9.0, 0.0, 0.01)])  # ahead: cut to step 200
+    _write_run(grid / "dqn" / "seed0", [(100, -4.0, 1.0, float("nan"))])
+    (grid / "td3").mkdir(parents=True)                                  # started, nothing logged
+    results = plot.collect(grid)
+    assert sorted(results) == ["dqn", "latent_sac"]
+    np.testing.assert_array_equal(results["latent_sac"]["steps"], [100, 200])
+    np.testing.assert_array_equal(results["latent_sac"]["return"], [[1.0, 3.0], [2.0, 5.0]])
+    rows = {r["method"]: r for r in plot.table_rows(results)}
+    assert rows["latent_sac"]["return"] == 4.0 and rows["latent_sac"]["return_std"] == 1.0
+    assert rows["latent_sac"]["collision_rate"] == 0.5
+    np.testing.assert_allclose(rows["latent_sac"]["e"], 0.075)
+    assert rows["dqn"]["steps"] == 100 and np.isnan(rows["dqn"]["e"])
+    csv_path, md_path = plot.write_tables(list(rows.values()), tmp_path / "table")
+    assert "| latent_sac | 2 | 200 | 4 ± 1 |" in md_path.read_text()
+    assert csv_path.read_text().splitlines()[0].startswith("method,seeds,steps,return")
+
+
+def test_plot_resumed_run_repeats_steps(tmp_path):
+    run = tmp_path / "grid" / "td3" / "seed0"
+    _write_run(run, [(100, 1.0, 0.0, 0.0), (200, 2.0, 0.0, 0.0)])
+    _write_run(run, [(200, 7.0, 0.0, 0.0)])                             # re-logged after resume
+    results = plot.collect(tmp_path / "grid")
+    np.testing.assert_array_equal(results["td3"]["return"], [[1.0, 7.0]])
+
+
+def test_plot_main_writes_figure_and_tables(tmp_path):
+    grid = tmp_path / "grid"
+    _write_run(grid / "sac" / "seed0", [(100, 1.0, 0.0, 0.0), (200, 2.0, 0.0, 0.0)])
+    plot.main([f"--grid={grid}"])
+    for suffix in (".png", ".svg", ".csv", ".md"):
+        assert (grid / ("comparison" + suffix)).stat().st_size > 0
+
+
+def test_compare_cell_command_new_and_resumed(tmp_path):
+    run_dir = tmp_path / "td3" / "seed1"
+    command = compare.cell_command("latent_sac_mask_only", 1, run_dir, "urban_cpu.py", ["x=1"])
+    assert command[command.index("--run_dir") + 1] == str(run_dir)
+    assert "--config.agent=latent_sac" in command and "--config.seed=1" in command
+    assert '--config.latent_sac.inputs=("birdeye",)' in command and "--config.x=1" in command
+    assert command[command.index("--config") + 1].endswith("experiments/urban_cpu.py")
+    (run_dir / "checkpoints" / "5").mkdir(parents=True)
+    command = compare.cell_command("td3", 1, run_dir, "urban_cpu.py", [])
+    assert command[command.index("--resume") + 1] == str(run_dir) and "--run_dir" not in command
+
+
+def test_compare_rejects_unknown_method():
+    with pytest.raises(SystemExit):
+        compare.parse_args(["--methods", "latent_sac,ppo"])

@@ -1,0 +1,43 @@
+"""The paper's mask error e against hand-computed cases, and the evaluation summary."""
+
+import numpy as np
+import pytest
+
+from jax_interp_drive import evaluation
+
+
+def test_mask_error_hand_computed():
+    true = np.zeros((2, 4, 4, 3), np.uint8)
+    decoded = np.zeros((2, 4, 4, 3), np.float32)
+    # Frame 0: one pixel channel off by 1.0 -> 1 / 48. Frame 1: every value off by 0.5 -> 0.5.
+    decoded[0, 1, 2, 0] = 1.0
+    true[1] = 255
+    decoded[1] = 0.5
+    np.testing.assert_allclose(evaluation.mask_error(decoded, true), [1 / 48, 0.5])
+
+
+def test_mask_error_clips_and_accepts_uint8():
+    true = np.full((4, 4, 3), 255, np.uint8)
+    assert evaluation.mask_error(np.full((4, 4, 3), 1.7, np.float32), true) == 0.0
+    assert evaluation.mask_error(np.zeros((4, 4, 3), np.uint8), true) == 1.0
+    half = np.full((4, 4, 3), 51, np.uint8)
+    np.testing.assert_allclose(evaluation.mask_error(half, true), 204 / 255)
+
+
+def test_mask_error_shape_mismatch():
+    with pytest.raises(ValueError, match="mask shapes differ"):
+        evaluation.mask_error(np.zeros((4, 4, 3)), np.zeros((4, 5, 3), np.uint8))
+
+
+def test_summarize_rates_and_e():
+    def episode(ret, collision, completed, errors):
+        return evaluation.Episode(ret, ret, 10, collision, completed, 1.0 if completed else 0.3,
+                                  errors, {}, {}, [], [])
+
+    summary = evaluation.summarize([episode(10.0, True, False, [0.1, 0.3]),
+                                    episode(30.0, False, True, [0.2])])
+    assert summary["return"] == 20.0
+    assert summary["collision_rate"] == 0.5
+    assert summary["route_completion_rate"] == 0.5
+    np.testing.assert_allclose(summary["mask_error_e"], 0.2)   # mean over the 3 frames
+    assert summary["mask_error_frames"] == 3
