@@ -1,16 +1,21 @@
-"""Prints SequenceReplay insert rate and batch sampling time.
+"""Prints SequenceReplay insert rate, batch sampling time and (optionally) checkpoint cost.
 
     python benchmarks/replay.py [--capacity 20000] [--batch-size 256] [--seq-len 11] [--json]
+                                [--checkpoint-dir DIR]   # also time Checkpointer save/restore
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
+from jax_interp_drive.checkpoint import Checkpointer
 from jax_interp_drive.replay import SequenceReplay
 
 SENSORS = ("camera", "lidar", "birdeye")
@@ -25,6 +30,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=30, help="timed sample calls")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    parser.add_argument("--checkpoint-dir", help="time saving/restoring the full replay under this folder")
     args = parser.parse_args()
 
     shape = (args.image_size, args.image_size, 3)
@@ -69,11 +75,36 @@ def main() -> None:
         "sample_ms_p90": float(np.percentile(fresh_ms, 90)),
         "sample_into_out_ms_median": float(np.median(reused_ms)),
     }
+    if args.checkpoint_dir:
+        figures.update(checkpoint_figures(replay, Path(args.checkpoint_dir)))
     if args.json:
         print(json.dumps(figures))
     else:
         for key, value in figures.items():
             print(f"{key:>26}: {value:.2f}" if isinstance(value, float) else f"{key:>26}: {value}")
+
+
+def checkpoint_figures(replay: SequenceReplay, parent: Path) -> dict[str, float]:
+    """Seconds to save and restore the replay's state through a Checkpointer (then deleted)."""
+    parent.mkdir(parents=True, exist_ok=True)
+    directory = Path(tempfile.mkdtemp(prefix="replay_ckpt_", dir=parent))
+    try:
+        agent_stub = {"unused": np.zeros(1, np.float32)}
+        with Checkpointer(directory) as checkpointer:
+            start = time.perf_counter()
+            checkpointer.save(1, agent_stub, {"replay": replay.state_dict()})
+            save_seconds = time.perf_counter() - start
+            start = time.perf_counter()
+            _, _, host_state = checkpointer.restore(agent_stub)
+            restore_seconds = time.perf_counter() - start
+        start = time.perf_counter()
+        replay.load_state_dict(host_state["replay"])
+        load_seconds = time.perf_counter() - start
+        disk_gib = sum(path.stat().st_size for path in directory.rglob("*") if path.is_file()) / 2**30
+    finally:
+        shutil.rmtree(directory)
+    return {"checkpoint_save_s": save_seconds, "checkpoint_restore_s": restore_seconds,
+            "replay_load_state_s": load_seconds, "checkpoint_disk_gib": disk_gib}
 
 
 if __name__ == "__main__":
