@@ -1,0 +1,25 @@
+"""The urban driving environment: town, traffic, sensors, the gymnasium Env and its wrappers.
+
+Registers ``jax_interp_drive/Urban-v0`` (``gymnasium.make("jax_interp_drive/Urban-v0",
+config={...})``).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from jax_interp_drive.envs.urban import UrbanEnv, default_config
+from jax_interp_drive.envs.wrappers import ActionRepeat, DiscreteActions
+
+ENV_ID = "jax_interp_drive/Urban-v0"
+
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point="jax_interp_drive.envs.urban:UrbanEnv")
+
+
+def make_env(config=None, action_repeat: int = 1) -> gym.Env:
+    """An :class:`UrbanEnv` with ``config`` overrides, wrapped in ``ActionRepeat(action_repeat)``."""
+    return ActionRepeat(UrbanEnv(config), action_repeat)
+
+
+__all__ = ["ENV_ID", "ActionRepeat", "DiscreteActions", "UrbanEnv", "default_config", "make_env"]

@@ -1,0 +1,716 @@
+"""Fast highway-env road and vehicle subclasses, and the town's NPC traffic.
+
+Stock highway-env spends almost all of a tick in four places (reference facts §3); the
+subclasses here remove them without changing a single trajectory:
+
+- :class:`FastRoadNetwork` answers ``get_closest_lane_index`` from a grid index: each 10 m cell
+  lists only the lanes that can be the closest one for a point in it (a provable bound, below),
+  the distances to those are computed vectorised, and the stock per-lane computation runs only
+  to break near-ties, so the answer is always the stock one.
+- :class:`FastRegulatedRoad` predicts each vehicle's trajectory once per regulation step instead
+  of twice per pair of vehicles, and runs highway-env's own conflict test only on the pairs that
+  come within a vehicle length of each other at some predicted time (a vectorised pre-filter).
+- Its ``neighbour_vehicles`` projects all vehicles onto the lane at once and runs the stock
+  on-lane test only on those that may be on it; its collision step runs the stock collision test
+  only on pairs within the stock test's own bounding-circle distance.
+- :class:`EgoVehicle` predicts its constant-steering trajectory without the stock ``deepcopy`` of
+  the vehicle (which copies the whole road with it), integrating the same model on its state.
+
+Every pre-filter keeps a pair or a lane whenever the vectorised figure is within ``1e-6`` of the
+stock threshold, and the stock scalar test decides; lane assignment is deferred to one batched
+query after all vehicles have moved (nothing reads it in between). ``tests/test_traffic.py``
+checks that trajectories are bit-identical to the stock classes.
+
+Two deliberate behaviour changes, both outside the stock classes' scope: :class:`EgoVehicle`
+does not reverse (its speed is clamped at 0), and :class:`NPCVehicle` stops at red and yellow
+signals (when the road has any).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from highway_env import utils
+from highway_env.road.lane import AbstractLane, CircularLane, SineLane, StraightLane
+from highway_env.road.regulation import RegulatedRoad
+from highway_env.road.road import LaneIndex, Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Landmark
+
+from jax_interp_drive.envs import town as town_lib
+
+_TOL = 1e-6  # [m] slack of every vectorised pre-filter over the stock threshold
+_CELL = 10.0  # [m] side of a lane-index cell
+
+
+def _wrap_to_pi(x: np.ndarray) -> np.ndarray:
+    return ((x + np.pi) % (2 * np.pi)) - np.pi
+
+
+class _LaneArrays:
+    """The network's lanes as arrays, in ``RoadNetwork`` iteration order (the stock tie order)."""
+
+    def __init__(self, network: RoadNetwork):
+        items = list(network.lanes_dict().items())
+        self.indices: list[LaneIndex] = [index for index, _ in items]
+        self.lanes = [lane for _, lane in items]
+        self.ids = {index: k for k, index in enumerate(self.indices)}
+        n = len(self.lanes)
+        self.circular = np.zeros(n, dtype=bool)
+        self.origin = np.zeros((n, 2))  # straight: start; circular: centre
+        self.direction = np.zeros((n, 2))
+        self.lateral = np.zeros((n, 2))
+        self.heading = np.zeros(n)
+        self.length = np.zeros(n)
+        self.width = np.zeros(n)
+        self.amplitude = np.zeros(n)  # sine lanes (0 for straight ones)
+        self.pulsation = np.zeros(n)
+        self.phase = np.zeros(n)
+        self.radius = np.ones(n)  # circular lanes
+        self.start_phase = np.zeros(n)
+        self.turn = np.ones(n)  # circular lanes: +1 clockwise, -1 otherwise
+        self.lipschitz = np.ones(n)  # distance(p) >= euclidean distance to the lane / lipschitz
+        for k, lane in enumerate(self.lanes):
+            self.length[k], self.width[k] = lane.length, lane.width_at(0.0)
+            if isinstance(lane, CircularLane):
+                self.circular[k] = True
+                self.origin[k] = lane.center
+                self.radius[k], self.start_phase[k], self.turn[k] = (
+                    lane.radius, lane.start_phase, lane.direction)
+            elif isinstance(lane, StraightLane):
+                self.origin[k], self.direction[k] = lane.start, lane.direction
+                self.lateral[k], self.heading[k] = lane.direction_lateral, lane.heading
+                if isinstance(lane, SineLane):
+                    self.amplitude[k], self.pulsation[k], self.phase[k] = (
+                        lane.amplitude, lane.pulsation, lane.phase)
+                    self.lipschitz[k] = 1.0 + abs(lane.amplitude * lane.pulsation)
+            else:
+                raise TypeError(f"FastRoadNetwork does not index {type(lane).__name__} lanes")
+        points = [town_lib.lane_points(lane, step=0.5) for lane in self.lanes]
+        sag = 0.5**2 / (8 * np.maximum(self.radius, 1.0)) + 1e-3  # chord-to-arc error, margin
+        self.box_lo = np.array([p.min(axis=0) for p in points]) - sag[:, None]
+        self.box_hi = np.array([p.max(axis=0) for p in points]) + sag[:, None]
+
+    def local(self, ids: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Lane coordinates of ``positions[i]`` on lane ``ids[i]``, vectorised.
+
+        Returns ``(s, r, ambiguous)``: longitudinal and lateral coordinates as the stock
+        ``local_coordinates`` computes them, and where a circular lane's angle sits on its wrap
+        discontinuity (where the vectorised and stock ``s`` may differ by a full turn).
+        """
+        delta = positions - self.origin[ids]
+        s = np.einsum("ij,ij->i", delta, self.direction[ids])
+        r = np.einsum("ij,ij->i", delta, self.lateral[ids])
+        r = r - self.amplitude[ids] * np.sin(self.pulsation[ids] * s + self.phase[ids])
+        circ = self.circular[ids]
+        ambiguous = np.zeros(len(ids), dtype=bool)
+        if circ.any():
+            d, c = delta[circ], ids[circ]
+            rel = _wrap_to_pi(np.arctan2(d[:, 1], d[:, 0]) - self.start_phase[c])
+            s[circ] = self.turn[c] * rel * self.radius[c]
+            r[circ] = self.turn[c] * (self.radius[c] - np.hypot(d[:, 0], d[:, 1]))
+            ambiguous[circ] = np.abs(rel) > np.pi - 1e-6
+        return s, r, ambiguous
+
+    def heading_at(self, ids: np.ndarray, s: np.ndarray) -> np.ndarray:
+        heading = self.heading[ids] + np.arctan(
+            self.amplitude[ids] * self.pulsation[ids] * np.cos(self.pulsation[ids] * s + self.phase[ids]))
+        circ = self.circular[ids]
+        c = ids[circ]
+        heading[circ] = (self.turn[c] * s[circ] / self.radius[c] + self.start_phase[c]
+                         + np.pi / 2 * self.turn[c])
+        return heading
+
+    def distance(self, ids: np.ndarray, positions: np.ndarray, headings: np.ndarray | None):
+        """Stock ``distance_with_heading`` of ``positions[i]`` to lane ``ids[i]``, vectorised."""
+        s, r, _ = self.local(ids, positions)
+        length = self.length[ids]
+        dist = np.abs(r) + np.maximum(s - length, 0) + np.maximum(-s, 0)
+        if headings is not None:
+            dist = dist + np.abs(_wrap_to_pi(headings - self.heading_at(ids, s)))
+        return dist
+
+
+class FastRoadNetwork(RoadNetwork):
+    """A ``RoadNetwork`` whose closest-lane queries use a grid index (same answers as stock).
+
+    Index: the plane is cut into 10 m cells. For a cell with centre ``c``, any point ``p`` in it
+    has a closest-lane distance of at most ``UB = min_j d_j(c) + √2·h + π`` over the straight
+    lanes ``j`` (a straight lane's distance is √2-Lipschitz, ``h`` is the cell's half diagonal,
+    the heading term is at most π), and lane ``i`` is at distance at least
+    ``dist(cell, box_i) / k_i`` (its distance bounds the Euclidean distance to its curve from
+    above, up to ``k_i = 1 + |A·ω|`` for a sine lane). The cell lists the lanes whose lower bound
+    is at most ``UB``; a query point outside the grid falls back to every lane.
+    """
+
+    def __init__(self):
+        super().__init__()
+        self._arrays: _LaneArrays | None = None
+
+    def add_lane(self, _from: str, _to: str, lane) -> None:
+        super().add_lane(_from, _to, lane)
+        self._arrays = None
+
+    @property
+    def arrays(self) -> _LaneArrays:
+        if self._arrays is None:
+            self._arrays = _LaneArrays(self)
+            self._build_grid()
+        return self._arrays
+
+    def _build_grid(self) -> None:
+        a = self._arrays
+        lo = a.box_lo.min(axis=0) - 2 * _CELL
+        shape = np.ceil((a.box_hi.max(axis=0) + 2 * _CELL - lo) / _CELL).astype(int)
+        cell_lo = lo + np.stack(np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij"), -1).reshape(-1, 2) * _CELL
+        centres = cell_lo + _CELL / 2
+        straight = np.flatnonzero(~a.circular & (a.amplitude == 0))
+        n_cells = len(centres)
+        ids = np.repeat(straight[None], n_cells, 0).ravel()
+        d = a.distance(ids, np.repeat(centres, len(straight), 0), None).reshape(n_cells, -1)
+        upper = d.min(axis=1) + _CELL + np.pi  # √2·h = cell side
+        gap = np.maximum(0, np.maximum(a.box_lo[None] - (cell_lo + _CELL)[:, None], cell_lo[:, None] - a.box_hi[None]))
+        lower = np.linalg.norm(gap, axis=-1) / a.lipschitz[None]  # (cells, lanes)
+        keep = lower <= upper[:, None] + _TOL
+        width = keep.sum(axis=1).max()
+        # Padded candidate table, candidates in lane order (stock tie order), -1 past the end.
+        order = np.argsort(~keep, axis=1, kind="stable")[:, :width]
+        self._cells = np.where(np.take_along_axis(keep, order, 1), order, -1)
+        # Lanes a point of the cell may be "on" (stock on_lane, margin 1 m): |r| <= w / 2 + 1 and
+        # -5 m <= s < length + 5 m put it within w / 2 + 1 + 5 m of the lane's curve.
+        reach = (a.width / 2 + 1 + AbstractLane.VEHICLE_LENGTH) * a.lipschitz
+        near = lower <= reach[None] + _TOL
+        order = np.argsort(~near, axis=1, kind="stable")[:, : near.sum(axis=1).max()]
+        self._near_cells = np.where(np.take_along_axis(near, order, 1), order, -1)
+        self._grid_lo, self._grid_shape = lo, shape
+
+    def _candidates(self, positions: np.ndarray, table: str = "_cells") -> np.ndarray:
+        """``(N, C)`` candidate lane ids per position (-1 padding); every lane outside the grid.
+
+        ``table``: ``"_cells"`` (lanes that may be the closest) or ``"_near_cells"`` (lanes the
+        position may be on).
+        """
+        a = self.arrays
+        cell = np.floor((positions - self._grid_lo) / _CELL).astype(int)
+        inside = np.all((cell >= 0) & (cell < self._grid_shape), axis=1)
+        flat = cell[:, 0] * self._grid_shape[1] + cell[:, 1]
+        cand = getattr(self, table)[np.where(inside, flat, 0)]
+        if not inside.all():
+            n = len(a.lanes)
+            full = np.full((len(positions), max(n, cand.shape[1])), -1)
+            full[:, : cand.shape[1]] = cand
+            full[~inside, :n] = np.arange(n)
+            cand = full
+        return cand
+
+    def vehicles_on_lanes(self, positions: np.ndarray) -> dict[int, tuple[list, list, list]]:
+        """Which positions may be on which lane (stock ``on_lane`` with a 1 m margin).
+
+        Returns lane id -> ``(rows, s, sure)``, rows ascending: the positions that may be on the
+        lane, their vectorised longitudinal coordinate on it, and whether the vectorised test is
+        more than ``1e-6`` from every threshold (else the stock test must decide).
+        """
+        a = self.arrays
+        cand = self._candidates(positions, "_near_cells")
+        rows, cols = np.nonzero(cand >= 0)
+        ids = cand[rows, cols]
+        s, r, ambiguous = a.local(ids, positions[rows])
+        half, hi = a.width[ids] / 2 + 1, a.length[ids] + AbstractLane.VEHICLE_LENGTH
+        lo = -AbstractLane.VEHICLE_LENGTH
+        inside = (np.abs(r) < half - _TOL) & (s > lo + _TOL) & (s < hi - _TOL)
+        maybe = ambiguous | ((np.abs(r) <= half + _TOL) & (s >= lo - _TOL) & (s < hi + _TOL))
+        sure = inside & ~ambiguous
+        rows, ids, s, sure = rows[maybe], ids[maybe], s[maybe], sure[maybe]
+        order = np.lexsort((rows, ids))
+        rows, ids, s, sure = rows[order], ids[order], s[order], sure[order]
+        splits = np.flatnonzero(np.diff(ids)) + 1
+        return {
+            int(g_ids[0]): (g_rows.tolist(), g_s.tolist(), g_sure.tolist())
+            for g_ids, g_rows, g_s, g_sure in zip(
+                np.split(ids, splits), np.split(rows, splits), np.split(s, splits), np.split(sure, splits),
+                strict=True)
+            if len(g_ids)
+        }
+
+    def closest_lane_indices(self, positions: np.ndarray, headings: np.ndarray) -> list[LaneIndex]:
+        """Batched ``get_closest_lane_index``: ``positions (N, 2)``, ``headings (N,)``."""
+        positions = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+        headings = np.asarray(headings, dtype=np.float64).reshape(-1)
+        a = self.arrays
+        cand = self._candidates(positions)
+        valid = cand >= 0
+        n, c = cand.shape
+        dist = np.full((n, c), np.inf)
+        rows = np.repeat(np.arange(n), c).reshape(n, c)[valid]
+        dist[valid] = a.distance(cand[valid], positions[rows], headings[rows])
+        best = dist.min(axis=1)
+        near = dist <= best[:, None] + _TOL
+        out = []
+        for i in range(n):
+            ids = cand[i, near[i]]
+            if len(ids) > 1:  # a near-tie: let the stock computation decide, in stock order
+                exact = [a.lanes[k].distance_with_heading(positions[i], headings[i]) for k in ids]
+                ids = ids[[int(np.argmin(exact))]]
+            out.append(a.indices[ids[0]])
+        return out
+
+    def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
+        if heading is None:
+            return super().get_closest_lane_index(position, heading)
+        return self.closest_lane_indices(position[None], np.array([heading]))[0]
+
+
+class _CachedPrediction:
+    """Stands in for a vehicle in ``RegulatedRoad.is_conflict_possible``, with its prediction."""
+
+    def __init__(self, vehicle: Vehicle, prediction):
+        self.LENGTH, self.WIDTH, self._prediction = vehicle.LENGTH, vehicle.WIDTH, prediction
+
+    def predict_trajectory_constant_speed(self, times):
+        return self._prediction
+
+
+class FastRoadMixin(Road):
+    """Vectorised neighbour search, batched lane update and collision pre-filter for a ``Road``."""
+
+    _neighbours: tuple | None = None
+    deferring_lane_updates: bool = False
+
+    def _neighbour_table(self) -> tuple[list, dict]:
+        """The stock search's candidates (``vehicles + objects``, no landmarks) and which lanes
+        each may be on (``FastRoadNetwork.vehicles_on_lanes``)."""
+        others = [v for v in self.vehicles + self.objects if not isinstance(v, Landmark)]
+        positions = np.array([v.position for v in others], dtype=np.float64).reshape(-1, 2)
+        return others, self.network.vehicles_on_lanes(positions)
+
+    def act(self) -> None:
+        if isinstance(self.network, FastRoadNetwork):
+            self._neighbours = self._neighbour_table()  # positions stay put while vehicles act
+        try:
+            super().act()
+        finally:
+            self._neighbours = None
+
+    def neighbour_vehicles(self, vehicle: Vehicle, lane_index: LaneIndex = None):
+        network = self.network
+        if self.neighbour_vehicles_connected_lanes or not isinstance(network, FastRoadNetwork):
+            return super().neighbour_vehicles(vehicle, lane_index)
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        lane = network.get_lane(lane_index)
+        s = lane.local_coordinates(vehicle.position)[0]
+        others, table = self._neighbours or self._neighbour_table()
+        rows, approx, sure = table.get(network.arrays.ids[lane_index], ((), (), ()))
+        exact: dict[int, float] = {}
+
+        def value(k: int) -> float:  # the stock coordinate of candidate k (-1: the vehicle's own)
+            if k < 0:
+                return s
+            if k not in exact:
+                exact[k] = lane.local_coordinates(others[rows[k]].position)[0]
+            return exact[k]
+
+        def le(i: int, j: int) -> bool:  # value(i) <= value(j), vectorised unless too close to call
+            a_i, a_j = (s if i < 0 else approx[i]), (s if j < 0 else approx[j])
+            return a_i <= a_j if abs(a_i - a_j) > _TOL else value(i) <= value(j)
+
+        # The stock loop over the vehicles that may be on the lane.
+        front = rear = None
+        for k, row in enumerate(rows):
+            v = others[row]
+            if v is vehicle:
+                continue
+            if not sure[k]:
+                exact[k], lat_v = lane.local_coordinates(v.position)
+                if not lane.on_lane(v.position, exact[k], lat_v, margin=1):
+                    continue
+            ahead = le(-1, k)
+            if ahead and (front is None or le(k, front)):
+                front = k
+            if not ahead and (rear is None or not le(k, rear)):
+                rear = k
+        return (None if front is None else others[rows[front]],
+                None if rear is None else others[rows[rear]])
+
+    def step(self, dt: float) -> None:
+        self.deferring_lane_updates = True
+        try:
+            for vehicle in self.vehicles:
+                vehicle.step(dt)
+        finally:
+            self.deferring_lane_updates = False
+        self.update_lanes(self.vehicles)
+        vehicles = self.vehicles
+        n = len(vehicles)
+        pos = np.array([v.position for v in vehicles]).reshape(-1, 2)
+        diag = np.array([v.diagonal for v in vehicles])
+        speed = np.array([v.speed for v in vehicles], dtype=np.float64)
+        # The stock loop, over the pairs within the stock bounding-circle test's distance.
+        dist = np.linalg.norm(pos[None] - pos[:, None], axis=-1)  # (N, N)
+        near = np.triu(dist <= (diag[None] + diag[:, None]) / 2 + speed[:, None] * dt + _TOL, 1)
+        for a in range(n):
+            for b in np.flatnonzero(near[a]):
+                vehicles[a].handle_collisions(vehicles[b], dt)
+            for other in self.objects:
+                vehicles[a].handle_collisions(other, dt)
+
+    def update_lanes(self, vehicles: list[Vehicle]) -> None:
+        """Sets every vehicle's closest lane in one batched query (stock ``on_state_update``)."""
+        if not vehicles:
+            return
+        positions = np.array([v.position for v in vehicles])
+        headings = np.array([v.heading for v in vehicles], dtype=np.float64)
+        if isinstance(self.network, FastRoadNetwork):
+            indices = self.network.closest_lane_indices(positions, headings)
+        else:
+            indices = [self.network.get_closest_lane_index(p, h) for p, h in zip(positions, headings, strict=True)]
+        for v, index in zip(vehicles, indices, strict=True):
+            v.lane_index = index
+            v.lane = self.network.get_lane(index)
+            if self.record_history:
+                v.history.appendleft(v.create_from(v))
+
+
+class FastRegulatedRoad(RegulatedRoad, FastRoadMixin):
+    """highway-env's ``RegulatedRoad`` with one trajectory prediction per vehicle per check.
+
+    Also carries the signal states its :class:`NPCVehicle` s obey: ``stop_lane_ids`` (lane
+    index -> stop line) and ``stop_states`` (``(M,)`` int8, 0 green 1 yellow 2 red), or ``None``.
+    """
+
+    stop_lane_ids: dict[LaneIndex, int] | None = None
+    stop_states: np.ndarray | None = None
+
+    def enforce_road_rules(self) -> None:
+        # Unfreeze previous yielding vehicles (as stock).
+        for v in self.vehicles:
+            if getattr(v, "is_yielding", False):
+                if v.yield_timer >= self.YIELD_DURATION * self.REGULATION_FREQUENCY:
+                    v.target_speed = v.lane.speed_limit
+                    delattr(v, "color")
+                    v.is_yielding = False
+                else:
+                    v.yield_timer += 1
+        n = len(self.vehicles)
+        if n < 2:
+            return
+        # is_conflict_possible's defaults: horizon 3 s, step 0.25 s.
+        times = np.arange(0.25, 3, 0.25)
+        predictions: dict[int, tuple] = {}
+        pos = self._predicted_positions(times, predictions)  # (N, T, 2)
+        length = np.array([v.LENGTH for v in self.vehicles])
+        i, j = np.triu_indices(n, 1)
+        near = (np.linalg.norm(pos[j] - pos[i], axis=-1) <= length[i, None] + _TOL).any(axis=1)
+        for a, b in zip(i[near], j[near], strict=True):
+            v1, v2 = self.vehicles[a], self.vehicles[b]
+            for k, v in ((a, v1), (b, v2)):
+                if k not in predictions:
+                    predictions[k] = v.predict_trajectory_constant_speed(times)
+            if self.is_conflict_possible(_CachedPrediction(v1, predictions[a]), _CachedPrediction(v2, predictions[b])):
+                yielding = self.respect_priorities(v1, v2)
+                if (yielding is not None and isinstance(yielding, ControlledVehicle)
+                        and not isinstance(yielding, MDPVehicle)):
+                    yielding.color = self.YIELDING_COLOR
+                    yielding.target_speed = 0
+                    yielding.is_yielding = True
+                    yielding.yield_timer = 0
+
+
+    def _predicted_positions(self, times: np.ndarray, predictions: dict[int, tuple]) -> np.ndarray:
+        """``(N, T, 2)`` vectorised ``predict_trajectory_constant_speed`` positions.
+
+        For a stock ``ControlledVehicle`` prediction (constant speed along the route), the same
+        walk along the route as ``position_heading_along_route``, vectorised over times and
+        vehicles (equal to the stock positions up to rounding); any other vehicle's exact
+        prediction is computed and stored in ``predictions`` (vehicle row -> prediction).
+        """
+        a = self.network.arrays
+        n_t = len(times)
+        lane_ids = np.zeros((len(self.vehicles), n_t), dtype=int)
+        longs = np.zeros((len(self.vehicles), n_t))
+        exact_rows = []
+        for k, v in enumerate(self.vehicles):
+            if type(v).predict_trajectory_constant_speed is not ControlledVehicle.predict_trajectory_constant_speed:
+                predictions[k] = v.predict_trajectory_constant_speed(times)
+                exact_rows.append(k)
+                continue
+            route = v.route or [v.lane_index]
+            long = v.lane.local_coordinates(v.position)[0] + v.speed * times
+            ids, ends, total = [], [], 0.0
+            for index in route:  # position_heading_along_route's lane ids and lane ends
+                if index[2] is None:
+                    current = v.lane_index
+                    n_lanes = len(self.network.graph[current[0]][current[1]])
+                    index = (index[0], index[1], current[2] if current[2] < n_lanes else 0)
+                ids.append(a.ids[index])
+                total += a.length[ids[-1]]
+                ends.append(total)
+                if total >= long[-1]:
+                    break
+            step = np.minimum(np.searchsorted(np.array(ends), long, side="left"), len(route) - 1)
+            step = np.minimum(step, len(ids) - 1)
+            lane_ids[k] = np.array(ids)[step]
+            longs[k] = long - np.concatenate(([0.0], ends))[step]
+        ids, s = lane_ids.ravel(), longs.ravel()
+        pos = a.origin[ids] + s[:, None] * a.direction[ids] + (
+            a.amplitude[ids] * np.sin(a.pulsation[ids] * s + a.phase[ids]))[:, None] * a.lateral[ids]
+        circ = a.circular[ids]
+        c = ids[circ]
+        phi = a.turn[c] * s[circ] / a.radius[c] + a.start_phase[c]
+        pos[circ] = a.origin[c] + a.radius[c, None] * np.stack([np.cos(phi), np.sin(phi)], -1)
+        pos = pos.reshape(len(self.vehicles), n_t, 2)
+        for k in exact_rows:
+            pos[k] = np.array(predictions[k][0], dtype=np.float64)
+        return pos
+
+
+class _DeferredLaneMixin(Vehicle):
+    """Skips the per-vehicle closest-lane search while the road batches it (see ``step``)."""
+
+    def on_state_update(self) -> None:
+        if getattr(self.road, "deferring_lane_updates", False):
+            return
+        super().on_state_update()
+
+
+class _StopLine:
+    """A stopped virtual obstacle placed so that IDM halts a vehicle's front at a stop line."""
+
+    def __init__(self, position: np.ndarray):
+        self.position, self.velocity = position, np.zeros(2)
+
+
+class NPCVehicle(_DeferredLaneMixin, IDMVehicle):
+    """highway-env's IDM/MOBIL vehicle, with its parameters pinned and signals obeyed.
+
+    The parameters are the stock ``IDMVehicle`` defaults, set on this class so that other
+    highway-env environments that overwrite ``IDMVehicle``'s class attributes (``intersection-v1``
+    does) cannot change this traffic. On a lane that ends at a red stop line, or a yellow one it
+    can still stop before at a comfortable deceleration, it brakes as IDM would behind a stopped
+    vehicle whose jam distance ends 1 m before the line.
+    """
+
+    ACC_MAX = 6.0
+    COMFORT_ACC_MAX = 3.0
+    COMFORT_ACC_MIN = -5.0
+    DISTANCE_WANTED = 5.0 + ControlledVehicle.LENGTH
+    TIME_WANTED = 1.5
+    DELTA = 4.0
+
+    def act(self, action=None) -> None:
+        super().act(action)
+        states, ids = getattr(self.road, "stop_states", None), getattr(self.road, "stop_lane_ids", None)
+        if self.crashed or states is None or ids is None:
+            return
+        k = ids.get(self.lane_index)
+        if k is None or states[k] == town_lib.GREEN:
+            return
+        s = self.lane.local_coordinates(self.position)[0]
+        to_line = self.lane.length - s - self.LENGTH / 2  # front bumper to the stop line
+        if to_line < 0 or (states[k] == town_lib.YELLOW and to_line < self.speed**2 / (2 * self.COMFORT_ACC_MAX)):
+            return
+        obstacle = _StopLine(self.lane.position(s + to_line - 1.0 + self.DISTANCE_WANTED, 0.0))
+        stop = self.acceleration(ego_vehicle=self, front_vehicle=obstacle)
+        self.action["acceleration"] = float(np.clip(min(self.action["acceleration"], stop), -self.ACC_MAX, self.ACC_MAX))
+
+
+class EgoVehicle(_DeferredLaneMixin, Vehicle):
+    """highway-env's kinematic bicycle ``Vehicle``, predicted without a deepcopy, never reversing."""
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        if self.speed < 0:
+            self.speed = 0.0
+
+    def predict_trajectory_constant_speed(self, times: np.ndarray):
+        """The stock prediction (``Vehicle.step`` under constant steering) on a copy of the state."""
+        if self.prediction_type == "zero_steering":
+            steering = 0.0
+        elif self.prediction_type == "constant_steering":
+            steering = self.action["steering"]
+        else:
+            raise ValueError("Unknown predition type")
+        position, heading, speed = self.position.copy(), self.heading, self.speed
+        crashed, impact = self.crashed, self.impact
+        positions, headings = [], []
+        for dt in np.diff(np.concatenate(([0.0], times))):
+            # Vehicle.clip_actions, then Vehicle.step, operation for operation.
+            acceleration = -1.0 * speed if crashed else 0.0
+            steer = float(0 if crashed else steering)
+            acceleration = float(acceleration)
+            if speed > self.MAX_SPEED:
+                acceleration = min(acceleration, 1.0 * (self.MAX_SPEED - speed))
+            elif speed < self.MIN_SPEED:
+                acceleration = max(acceleration, 1.0 * (self.MIN_SPEED - speed))
+            beta = np.arctan(1 / 2 * np.tan(steer))
+            v = speed * np.array([np.cos(heading + beta), np.sin(heading + beta)])
+            position += v * dt
+            if impact is not None:
+                position += impact
+                crashed, impact = True, None
+            heading += speed * np.sin(beta) / (self.LENGTH / 2) * dt
+            speed += acceleration * dt
+            positions.append(position.copy())
+            headings.append(heading)
+        return positions, headings
+
+
+class Traffic:
+    """The NPC traffic of one town: spawning, random routes, signals, removal and respawn.
+
+    NPCs drive random routes (a random walk over the road graph, extended as they go; a walk
+    that reaches the town border ends there). After each tick, an NPC that crashed, left the
+    town, strayed more than a lane width from every lane, or stood still for ``STUCK_S`` while
+    not waiting at a signal is removed, and new NPCs are spawned on random road lanes (at least
+    ``SPAWN_GAP`` from every vehicle and ``EGO_GAP`` from the ego) until the count is back.
+
+    Args:
+      town: the town (its network's class decides whether the fast lane index is used).
+      num_vehicles: NPCs to keep on the road.
+      dt: tick length [s].
+      traffic_lights: whether NPCs obey the town's signals (needs ``fast``).
+      fast: the subclasses of this module (``FastRegulatedRoad``, ``NPCVehicle``); ``False``
+        gives the stock ``RegulatedRoad`` and ``IDMVehicle``.
+    """
+
+    STUCK_S = 15.0  # [s]
+    STUCK_SPEED = 0.5  # [m/s]
+    SPAWN_GAP = 15.0  # [m]
+    EGO_GAP = 30.0  # [m]
+    SPAWN_TRIES = 20
+    ROUTE_AHEAD = 4  # extend a route when it has fewer lanes left than this
+
+    def __init__(self, town: town_lib.Town, num_vehicles: int, dt: float = 0.1,
+                 traffic_lights: bool = True, fast: bool = True):
+        if traffic_lights and not fast:
+            raise ValueError("traffic_lights needs the fast classes (stock IDMVehicle ignores signals)")
+        self.town, self.num_vehicles, self.dt = town, num_vehicles, dt
+        self.traffic_lights = traffic_lights
+        self.road_cls = FastRegulatedRoad if fast else RegulatedRoad
+        self.npc_cls = NPCVehicle if fast else IDMVehicle
+        self.spawn_lanes = tuple(i for i in town.road_lanes if i[1] not in town.sinks)
+        self.road: RegulatedRoad | None = None
+        self.ego: Vehicle | None = None
+        self.signals: town_lib.SignalPlan | None = None
+        self.rng: np.random.Generator | None = None
+        self.time = 0.0
+        self.npc_crashes = 0
+
+    # --- episode ---------------------------------------------------------------------------
+    def reset(self, rng: np.random.Generator) -> RegulatedRoad:
+        """A new empty road (add the ego, then call :meth:`populate`)."""
+        self.rng, self.time, self.npc_crashes, self.ego = rng, 0.0, 0, None
+        self.road = self.road_cls(network=self.town.network, np_random=rng)
+        if self.traffic_lights:
+            self.signals = town_lib.SignalPlan(
+                self.town, rng.uniform(0.0, town_lib.CYCLE_S, len(self.town.signalised)))
+            self.road.stop_lane_ids = self.town.stop_lane_ids
+        else:
+            self.signals = None
+        self._update_signals()
+        return self.road
+
+    def populate(self, tries: int | None = None) -> None:
+        """Spawns NPCs up to ``num_vehicles`` (as many as fit in ``tries`` attempts each)."""
+        for _ in range(self.num_vehicles - self.npc_count):
+            self.spawn_npc(tries)
+
+    @property
+    def npc_count(self) -> int:
+        return sum(v is not self.ego for v in self.road.vehicles)
+
+    @property
+    def stop_states(self) -> np.ndarray | None:
+        """``(M,)`` int8 state of every stop line now (0 green, 1 yellow, 2 red), or ``None``."""
+        return None if self.road is None else getattr(self.road, "stop_states", None)
+
+    def tick(self) -> int:
+        """One simulation tick (the ego's action must already be set); returns NPCs crashed."""
+        self.road.act()
+        self.road.step(self.dt)
+        self.time += self.dt
+        self._update_signals()
+        return self._maintain()
+
+    def _update_signals(self) -> None:
+        if self.signals is not None:
+            self.road.stop_states = self.signals.states(self.time)
+
+    # --- spawning ----------------------------------------------------------------------------
+    def free_position(self, gap: float, ego_gap: float = 0.0, tries: int | None = None) -> tuple[LaneIndex, float] | None:
+        """A random ``(lane index, longitudinal)`` on a road lane at least ``gap`` from every
+        vehicle (``ego_gap`` from the ego); ``None`` after ``tries`` (``SPAWN_TRIES``) failures."""
+        lanes = self.spawn_lanes
+        positions = np.array([v.position for v in self.road.vehicles]).reshape(-1, 2)
+        for _ in range(tries or self.SPAWN_TRIES):
+            lane_index = lanes[self.rng.integers(len(lanes))]
+            lane = self.town.network.get_lane(lane_index)
+            s = self.rng.uniform(Vehicle.LENGTH, lane.length - 2 * Vehicle.LENGTH)
+            p = lane.position(s, 0.0)
+            if len(positions) and np.min(np.linalg.norm(positions - p, axis=1)) < gap:
+                continue
+            if self.ego is not None and np.linalg.norm(self.ego.position - p) < ego_gap:
+                continue
+            return lane_index, s
+        return None
+
+    def random_route(self, node: str, n: int) -> list[LaneIndex]:
+        """A random walk of up to ``n`` lanes from graph node ``node``."""
+        route = []
+        for _ in range(n):
+            successors = self.town.successors.get(node)
+            if not successors:
+                break
+            lane_index = successors[self.rng.integers(len(successors))]
+            route.append(lane_index)
+            node = lane_index[1]
+        return route
+
+    def spawn_npc(self, tries: int | None = None) -> Vehicle | None:
+        place = self.free_position(self.SPAWN_GAP, self.EGO_GAP, tries)
+        if place is None:
+            return None
+        lane_index, s = place
+        lane = self.town.network.get_lane(lane_index)
+        route = [lane_index, *self.random_route(lane_index[1], 8)]
+        vehicle = self.npc_cls(
+            self.road, lane.position(s, 0.0), lane.heading_at(s),
+            speed=self.rng.uniform(0.5, 0.8) * lane.speed_limit,
+            target_lane_index=lane_index, target_speed=lane.speed_limit, route=route,
+        )
+        vehicle.randomize_behavior()
+        vehicle.stuck_time = 0.0
+        self.road.vehicles.append(vehicle)
+        return vehicle
+
+    # --- removal -------------------------------------------------------------------------------
+    def _maintain(self) -> int:
+        crashed = 0
+        kept = []
+        states, stop_ids = self.stop_states, self.town.stop_lane_ids
+        for v in self.road.vehicles:
+            if v is self.ego:
+                kept.append(v)
+                continue
+            if v.crashed:
+                crashed += 1
+                continue
+            s, r = v.lane.local_coordinates(v.position)
+            if v.lane_index[1] in self.town.sinks and s >= v.lane.length - v.LENGTH:
+                continue  # left the town
+            if abs(r) > town_lib.LANE_WIDTH:
+                continue  # lost
+            k = stop_ids.get(v.lane_index)
+            waiting = states is not None and k is not None and states[k] != town_lib.GREEN
+            v.stuck_time = v.stuck_time + self.dt if v.speed < self.STUCK_SPEED and not waiting else 0.0
+            if v.stuck_time > self.STUCK_S:
+                continue
+            if v.route is not None and len(v.route) < self.ROUTE_AHEAD and v.route[-1][1] not in self.town.sinks:
+                v.route.extend(self.random_route(v.route[-1][1], 8))
+            kept.append(v)
+        self.road.vehicles = kept
+        self.npc_crashes += crashed
+        self.populate()
+        return crashed

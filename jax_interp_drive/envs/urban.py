@@ -1,0 +1,281 @@
+"""The gymnasium environment: an ego car driving a planned route through the town's traffic.
+
+One ``step`` is one simulator tick of ``dt`` = 0.1 s (the action is held for that tick). The ego
+is highway-env's kinematic bicycle model; its action ``a`` in ``[-1, 1]²`` means acceleration
+``max_acc * a[0]`` [m/s²] and steering ``max_steer * a[1]`` [rad]. The observation is the sensor
+rig's ``{"camera", "lidar", "birdeye"}`` uint8 images; their size, view and ego offset are set in
+``config.sensors`` only (``image_size``, ``view_m``, ``ego_offset_m``).
+
+Reward (the paper's, gym-carla's terms):
+``r = 200·r_collision + v_lon + 10·r_fast + r_out − 5·steer² + 0.2·r_lat − 0.1`` with
+``r_collision = −1`` on a collision, ``v_lon`` the speed along the route's heading,
+``r_fast = −1`` above ``desired_speed``, ``r_out = −1`` beyond ``out_lane_threshold`` from the
+route, ``steer`` in rad and ``r_lat = −|steer|·v_lon²``.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import ml_collections
+import numpy as np
+from gymnasium import spaces
+from highway_env.road.road import LaneIndex, RoadNetwork
+from highway_env.vehicle.kinematics import Vehicle
+
+from jax_interp_drive.config import merge_config
+from jax_interp_drive.envs import sensors
+from jax_interp_drive.envs import town as town_lib
+from jax_interp_drive.envs import traffic as traffic_lib
+
+ROUTE_END_M = 2.0  # [m] the route is completed this close to its end
+ROUTE_AHEAD_M = 48.0  # [m] route polyline handed to the sensors
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """The paper's (gym-carla's) settings in the highway-env town."""
+    return ml_collections.ConfigDict(dict(
+        num_vehicles=100,  # NPCs kept on the road
+        grid=3,  # junctions per side
+        junction_spacing_m=150.0,
+        roundabout=True,  # the middle junction is a roundabout
+        traffic_lights=True,  # signal phases at the other junctions (NPCs stop at red)
+        dt=0.1,  # [s] one tick; policy and simulation both run at 1 / dt
+        max_ticks=500,  # truncation
+        desired_speed=8.0,  # [m/s] r_fast = -1 above it
+        out_lane_threshold=2.0,  # [m] r_out = -1 beyond this lateral offset from the route
+        terminate_out_of_lane=True,
+        min_route_m=150.0,  # route length from the start
+        max_route_m=300.0,  # (a destination is drawn among those in [min, max] when any is)
+        spawn_clearance_m=8.0,  # no vehicle this close to the ego's start
+        max_acc=3.0,  # [m/s²] at |a[0]| = 1
+        max_steer=0.3,  # [rad] at |a[1]| = 1
+        images=True,  # False: observations are black (simulation-only benchmarks)
+        fast=True,  # False: stock highway-env road and vehicle classes (no signals; benchmarks)
+        sensors=sensors.default_config(),
+    ))
+
+
+def _validate(config: ml_collections.ConfigDict) -> None:
+    for key in ("junction_spacing_m", "dt", "max_ticks", "desired_speed", "out_lane_threshold",
+                "max_acc", "max_steer", "max_route_m"):
+        if not config[key] > 0:
+            raise ValueError(f"env.{key} must be positive, got {config[key]}")
+    if config.num_vehicles < 0:
+        raise ValueError(f"env.num_vehicles must be >= 0, got {config.num_vehicles}")
+    if config.dt > 0.5:
+        raise ValueError(f"env.dt must be at most 0.5 s (road rules run at 2 Hz), got {config.dt}")
+    if not 0 <= config.min_route_m <= config.max_route_m:
+        raise ValueError(f"env.min_route_m must lie in [0, max_route_m], got {config.min_route_m}")
+    if config.spawn_clearance_m < 0:
+        raise ValueError(f"env.spawn_clearance_m must be >= 0, got {config.spawn_clearance_m}")
+
+
+class Route:
+    """The ego's planned route: lane indices and their centre line as one polyline."""
+
+    def __init__(self, lanes: list[LaneIndex], town: town_lib.Town):
+        self.lanes = lanes
+        points = [town.polylines[lanes[0]]] + [town.polylines[i][1:] for i in lanes[1:]]
+        self.points = np.concatenate(points)  # (K, 2)
+        seg = np.diff(self.points, axis=0)  # (K - 1, 2)
+        self.seg_len = np.linalg.norm(seg, axis=1)
+        self.seg_dir = seg / self.seg_len[:, None]
+        self.cum = np.concatenate(([0.0], np.cumsum(self.seg_len)))  # (K,) arc length
+        self.length = float(self.cum[-1])
+
+    def project(self, position: np.ndarray, hint: int, back: int = 10, ahead: int = 60):
+        """Closest point of the route near segment ``hint``.
+
+        Returns ``(segment, arc length [m], signed lateral offset [m] (+ = driver's right),
+        route heading there [rad])``.
+        """
+        lo, hi = max(hint - back, 0), min(hint + ahead, len(self.seg_len))
+        a, d, n = self.points[lo:hi], self.seg_dir[lo:hi], self.seg_len[lo:hi]
+        t = np.clip(np.einsum("ij,ij->i", position - a, d), 0.0, n)
+        dist = np.linalg.norm(a + t[:, None] * d - position, axis=1)
+        k = int(np.argmin(dist))
+        rel = position - a[k]
+        lateral = d[k, 0] * rel[1] - d[k, 1] * rel[0]
+        return lo + k, float(self.cum[lo + k] + t[k]), float(lateral), float(np.arctan2(d[k, 1], d[k, 0]))
+
+    def ahead(self, segment: int, arc: float, length: float) -> np.ndarray:
+        """``(K, 2)`` polyline from arc length ``arc`` to ``arc + length``."""
+        start = self.points[segment] + (arc - self.cum[segment]) * self.seg_dir[segment]
+        end = np.searchsorted(self.cum, arc + length, side="right")
+        return np.vstack([start[None], self.points[segment + 1: end + 1]])
+
+
+class UrbanEnv(gym.Env):
+    """Urban driving in a highway-env town with camera, lidar and bird-eye sensors.
+
+    Args:
+      config: overrides of :func:`default_config` (a ``ConfigDict`` or a mapping); an unknown
+        key raises ``ValueError`` naming it.
+      render_mode: ``None`` or ``"rgb_array"`` (the three images side by side, ×4, labelled).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, config=None, render_mode: str | None = None):
+        self.config = merge_config(default_config(), config, name="env")
+        _validate(self.config)
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        c = self.config
+        self.town = town_lib.build_town(
+            c.grid, float(c.junction_spacing_m), c.roundabout,
+            traffic_lib.FastRoadNetwork if c.fast else RoadNetwork)
+        self.traffic = traffic_lib.Traffic(
+            self.town, c.num_vehicles, c.dt, traffic_lights=c.traffic_lights and c.fast, fast=c.fast)
+        self.rig = sensors.SensorRig(self.town.network, c.sensors)
+        size = c.sensors.image_size
+        self.observation_space = spaces.Dict({
+            name: spaces.Box(0, 255, (size, size, 3), np.uint8) for name in ("camera", "lidar", "birdeye")})
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self._ego_cls = traffic_lib.EgoVehicle if c.fast else Vehicle
+        self._road_ends = frozenset(i[1] for i in self.town.road_lanes)
+        self._view_radius = float(np.hypot(c.sensors.view_m / 2, max(c.sensors.ego_offset_m,
+                                                                     c.sensors.view_m - c.sensors.ego_offset_m)) + 5.0)
+        self.ego: Vehicle | None = None
+        self.route: Route | None = None
+        self._images: dict[str, np.ndarray] | None = None
+
+    # --- episode ---------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        c, rng = self.config, self.np_random
+        road = self.traffic.reset(rng)
+        place = self.traffic.free_position(c.spawn_clearance_m, tries=1000)
+        if place is None:
+            raise RuntimeError("no free start position for the ego")
+        lane_index, s = place
+        lane = self.town.network.get_lane(lane_index)
+        self.ego = self._ego_cls(road, lane.position(s, 0.0), lane.heading_at(s), speed=0.0)
+        road.vehicles.append(self.ego)
+        self.traffic.ego = self.ego
+        self.route = Route(self._plan_route(lane_index, s), self.town)
+        self.traffic.populate(tries=100)
+        self.rig.reset()
+        self._segment, self._arc, lateral, heading = self.route.project(self.ego.position, 0, 0, len(self.route.seg_len))
+        self._start_arc = self._arc
+        self._ticks = 0
+        self._images = self._observe()
+        info = self._info(dict(r_collision=0.0, v_lon=0.0, r_fast=0.0, r_out=0.0, r_steer=0.0, r_lat=0.0),
+                          collision=False, out_of_lane=False, completed=False, ran_red=False, lateral=lateral)
+        return self._images, info
+
+    def _plan_route(self, lane_index: LaneIndex, s: float) -> list[LaneIndex]:
+        """Shortest path to a random road end ``min_route_m``..``max_route_m`` ahead."""
+        c = self.config
+        remaining = self.town.network.get_lane(lane_index).length - s
+        options = sorted(
+            (remaining + d, node, lanes) for node, (d, lanes) in self.town.routes_from(lane_index[1]).items()
+            if node in self._road_ends)
+        fitting = [o for o in options if c.min_route_m <= o[0] <= c.max_route_m]
+        if fitting:
+            _, _, lanes = fitting[self.np_random.integers(len(fitting))]
+        else:  # no destination in range: the nearest one beyond min_route_m, else the farthest
+            longer = [o for o in options if o[0] >= c.min_route_m]
+            _, _, lanes = longer[0] if longer else options[-1]
+        return [lane_index, *lanes]
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (2,):
+            raise ValueError(f"action must have shape (2,) [acceleration, steering], got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be finite, got {action.tolist()} (NaN or inf)")
+        if self.ego is None:
+            raise RuntimeError("call reset() before step()")
+        c, ego = self.config, self.ego
+        a = np.clip(action, -1.0, 1.0)
+        steer = float(c.max_steer * a[1])
+        ego.act({"acceleration": float(c.max_acc * a[0]), "steering": steer})
+        previous, states = ego.position.copy(), self.traffic.stop_states
+        self.traffic.tick()
+        self._ticks += 1
+        self._segment, self._arc, lateral, route_heading = self.route.project(ego.position, self._segment)
+
+        collision = bool(ego.crashed)
+        out_of_lane = abs(lateral) > c.out_lane_threshold
+        completed = self._arc >= self.route.length - ROUTE_END_M
+        v_lon = float(ego.speed * np.cos(ego.heading - route_heading))
+        terms = dict(
+            r_collision=-1.0 if collision else 0.0,
+            v_lon=v_lon,
+            r_fast=-1.0 if ego.speed > c.desired_speed else 0.0,
+            r_out=-1.0 if out_of_lane else 0.0,
+            r_steer=-(steer**2),
+            r_lat=-abs(steer) * v_lon**2,
+        )
+        reward = (200 * terms["r_collision"] + v_lon + 10 * terms["r_fast"] + terms["r_out"]
+                  + 5 * terms["r_steer"] + 0.2 * terms["r_lat"] - 0.1)
+        terminated = collision or completed or (out_of_lane and c.terminate_out_of_lane)
+        truncated = not terminated and self._ticks >= c.max_ticks
+        self._images = self._observe()
+        info = self._info(terms, collision=collision, out_of_lane=out_of_lane, completed=completed,
+                          ran_red=self._ran_red_light(previous, ego.position, states), lateral=lateral)
+        return self._images, float(reward), bool(terminated), bool(truncated), info
+
+    def _ran_red_light(self, start: np.ndarray, end: np.ndarray, states: np.ndarray | None) -> bool:
+        """Whether the ego's centre crossed a red stop line, driving into the junction."""
+        if states is None or not np.any(states == town_lib.RED):
+            return False
+        red = states == town_lib.RED
+        a, b = self.town.stop_lines[red, 0], self.town.stop_lines[red, 1]
+        move = end - start
+
+        def cross(u, v):
+            return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+        side_start, side_end = cross(b - a, start - a), cross(b - a, end - a)
+        along_a, along_b = cross(move, a - start), cross(move, b - start)
+        crossed = (side_start * side_end <= 0) & (side_start != side_end) & (along_a * along_b <= 0)
+        forward = self.town.stop_directions[red] @ move > 0
+        return bool(np.any(crossed & forward))
+
+    def _info(self, terms: dict, *, collision, out_of_lane, completed, ran_red, lateral) -> dict:
+        span = self.route.length - self._start_arc
+        progress = 1.0 if span <= 0 else float(np.clip((self._arc - self._start_arc) / span, 0.0, 1.0))
+        return dict(
+            terms,
+            collision=collision,
+            out_of_lane=out_of_lane,
+            route_progress=progress,
+            route_completed=completed,
+            ran_red_light=ran_red,
+            lateral_offset=lateral,
+            speed=float(self.ego.speed),
+            npc_crashes=self.traffic.npc_crashes,
+        )
+
+    # --- sensors -------------------------------------------------------------------------------
+    def _observe(self) -> dict[str, np.ndarray]:
+        if not self.config.images:
+            size = self.config.sensors.image_size
+            return {name: np.zeros((size, size, 3), np.uint8) for name in self.observation_space.spaces}
+        return self._render_sensors()
+
+    def _render_sensors(self) -> dict[str, np.ndarray]:
+        ego = self.ego
+        others = [v for v in self.traffic.road.vehicles if v is not ego]
+        boxes = np.array([[*v.position, v.heading, v.LENGTH, v.WIDTH] for v in others]).reshape(-1, 5)
+        boxes = boxes[np.hypot(*(boxes[:, :2] - ego.position).T) < self._view_radius]
+        states = self.traffic.stop_states
+        return self.rig.render(
+            np.array([*ego.position, ego.heading, ego.LENGTH, ego.WIDTH]),
+            boxes,
+            self.route.ahead(self._segment, self._arc, ROUTE_AHEAD_M),
+            stop_lines=None if states is None else self.town.stop_lines,
+            stop_states=states,
+        )
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("UrbanEnv.render() needs render_mode='rgb_array'")
+            return None
+        if self.ego is None:
+            raise RuntimeError("call reset() before render()")
+        images = self._images if self.config.images else self._render_sensors()
+        return self.rig.composite(images, scale=4)
