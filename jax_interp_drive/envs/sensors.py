@@ -44,7 +44,8 @@ from jax_interp_drive.config import merge_config
 # Labels of the static world map.
 LABEL_OFFROAD = 0
 LABEL_ROAD = 1
-LABEL_MARKING = 2
+LABEL_MARKING = 2  # painted line (camera and bird-eye)
+LABEL_MARKING_MARGIN = 3  # widening of a painted line that only the bird-eye shows
 
 # Bird-eye mask colours (RGB).
 BIRDEYE_OFFROAD_RGB = (0, 0, 0)
@@ -95,7 +96,8 @@ def default_config() -> ml_collections.ConfigDict:
             map_resolution_m=0.25,  # metres per pixel of the cached world label map
             map_margin_m=5.0,  # map border around the outermost lane points
             lane_sample_m=0.5,  # spacing of the points sampled along each lane
-            marking_width_m=0.75,  # wider than paint, so that markings survive at 0.5 m/px
+            marking_width_m=0.75,  # bird-eye: wider than paint, so that it survives at 0.5 m/px
+            camera_marking_width_m=0.25,  # painted width the camera sees
             stripe_length_m=3.0,
             stripe_spacing_m=4.33,  # start-to-start distance of striped markings
             stop_line_width_m=1.0,
@@ -118,7 +120,8 @@ def default_config() -> ml_collections.ConfigDict:
 def _validate_config(config: ml_collections.ConfigDict) -> None:
     positive = [
         "image_size", "view_m", "history_frames", "route_width_m", "supersample",
-        "map_resolution_m", "lane_sample_m", "marking_width_m", "stripe_length_m",
+        "map_resolution_m", "lane_sample_m", "marking_width_m", "camera_marking_width_m",
+        "stripe_length_m",
         "stripe_spacing_m", "stop_line_width_m", "lidar_range_m", "lidar_rays", "lidar_height_m",
         "lidar_channels", "camera_fov_deg", "camera_height_m", "camera_max_distance_m",
         "vehicle_height_m",
@@ -212,24 +215,23 @@ def build_world_map(road_network, config: ml_collections.ConfigDict) -> WorldMap
         outline = fixed(np.concatenate([left, right[::-1]]))
         cv2.fillPoly(world_map.labels, [outline], LABEL_ROAD, cv2.LINE_8, _FIXED_SHIFT)
 
-    thickness = _line_thickness(config.marking_width_m * pixels_per_m)
+    pieces = []  # fixed-point polylines of every painted line
     for lane, longitudinal, left, right in sampled:
         for side, boundary in enumerate((left, right)):
             line_type = lane.line_types[side] if lane.line_types else LineType.NONE
             if line_type in (LineType.CONTINUOUS, LineType.CONTINUOUS_LINE):
-                pieces = [boundary]
+                pieces.append(fixed(boundary))
             elif line_type == LineType.STRIPED:
                 phase = np.mod(longitudinal, config.stripe_spacing_m) < config.stripe_length_m
                 starts = np.flatnonzero(phase & ~np.r_[False, phase[:-1]])
                 ends = np.flatnonzero(phase & ~np.r_[phase[1:], False])
-                pieces = [boundary[a : b + 1] for a, b in zip(starts, ends) if b > a]
-            else:
-                continue
-            if pieces:
-                cv2.polylines(
-                    world_map.labels, [fixed(p) for p in pieces], False, LABEL_MARKING,
-                    thickness, cv2.LINE_8, _FIXED_SHIFT,
-                )
+                pieces += [fixed(boundary[a : b + 1]) for a, b in zip(starts, ends) if b > a]
+    # The wide band the bird-eye shows first, then the painted core the camera shows on top.
+    for label, width_m in ((LABEL_MARKING_MARGIN, config.marking_width_m),
+                           (LABEL_MARKING, config.camera_marking_width_m)):
+        if pieces:
+            cv2.polylines(world_map.labels, pieces, False, label,
+                          _line_thickness(width_m * pixels_per_m), cv2.LINE_8, _FIXED_SHIFT)
     return world_map
 
 
@@ -239,7 +241,7 @@ def cached_world_map(road_network, config: ml_collections.ConfigDict) -> WorldMa
     key = tuple(
         config[k]
         for k in ("map_resolution_m", "map_margin_m", "lane_sample_m", "marking_width_m",
-                  "stripe_length_m", "stripe_spacing_m")
+                  "camera_marking_width_m", "stripe_length_m", "stripe_spacing_m")
     )
     per_network = _MAP_CACHE.setdefault(road_network, {})
     if key not in per_network:
@@ -334,6 +336,7 @@ class SensorRig:
             (LABEL_OFFROAD, BIRDEYE_OFFROAD_RGB, CAMERA_OFFROAD_RGB),
             (LABEL_ROAD, BIRDEYE_ROAD_RGB, CAMERA_ROAD_RGB),
             (LABEL_MARKING, BIRDEYE_MARKING_RGB, CAMERA_MARKING_RGB),
+            (LABEL_MARKING_MARGIN, BIRDEYE_MARKING_RGB, CAMERA_ROAD_RGB),
         ):
             self._birdeye_palette[label, 0], self._camera_palette[label, 0] = bird, cam
         self._init_lidar_tables()
