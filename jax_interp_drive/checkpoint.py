@@ -67,8 +67,8 @@ class Checkpointer:
           host_state: nested dict (str keys) of numpy arrays, ints, floats, bools, strings, None.
 
         Raises:
-          ValueError: a step not above the latest checkpoint's, or an unsupported host_state value
-            (named by its path).
+          ValueError: a step not above the latest checkpoint's, a typed PRNG key leaf, or an
+            unsupported host_state value (named by its path).
         """
         if not isinstance(step, int | np.integer) or isinstance(step, bool) or step < 0:
             raise ValueError(f"checkpoint step must be a non-negative int, got {step!r}")
@@ -78,6 +78,11 @@ class Checkpointer:
             raise ValueError(f"a checkpoint for step {latest} >= {step} already exists in {self.directory}")
         agent_arrays, agent_manifest = {}, []
         for index, (path, leaf) in enumerate(jax.tree_util.tree_flatten_with_path(agent_state)[0]):
+            if isinstance(leaf, jax.Array) and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+                raise ValueError(
+                    f"agent leaf {jax.tree_util.keystr(path)} is a typed PRNG key: checkpoint "
+                    "jax.random.key_data(key) and rebuild it with jax.random.wrap_key_data"
+                )
             array = np.asarray(jax.device_get(leaf))
             key = f"leaf_{index:05d}"
             agent_manifest.append({"path": jax.tree_util.keystr(path), "key": key, **_array_entry(array)})

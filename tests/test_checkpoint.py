@@ -237,6 +237,8 @@ def test_bad_host_state_names_path(tmp_path):
             checkpointer.save(1, make_agent(1), {"counters": {"history": [1, 2]}})
         with pytest.raises(ValueError, match="non-negative int"):
             checkpointer.save(-1, make_agent(1), {})
+        with pytest.raises(ValueError, match=r"leaf \['key'\] is a typed PRNG key"):
+            checkpointer.save(1, {"key": jax.random.key(0)}, {})
         assert checkpointer.latest_step() is None
 
 
