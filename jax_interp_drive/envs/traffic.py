@@ -44,6 +44,11 @@ _TOL = 1e-6  # [m] slack of every vectorised pre-filter over the stock threshold
 _CELL = 10.0  # [m] side of a lane-index cell
 
 
+def _clip(x, lo, hi):
+    """``np.clip`` of a scalar (same value, 50x faster)."""
+    return min(max(x, lo), hi)
+
+
 def _wrap_to_pi(x: np.ndarray) -> np.ndarray:
     return ((x + np.pi) % (2 * np.pi)) - np.pi
 
@@ -130,6 +135,54 @@ class _LaneArrays:
         if headings is not None:
             dist = dist + np.abs(_wrap_to_pi(headings - self.heading_at(ids, s)))
         return dist
+
+
+def _corners(pos: np.ndarray, heading: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """``(N, 4, 2)`` corners of boxes (as ``RoadObject.polygon``, without the closing point)."""
+    half = size / 2
+    local = np.stack([-half, half * [-1, 1], half, half * [1, -1]], axis=1)  # (N, 4, 2)
+    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    return np.stack([c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1) + pos[:, None]
+
+
+def _separated(pos, heading, size, travel, i, j) -> np.ndarray:
+    """Whether boxes ``i`` and ``j`` certainly neither intersect nor will (stock SAT test with
+    the displacement ``travel * direction``), by more than ``1e-6`` on some axis."""
+    corners = _corners(pos, heading, size)
+    direction = np.stack([np.cos(heading), np.sin(heading)], -1)
+    disp = travel[:, None] * direction
+    axes = np.stack([direction[i], direction[i] @ [[0, 1], [-1, 0]], direction[j], direction[j] @ [[0, 1], [-1, 0]]], 1)
+    pa = np.einsum("pkd,pad->pak", corners[i], axes)  # (P, axes, 4)
+    pb = np.einsum("pkd,pad->pak", corners[j], axes)
+    vp = np.einsum("pd,pad->pa", disp[i] - disp[j], axes)
+    min_a, max_a = pa.min(-1) + np.minimum(vp, 0), pa.max(-1) + np.maximum(vp, 0)
+    min_b, max_b = pb.min(-1), pb.max(-1)
+    gap = np.where(min_a < min_b, min_b - max_a, min_a - max_b)
+    return (gap > _TOL).any(axis=1)
+
+
+def _rectangles_intersect(c1, h1, size1, c2, h2, size2) -> tuple[np.ndarray, np.ndarray]:
+    """Stock ``rotated_rectangles_intersect`` of boxes ``(centre, heading, [length, width])``,
+    vectorised over leading axes: ``(certainly True, certainly False)`` (1e-6 from flipping)."""
+
+    def corner_inside(c_a, h_a, size_a, c_b, h_b, size_b):  # stock has_corner_inside(a, b)
+        l, w = size_a[..., 0:1] / 2, size_a[..., 1:2] / 2
+        zero = np.zeros_like(l)
+        # rect_corners(include_midpoints=True, include_center=True): 4 corners, centre, midpoints.
+        px = np.concatenate([-l, -l, l, l, zero, -l, l, zero, zero], -1)
+        py = np.concatenate([-w, w, w, -w, zero, zero, zero, -w, w], -1)
+        ca, sa = np.cos(h_a)[..., None], np.sin(h_a)[..., None]
+        dx = ca * px - sa * py + c_a[..., 0:1] - c_b[..., 0:1]
+        dy = sa * px + ca * py + c_a[..., 1:2] - c_b[..., 1:2]
+        cb, sb = np.cos(h_b)[..., None], np.sin(h_b)[..., None]
+        # point_in_rotated_rectangle rotates by +angle, as stock does.
+        margin = np.minimum(size_b[..., 0:1] / 2 - np.abs(cb * dx - sb * dy),
+                            size_b[..., 1:2] / 2 - np.abs(sb * dx + cb * dy))
+        return (margin > _TOL).any(-1), (margin < -_TOL).all(-1)
+
+    yes_12, no_12 = corner_inside(c1, h1, size1, c2, h2, size2)
+    yes_21, no_21 = corner_inside(c2, h2, size2, c1, h1, size1)
+    return yes_12 | yes_21, no_12 & no_21
 
 
 class FastRoadNetwork(RoadNetwork):
@@ -347,9 +400,15 @@ class FastRoadMixin(Road):
         pos = np.array([v.position for v in vehicles]).reshape(-1, 2)
         diag = np.array([v.diagonal for v in vehicles])
         speed = np.array([v.speed for v in vehicles], dtype=np.float64)
-        # The stock loop, over the pairs within the stock bounding-circle test's distance.
+        # The stock loop, over the pairs within the stock bounding-circle test's distance whose
+        # boxes the separating-axis test (stock are_polygons_intersecting) cannot rule out.
         dist = np.linalg.norm(pos[None] - pos[:, None], axis=-1)  # (N, N)
         near = np.triu(dist <= (diag[None] + diag[:, None]) / 2 + speed[:, None] * dt + _TOL, 1)
+        if near.any():
+            i, j = np.nonzero(near)
+            heading = np.array([v.heading for v in vehicles], dtype=np.float64)
+            size = np.array([[v.LENGTH, v.WIDTH] for v in vehicles], dtype=np.float64)
+            near[i, j] = ~_separated(pos, heading, size, speed * dt, i, j)
         for a in range(n):
             for b in np.flatnonzero(near[a]):
                 vehicles[a].handle_collisions(vehicles[b], dt)
@@ -399,16 +458,29 @@ class FastRegulatedRoad(RegulatedRoad, FastRoadMixin):
         # is_conflict_possible's defaults: horizon 3 s, step 0.25 s.
         times = np.arange(0.25, 3, 0.25)
         predictions: dict[int, tuple] = {}
-        pos = self._predicted_positions(times, predictions)  # (N, T, 2)
-        length = np.array([v.LENGTH for v in self.vehicles])
+        pos, heading = self._predicted_poses(times, predictions)  # (N, T, 2), (N, T)
+        size = np.array([[v.LENGTH, v.WIDTH] for v in self.vehicles], dtype=np.float64)
         i, j = np.triu_indices(n, 1)
-        near = (np.linalg.norm(pos[j] - pos[i], axis=-1) <= length[i, None] + _TOL).any(axis=1)
-        for a, b in zip(i[near], j[near], strict=True):
+        dist = np.linalg.norm(pos[j] - pos[i], axis=-1)  # (P, T)
+        near = (dist <= size[i, :1] + _TOL).any(axis=1)
+        i, j, dist = i[near], j[near], dist[near]
+        # is_conflict_possible's test per predicted time, vectorised: centres within v1.LENGTH
+        # and rotated_rectangles_intersect of the 1.5 L x 0.9 W boxes; a pair is decided here
+        # when every time's outcome is more than 1e-6 from flipping, else by the stock test.
+        scale = np.array([1.5, 0.9])
+        inter_true, inter_false = _rectangles_intersect(
+            pos[i], heading[i], size[i, None] * scale, pos[j], heading[j], size[j, None] * scale)
+        conflict = ((dist <= size[i, :1] - _TOL) & inter_true).any(axis=1)
+        no_conflict = ((dist > size[i, :1] + _TOL) | inter_false).all(axis=1)
+        for a, b, sure_yes, sure_no in zip(i, j, conflict, no_conflict, strict=True):
             v1, v2 = self.vehicles[a], self.vehicles[b]
-            for k, v in ((a, v1), (b, v2)):
-                if k not in predictions:
-                    predictions[k] = v.predict_trajectory_constant_speed(times)
-            if self.is_conflict_possible(_CachedPrediction(v1, predictions[a]), _CachedPrediction(v2, predictions[b])):
+            if not (sure_yes or sure_no):
+                for k, v in ((a, v1), (b, v2)):
+                    if k not in predictions:
+                        predictions[k] = v.predict_trajectory_constant_speed(times)
+                sure_yes = self.is_conflict_possible(
+                    _CachedPrediction(v1, predictions[a]), _CachedPrediction(v2, predictions[b]))
+            if sure_yes:
                 yielding = self.respect_priorities(v1, v2)
                 if (yielding is not None and isinstance(yielding, ControlledVehicle)
                         and not isinstance(yielding, MDPVehicle)):
@@ -418,8 +490,8 @@ class FastRegulatedRoad(RegulatedRoad, FastRoadMixin):
                     yielding.yield_timer = 0
 
 
-    def _predicted_positions(self, times: np.ndarray, predictions: dict[int, tuple]) -> np.ndarray:
-        """``(N, T, 2)`` vectorised ``predict_trajectory_constant_speed`` positions.
+    def _predicted_poses(self, times: np.ndarray, predictions: dict[int, tuple]) -> tuple[np.ndarray, np.ndarray]:
+        """``(N, T, 2)`` positions and ``(N, T)`` headings of ``predict_trajectory_constant_speed``.
 
         For a stock ``ControlledVehicle`` prediction (constant speed along the route), the same
         walk along the route as ``position_heading_along_route``, vectorised over times and
@@ -460,10 +532,12 @@ class FastRegulatedRoad(RegulatedRoad, FastRoadMixin):
         c = ids[circ]
         phi = a.turn[c] * s[circ] / a.radius[c] + a.start_phase[c]
         pos[circ] = a.origin[c] + a.radius[c, None] * np.stack([np.cos(phi), np.sin(phi)], -1)
-        pos = pos.reshape(len(self.vehicles), n_t, 2)
+        heading = a.heading_at(ids, s)
+        pos, heading = pos.reshape(len(self.vehicles), n_t, 2), heading.reshape(len(self.vehicles), n_t)
         for k in exact_rows:
             pos[k] = np.array(predictions[k][0], dtype=np.float64)
-        return pos
+            heading[k] = np.array(predictions[k][1], dtype=np.float64)
+        return pos, heading
 
 
 class _DeferredLaneMixin(Vehicle):
@@ -498,6 +572,35 @@ class NPCVehicle(_DeferredLaneMixin, IDMVehicle):
     DISTANCE_WANTED = 5.0 + ControlledVehicle.LENGTH
     TIME_WANTED = 1.5
     DELTA = 4.0
+
+    # The two stock controllers below with np.clip (~10 µs on a scalar) replaced by min/max,
+    # which return the same float; every other operation is the stock one, in the stock order.
+    def steering_control(self, target_lane_index: LaneIndex) -> float:
+        target_lane = self.road.network.get_lane(target_lane_index)
+        lane_coords = target_lane.local_coordinates(self.position)
+        lane_next_coords = lane_coords[0] + self.speed * self.TAU_PURSUIT
+        lane_future_heading = target_lane.heading_at(lane_next_coords)
+        lateral_speed_command = -self.KP_LATERAL * lane_coords[1]
+        heading_command = np.arcsin(_clip(lateral_speed_command / utils.not_zero(self.speed), -1, 1))
+        heading_ref = lane_future_heading + _clip(heading_command, -np.pi / 4, np.pi / 4)
+        heading_rate_command = self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
+        slip_angle = np.arcsin(_clip(self.LENGTH / 2 / utils.not_zero(self.speed) * heading_rate_command, -1, 1))
+        steering_angle = np.arctan(2 * np.tan(slip_angle))
+        return float(_clip(steering_angle, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
+            return 0
+        ego_target_speed = getattr(ego_vehicle, "target_speed", 0)
+        if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
+            ego_target_speed = _clip(ego_target_speed, 0, ego_vehicle.lane.speed_limit)
+        acceleration = self.COMFORT_ACC_MAX * (
+            1 - np.power(max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA))
+        if front_vehicle:
+            d = ego_vehicle.lane_distance_to(front_vehicle)
+            acceleration -= self.COMFORT_ACC_MAX * np.power(
+                self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2)
+        return acceleration
 
     def act(self, action=None) -> None:
         super().act(action)
