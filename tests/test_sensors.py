@@ -94,8 +94,10 @@ def test_vehicle_ahead_in_birdeye_and_lidar_rows(rig):
     band = slice(30, 34)
     hit_rows, _ = np.nonzero(lidar[:36, band, 1] == 255)
     assert len(hit_rows) > 0 and 23 <= hit_rows.max() <= 26
-    # It occludes the ground rings beyond it.
+    # It occludes the ground rings beyond it, and a second vehicle behind it (18 m ahead).
     assert not np.any(lidar[:14, 31:33, 0])
+    two = rig.render(EGO, np.concatenate([vehicle(10, 4), vehicle(18, 4)]), NO_ROUTE)["lidar"]
+    np.testing.assert_array_equal(two[:, :, 1], lidar[:, :, 1])
     empty = SensorRig(make_network()).render(EGO, NO_VEHICLES, NO_ROUTE)["lidar"]
     assert not np.any(empty[:36, band, 1]), "no obstacle ahead on an empty straight road"
     assert np.any(empty[:14, 31:33, 0]), "ground rings ahead on an empty road"
@@ -118,6 +120,36 @@ def test_left_is_left_in_all_three_images(rig):
     )
     marked_cols = np.flatnonzero(markings.mean(axis=0) > 0.9)
     assert np.any(abs(marked_cols - 20) <= 1) and np.any(abs(marked_cols - 36) <= 1), marked_cols
+
+
+def test_left_and_ahead_agree_with_highway_env_renderer(rig, network, monkeypatch):
+    """highway-env's own (pygame) top view, turned heading-up, puts a vehicle where we do."""
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    pygame = pytest.importorskip("pygame")
+    from highway_env.road.graphics import WorldSurface
+    from highway_env.road.road import Road
+    from highway_env.vehicle.graphics import VehicleGraphics
+    from highway_env.vehicle.kinematics import Vehicle
+
+    pygame.display.init()
+    try:
+        pygame.display.set_mode((1, 1))
+        surface = WorldSurface((200, 200), 0, pygame.Surface((200, 200)))
+        surface.scaling = 4.0  # px per m
+        surface.move_display_window_to(EGO[:2])
+        VehicleGraphics.display(Vehicle(Road(network), [8.0, 0.0], 0.0), surface)
+        screen = np.transpose(pygame.surfarray.array3d(surface), (1, 0, 2))  # (rows, cols, 3)
+    finally:
+        pygame.display.quit()
+    heading_up = np.rot90(screen)  # the ego heads +x (screen right): turn it to point up
+    rows, cols = np.nonzero(heading_up.max(axis=-1) > 0)
+    ahead_m, right_m = (199 - 100 - rows.mean()) / 4.0, (cols.mean() - 100) / 4.0
+    assert abs(ahead_m - 8) < 1 and abs(right_m + 4) < 1, (ahead_m, right_m)
+
+    rows, cols = np.nonzero(is_colour(rig.render(EGO, vehicle(8, 0), NO_ROUTE)["birdeye"],
+                                      sensors.BIRDEYE_VEHICLE_RGB))
+    ours_ahead_m, ours_right_m = (40 - (rows.mean() + 0.5)) / 2, (cols.mean() + 0.5 - 32) / 2
+    assert abs(ours_ahead_m - ahead_m) < 0.75 and abs(ours_right_m - right_m) < 0.75
 
 
 def test_route_is_blue_ahead(rig):

@@ -225,7 +225,8 @@ def build_world_map(road_network, config: ml_collections.ConfigDict) -> WorldMap
                 phase = np.mod(longitudinal, config.stripe_spacing_m) < config.stripe_length_m
                 starts = np.flatnonzero(phase & ~np.r_[False, phase[:-1]])
                 ends = np.flatnonzero(phase & ~np.r_[phase[1:], False])
-                pieces += [fixed(boundary[a : b + 1]) for a, b in zip(starts, ends) if b > a]
+                # each stripe runs from its first sample to the sample after its last one
+                pieces += [fixed(boundary[a : b + 2]) for a, b in zip(starts, ends) if b + 1 < len(boundary)]
     # The wide band the bird-eye shows first, then the painted core the camera shows on top.
     for label, width_m in ((LABEL_MARKING_MARGIN, config.marking_width_m),
                            (LABEL_MARKING, config.camera_marking_width_m)):
@@ -325,7 +326,8 @@ class SensorRig:
         self.size = c.image_size
         self.fine_size = c.image_size * c.supersample  # Sf: drawing canvas side
         self.fine_ppm = self.fine_size / c.view_m  # canvas pixels per metre
-        self._history = collections.deque(maxlen=c.history_frames - 1)  # past (N, 5) others
+        # past frames' shrunk world corners of the other vehicles, (N, 4, 2) each, oldest first
+        self._history = collections.deque(maxlen=c.history_frames - 1)
         self._history_greens = [  # oldest first, the current frame (255) excluded
             round(255 * (c.history_frames - age) / c.history_frames)
             for age in range(c.history_frames - 1, 0, -1)
