@@ -236,8 +236,8 @@ class UrbanEnv(gym.Env):
         return bool(np.any(crossed & forward))
 
     def _info(self, terms: dict, *, collision, out_of_lane, completed, ran_red, lateral) -> dict:
-        span = self.route.length - self._start_arc
-        progress = 1.0 if span <= 0 else float(np.clip((self._arc - self._start_arc) / span, 0.0, 1.0))
+        span = self.route.length - ROUTE_END_M - self._start_arc  # [m] start to completion
+        progress = 1.0 if completed or span <= 0 else float(np.clip((self._arc - self._start_arc) / span, 0.0, 1.0))
         return dict(
             terms,
             collision=collision,

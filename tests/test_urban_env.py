@@ -1,0 +1,196 @@
+"""UrbanEnv: spaces, reward terms, episode ends, determinism, bad input, rendering."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from jax_interp_drive import envs
+from jax_interp_drive.envs import town as town_lib
+from jax_interp_drive.envs import traffic as traffic_lib
+
+SMALL = {"grid": 2, "num_vehicles": 4}
+TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat")
+INFO_KEYS = (*TERMS, "collision", "out_of_lane", "route_progress", "route_completed", "ran_red_light",
+             "speed", "npc_crashes")
+
+
+def _paper_reward(info):
+    return (200 * info["r_collision"] + info["v_lon"] + 10 * info["r_fast"] + info["r_out"]
+            + 5 * info["r_steer"] + 0.2 * info["r_lat"] - 0.1)
+
+
+def _empty_env(**overrides):
+    env = envs.UrbanEnv({**SMALL, "num_vehicles": 0, **overrides})
+    env.reset(seed=0)
+    return env
+
+
+def test_env_checker_passes():
+    check_env(envs.UrbanEnv(SMALL), skip_render_check=True)
+
+
+def test_registered_id_and_make_env():
+    env = gym.make(envs.ENV_ID, config=SMALL)
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"camera", "lidar", "birdeye"}
+    assert all(o.shape == (64, 64, 3) and o.dtype == np.uint8 for o in obs.values())
+    wrapped = envs.make_env(SMALL, action_repeat=4)
+    assert isinstance(wrapped, envs.ActionRepeat) and wrapped.repeat == 4
+
+
+def test_identical_seeds_and_actions_give_identical_episodes():
+    def episode(seed):
+        env = envs.UrbanEnv({**SMALL, "num_vehicles": 8})
+        obs, _ = env.reset(seed=seed)
+        frames, rewards = [obs], []
+        rng = np.random.default_rng(0)
+        for _ in range(25):
+            obs, reward, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+            frames.append(obs)
+            rewards.append(reward)
+            if terminated or truncated:
+                break
+        return frames, rewards
+
+    (frames_a, rewards_a), (frames_b, rewards_b) = episode(5), episode(5)
+    assert rewards_a == rewards_b
+    for a, b in zip(frames_a, frames_b, strict=True):
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name])
+    frames_c, _ = episode(6)
+    assert any(not np.array_equal(frames_a[0][k], frames_c[0][k]) for k in frames_a[0])
+
+
+def test_info_has_every_term_and_reward_is_the_paper_formula():
+    env = _empty_env()
+    _, info = env.reset(seed=1)
+    assert set(INFO_KEYS) <= set(info)
+    for _ in range(10):
+        _, reward, _, _, info = env.step(np.array([1.0, 0.3]))
+        assert set(INFO_KEYS) <= set(info)
+        assert reward == pytest.approx(_paper_reward(info))
+
+
+def test_speed_along_the_route_and_overspeed():
+    env = _empty_env()
+    env.ego.speed = 9.0
+    _, reward, _, _, info = env.step(np.zeros(2))
+    assert info["v_lon"] == pytest.approx(9.0, abs=0.05)
+    assert info["r_fast"] == -1.0 and info["r_collision"] == 0.0 and info["r_out"] == 0.0
+    assert reward == pytest.approx(_paper_reward(info))
+    env.ego.speed = 5.0
+    env.ego.heading += np.pi / 2  # across the route: no speed along it
+    _, _, _, _, info = env.step(np.zeros(2))
+    assert abs(info["v_lon"]) < 0.6 and info["r_fast"] == 0.0
+
+
+def test_steering_terms():
+    env = _empty_env()
+    env.ego.speed = 4.0
+    _, reward, _, _, info = env.step(np.array([0.0, 0.5]))
+    steer = 0.3 * 0.5
+    assert info["r_steer"] == pytest.approx(-(steer**2))
+    assert info["r_lat"] == pytest.approx(-steer * info["v_lon"] ** 2)
+    assert reward == pytest.approx(_paper_reward(info))
+
+
+def test_out_of_lane_terminates_when_configured():
+    for terminate in (True, False):
+        env = _empty_env(terminate_out_of_lane=terminate)
+        lane = env.town.network.get_lane(env.route.lanes[0])
+        s, _ = lane.local_coordinates(env.ego.position)
+        env.ego.position = lane.position(s, 3.0)
+        _, _, terminated, truncated, info = env.step(np.zeros(2))
+        assert info["out_of_lane"] and info["r_out"] == -1.0
+        assert terminated is terminate and not truncated
+
+
+def test_collision_is_penalised_and_terminates():
+    env = _empty_env()
+    ego = env.ego
+    blocker = traffic_lib.NPCVehicle(env.traffic.road, ego.position + 3.0 * ego.direction, ego.heading, 0.0)
+    env.traffic.road.vehicles.append(blocker)
+    ego.speed = 5.0
+    _, reward, terminated, _, info = env.step(np.zeros(2))
+    assert info["collision"] and info["r_collision"] == -1.0 and terminated
+    assert reward == pytest.approx(_paper_reward(info)) and reward < -190
+
+
+def test_truncation_at_max_ticks_is_not_termination():
+    env = _empty_env(max_ticks=5)
+    for tick in range(1, 6):
+        _, _, terminated, truncated, _ = env.step(np.array([0.1, 0.0]))
+        assert not terminated
+        assert truncated == (tick == 5)
+
+
+def test_route_completion_terminates():
+    env = _empty_env()
+    lane = env.town.network.get_lane(env.route.lanes[-1])
+    env.ego.position = lane.position(lane.length - 1.0, 0.0)
+    env.ego.heading = lane.heading_at(lane.length - 1.0)
+    env._segment = len(env.route.seg_len) - 5
+    _, _, terminated, _, info = env.step(np.zeros(2))
+    assert terminated and info["route_completed"] and info["route_progress"] == 1.0
+
+
+def test_running_a_red_light_is_reported():
+    env = _empty_env()
+    k = 0
+    plan = env.traffic.signals
+    plan.offsets[:] = 0.0
+    env.traffic.time = town_lib.GREEN_S + town_lib.YELLOW_S + 1.0 + env.town.stop_groups[k] * town_lib.CYCLE_S / 2
+    env.traffic._update_signals()
+    assert env.traffic.stop_states[k] == town_lib.RED
+    lane = env.town.network.get_lane(env.town.stop_lanes[k])
+    env.ego.position = lane.position(lane.length - 0.5, 0.0)
+    env.ego.heading, env.ego.speed = lane.heading_at(lane.length), 8.0
+    _, _, _, _, info = env.step(np.zeros(2))
+    assert info["ran_red_light"]
+    _, _, _, _, info = env.step(np.zeros(2))  # already past the line
+    assert not info["ran_red_light"]
+
+
+def test_routes_are_long_enough_and_starts_are_clear():
+    env = envs.UrbanEnv({**SMALL, "num_vehicles": 30})
+    for seed in range(6):
+        env.reset(seed=seed)
+        assert env.route.length - env._start_arc >= env.config.min_route_m
+        others = np.array([v.position for v in env.traffic.road.vehicles if v is not env.ego])
+        assert np.min(np.linalg.norm(others - env.ego.position, axis=1)) >= env.config.spawn_clearance_m
+        assert env.traffic.npc_count == 30
+
+
+@pytest.mark.parametrize(
+    ("action", "match"),
+    [(np.array([np.nan, 0.0]), "NaN"), (np.zeros(3), "shape"), (np.zeros((1, 2)), "shape"),
+     (np.array([np.inf, 0.0]), "finite")],
+)
+def test_bad_actions_are_refused(action, match):
+    env = _empty_env()
+    with pytest.raises(ValueError, match=match):
+        env.step(action)
+
+
+def test_unknown_config_key_is_named():
+    with pytest.raises(ValueError, match="env.no_such_key"):
+        envs.UrbanEnv({"no_such_key": 1})
+    with pytest.raises(ValueError, match="env.sensors.bogus"):
+        envs.UrbanEnv({"sensors": {"bogus": 1}})
+
+
+def test_rgb_array_render_is_a_larger_non_black_composite():
+    env = envs.UrbanEnv(SMALL, render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    assert frame.shape[0] > 4 * 64 and frame.shape[1] > 3 * 4 * 64
+    assert frame.mean() > 10 and len(np.unique(frame.reshape(-1, 3), axis=0)) > 5
+
+
+def test_image_size_comes_from_the_sensor_config():
+    env = envs.UrbanEnv({**SMALL, "sensors": {"image_size": 32}})
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space["camera"].shape == (32, 32, 3)
+    assert all(o.shape == (32, 32, 3) for o in obs.values())

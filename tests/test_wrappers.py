@@ -1,0 +1,87 @@
+"""ActionRepeat and DiscreteActions."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from jax_interp_drive import envs
+
+
+class _Counter(gym.Env):
+    """Reward = tick number; ends at ``end_tick`` (terminated or truncated); flags on given ticks."""
+
+    observation_space = spaces.Box(0, 1, (1,), np.float32)
+    action_space = spaces.Box(-1, 1, (2,), np.float32)
+
+    def __init__(self, end_tick=100, truncate=False, collision_tick=None, red_tick=None):
+        self.end_tick, self.truncate = end_tick, truncate
+        self.collision_tick, self.red_tick = collision_tick, red_tick
+        self.actions = []
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.tick = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.tick += 1
+        self.actions.append(np.array(action))
+        done = self.tick >= self.end_tick
+        info = {"collision": self.tick == self.collision_tick, "ran_red_light": self.tick == self.red_tick,
+                "out_of_lane": False, "tick": self.tick}
+        return np.zeros(1, np.float32), float(self.tick), done and not self.truncate, done and self.truncate, info
+
+
+def test_action_repeat_sums_rewards_and_repeats_the_action():
+    env = envs.ActionRepeat(_Counter(), 4)
+    env.reset()
+    _, reward, terminated, truncated, info = env.step(np.array([0.5, -0.5]))
+    assert reward == 1 + 2 + 3 + 4 and info["ticks"] == 4 and not (terminated or truncated)
+    assert all(np.array_equal(a, [0.5, -0.5]) for a in env.unwrapped.actions)
+
+
+@pytest.mark.parametrize("truncate", [False, True])
+def test_action_repeat_stops_early_at_the_end(truncate):
+    env = envs.ActionRepeat(_Counter(end_tick=3, truncate=truncate), 4)
+    env.reset()
+    _, reward, terminated, truncated, info = env.step(np.zeros(2))
+    assert reward == 1 + 2 + 3 and info["ticks"] == 3 and info["tick"] == 3
+    assert (terminated, truncated) == (not truncate, truncate)
+
+
+def test_action_repeat_ors_the_event_flags():
+    env = envs.ActionRepeat(_Counter(collision_tick=2, red_tick=1), 4)
+    env.reset()
+    _, _, _, _, info = env.step(np.zeros(2))
+    assert info["collision"] and info["ran_red_light"] and not info["out_of_lane"] and info["tick"] == 4
+
+
+@pytest.mark.parametrize("repeat", [0, -1, 2.0, True])
+def test_action_repeat_refuses_bad_repeat(repeat):
+    with pytest.raises(ValueError, match="repeat"):
+        envs.ActionRepeat(_Counter(), repeat)
+
+
+def test_discrete_actions_map_to_the_nine_paper_actions():
+    env = envs.DiscreteActions(_Counter())
+    assert env.action_space == spaces.Discrete(9)
+    expected = {(acc, steer) for acc in (-3.0, 0.0, 3.0) for steer in (-0.2, 0.0, 0.2)}
+    got = {tuple(np.round(env.action_to_continuous(i) * [3.0, 0.3], 6)) for i in range(9)}
+    assert got == expected
+    np.testing.assert_allclose(env.action_to_continuous(2), [-1.0, 0.2 / 0.3])
+    np.testing.assert_allclose(env.action_to_continuous(4), [0.0, 0.0])
+    env.reset()
+    env.step(np.int64(8))
+    np.testing.assert_allclose(env.unwrapped.actions[-1], [1.0, 0.2 / 0.3], rtol=1e-6)
+
+
+@pytest.mark.parametrize("index", [-1, 9, 1.5, "a"])
+def test_discrete_actions_refuse_bad_indices(index):
+    with pytest.raises(ValueError, match="discrete action"):
+        envs.DiscreteActions(_Counter()).action_to_continuous(index)
+
+
+def test_discrete_actions_use_the_env_action_scale():
+    env = envs.DiscreteActions(envs.UrbanEnv({"grid": 2, "num_vehicles": 0, "max_acc": 6.0}))
+    np.testing.assert_allclose(env.action_to_continuous(8), [0.5, 0.2 / 0.3], rtol=1e-6)
