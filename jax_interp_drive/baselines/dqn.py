@@ -1,0 +1,131 @@
+"""Recurrent DQN over the 9 discrete actions acc {−3, 0, 3} m/s² × steer {−0.2, 0, 0.2} rad.
+
+The Q-network is the shared recurrent encoder (``recurrent.py``) and a Dense layer to one value
+per action. ``act`` returns the continuous, normalised equivalent of the chosen index (acc/3,
+steer/0.3 — the action the environment and the replay receive); ``train_step`` maps the stored
+action back to its index by exact table lookup and rejects an action that is not in the table.
+TD target y = r + discount · max_a Q̄(h̄_T, a) from the target network (Polyak τ every step),
+Huber loss (δ = 1) on Q(h_{T−1}, index(a_T)); ε-greedy exploration (ε = 0.1).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from functools import partial
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from jax_interp_drive.baselines import recurrent
+from jax_interp_drive.baselines.recurrent import FilterState, State, initial_filter_state
+from jax_interp_drive.envs import DiscreteActions
+from jax_interp_drive.envs import default_config as env_default_config
+from jax_interp_drive.sac import polyak_update, weighted_mean
+
+__all__ = ["default_config", "init", "train_step", "initial_filter_state", "act", "ACTIONS",
+           "index_to_action", "action_to_index"]
+
+_ENV = env_default_config()
+# (9, 2) normalised [acc, steer], row i = DiscreteActions' action i (acc index i // 3, steer i % 3).
+ACTIONS = np.array([[acc / _ENV.max_acc, steer / _ENV.max_steer] for acc in DiscreteActions.ACCELERATIONS
+                    for steer in DiscreteActions.STEERINGS], np.float32)
+NUM_ACTIONS = ACTIONS.shape[0]
+Q_HEAD = nn.Dense(NUM_ACTIONS)  # features (..., output_dim) -> Q (..., 9)
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """DQN: lr 1e-3, ε 0.1, Huber TD loss, Polyak target network."""
+    config = recurrent.base_config()
+    config.update({"lr": 1e-3, "epsilon": 0.1, "td_loss": "huber", "action_tolerance": 1e-4})
+    return config
+
+
+def index_to_action(index: jax.Array) -> jax.Array:
+    """Discrete index (...) int -> normalised continuous action (..., 2) float32."""
+    return jnp.asarray(ACTIONS)[index]
+
+
+def action_to_index(action: np.ndarray, tolerance: float = 1e-4) -> np.ndarray:
+    """Continuous action (..., 2) -> index (...) int32 of the table row within ``tolerance``.
+
+    Raises:
+      ValueError: naming the first action that matches no row of the table.
+    """
+    action = np.asarray(action, np.float32)
+    if action.shape[-1:] != (ACTIONS.shape[1],):
+        raise ValueError(f"DQN actions must be (..., {ACTIONS.shape[1]}), got {action.shape}")
+    distance = np.max(np.abs(action[..., None, :] - ACTIONS), axis=-1)  # (..., 9)
+    matched = np.min(distance, axis=-1) <= tolerance
+    if not np.all(matched):
+        bad = action[~matched][0]
+        raise ValueError(f"action {bad.tolist()} is not one of DQN's {NUM_ACTIONS} discrete actions "
+                         f"(tolerance {tolerance}); were the actions collected by another policy?")
+    return np.argmin(distance, axis=-1).astype(np.int32)
+
+
+def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, int, int]],
+         action_dim: int) -> State:
+    """Fresh parameters (``config`` overrides :func:`default_config`), target equal to them."""
+    if action_dim != ACTIONS.shape[1]:
+        raise ValueError(f"DQN's discrete table is for action_dim {ACTIONS.shape[1]}, got {action_dim}")
+    config = recurrent.make_config(default_config(), config)
+    if not 0.0 <= config.epsilon <= 1.0:
+        raise ValueError(f"config.epsilon must be in [0, 1], got {config.epsilon}")
+    recurrent.check_observation_spec(config, observation_spec)
+    encoder_key, q_key = jax.random.split(key)
+    params = {"encoder": recurrent.init_encoder(encoder_key, config, action_dim),
+              "q": Q_HEAD.init(q_key, jnp.zeros((1, config.output_dim)))}
+    opt_state = {"q": optax.adam(config.lr).init(params)}
+    return State(params, jax.tree.map(jnp.copy, params), opt_state, jnp.zeros((), jnp.int32), config, action_dim)
+
+
+def train_step(state: State, batch: Mapping[str, Any], key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
+    """Maps ``batch["action"][:, -1]`` to table indices on the host (ValueError on an action not in
+    the table), then runs the jitted TD update."""
+    action_index = action_to_index(np.asarray(batch["action"][:, -1]), state.config.action_tolerance)  # (B,)
+    return _update(state, batch, action_index, key)
+
+
+@partial(jax.jit, donate_argnums=0)
+def _update(state: State, batch: Mapping[str, jax.Array], action_index: jax.Array,
+            key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
+    del key  # the update is deterministic
+    config = state.config
+    recurrent.check_batch(batch, config)
+    last = recurrent.last_transition(batch, config.gamma)
+    next_features = recurrent.window_features(config, state.target_params["encoder"], batch)[:, -1]  # (B, H)
+    next_q = jnp.max(Q_HEAD.apply(state.target_params["q"], next_features), axis=-1)  # (B,)
+    target = last.reward + last.discount * next_q  # (B,)
+
+    def loss_fn(params: dict) -> tuple[jax.Array, jax.Array]:
+        features = recurrent.window_features(config, params["encoder"], batch)[:, -2]  # (B, H)
+        q_all = Q_HEAD.apply(params["q"], features)  # (B, 9)
+        q = jnp.take_along_axis(q_all, action_index[:, None], axis=-1)[:, 0]  # (B,)
+        return recurrent.td_loss(q, target, last.weight, config.td_loss), q
+
+    (loss, q), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    params, opt_state = recurrent.adam_step(state.params, state.opt_state["q"], grads, config.lr)
+    new_state = state.replace(params=params, target_params=polyak_update(state.target_params, params, config.tau),
+                              opt_state={"q": opt_state}, step=state.step + 1)
+    return new_state, {"dqn/loss": loss, "dqn/q": weighted_mean(q, last.weight),
+                       "dqn/target_q": weighted_mean(target, last.weight)}
+
+
+@partial(jax.jit, static_argnames="deterministic")
+def act(state: State, filter_state: FilterState, observation: Mapping[str, jax.Array], prev_action: jax.Array,
+        is_first: jax.Array, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
+    """ε-greedy (greedy when ``deterministic``) index -> its continuous action (2,) in [−1, 1]."""
+    config = state.config
+    features, carry = recurrent.filter_step(config, state.params["encoder"], filter_state.carry, observation,
+                                            prev_action, is_first)
+    index = jnp.argmax(Q_HEAD.apply(state.params["q"], features))
+    if not deterministic:
+        explore_key, index_key = jax.random.split(key)
+        random_index = jax.random.randint(index_key, (), 0, NUM_ACTIONS)
+        index = jnp.where(jax.random.uniform(explore_key) < config.epsilon, random_index, index)
+    return index_to_action(index), filter_state.replace(carry=carry)

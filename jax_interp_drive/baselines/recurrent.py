@@ -1,0 +1,231 @@
+"""Pieces shared by the recurrent baselines (DQN, DDPG, TD3, SAC).
+
+Every baseline has one recurrent encoder — a per-sensor ``Encoder64`` for each input, features
+summed, concatenated with the previous action, then an LSTM (40) and a Dense (100, relu) — and
+small heads on its output. The encoder is trained by the TD loss of the critic (Q-network); actor
+heads read its features through ``stop_gradient`` (as in SAC-AE / DrQ-v2 and as the latent SAC
+agent reads its latent). Target networks are Polyak copies of the encoder and the heads.
+
+Training follows the step convention of CONTRIBUTING.md: the encoder runs over a whole window
+(B, T+1) with ``jax.lax.scan``, starting from a zero carry and resetting it where ``is_first``;
+the TD update uses the last transition ``(h[T-1], action[T], reward[T], h[T])``, discount
+``gamma · (1 − is_terminal[T])`` and weight 0 where ``is_first[T]``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import optax
+from flax import struct
+
+from jax_interp_drive.config import merge_config
+from jax_interp_drive.networks import Encoder64, compute_dtype
+from jax_interp_drive.sac import weighted_mean
+
+BATCH_KEYS = ("action", "reward", "is_first", "is_terminal")  # is_truncated: bootstrapped, unused
+TD_LOSSES = ("huber", "squared")
+
+Carry = tuple[jax.Array, jax.Array]  # LSTM (c, h), each (..., lstm_size)
+
+
+def base_config() -> ml_collections.ConfigDict:
+    """Settings every baseline shares (paper: batch 256, 11-step windows, LSTM 40, Dense 100)."""
+    return ml_collections.ConfigDict({
+        "inputs": ("camera", "lidar"),  # observation names encoded (features summed)
+        "image_size": 64,
+        "feature_dim": 256,  # Encoder64 output per sensor
+        "lstm_size": 40,
+        "output_dim": 100,  # Dense after the LSTM
+        "hidden_dim": 256,  # hidden width of the Q / actor heads
+        "compute_dtype": "float32",  # of the conv encoders: float32 | bfloat16
+        "batch_size": 256,
+        "seq_len": 11,  # T+1
+        "gamma": 0.99,
+        "tau": 0.005,  # Polyak rate of the target networks
+    })
+
+
+def make_config(defaults: ml_collections.ConfigDict, overrides: Any) -> ml_collections.FrozenConfigDict:
+    """Merges ``overrides`` into ``defaults``, checks the shared fields, freezes (hashable, static)."""
+    config = merge_config(defaults, overrides)
+    if not config.inputs or not all(isinstance(name, str) for name in config.inputs):
+        raise ValueError(f"config.inputs must be a non-empty tuple of observation names, got {config.inputs!r}")
+    for name in ("feature_dim", "lstm_size", "output_dim", "hidden_dim", "batch_size"):
+        if config[name] < 1:
+            raise ValueError(f"config.{name} must be positive, got {config[name]}")
+    if config.seq_len < 2:
+        raise ValueError(f"config.seq_len must be >= 2 (a window holds a transition), got {config.seq_len}")
+    if not 0.0 < config.tau <= 1.0:
+        raise ValueError(f"config.tau must be in (0, 1], got {config.tau}")
+    if "td_loss" in config and config.td_loss not in TD_LOSSES:
+        raise ValueError(f"config.td_loss must be one of {TD_LOSSES}, got {config.td_loss!r}")
+    compute_dtype(config.compute_dtype)
+    return ml_collections.FrozenConfigDict(config)
+
+
+def check_observation_spec(config: ml_collections.FrozenConfigDict,
+                           observation_spec: Mapping[str, tuple[int, int, int]]) -> None:
+    """Raises ValueError when an input sensor is missing or not an (S, S, 3) image, S = image_size."""
+    expected = (config.image_size, config.image_size, 3)
+    for name in config.inputs:
+        if name not in observation_spec:
+            raise ValueError(f"input '{name}' is not in the observation spec (has: {sorted(observation_spec)})")
+        if tuple(observation_spec[name]) != expected:
+            raise ValueError(f"observation '{name}' has shape {tuple(observation_spec[name])}, expected {expected}")
+
+
+class _ResettingLSTM(nn.Module):
+    """One LSTM step whose carry is zeroed where ``is_first`` (before reading the input)."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, carry: Carry, inputs: tuple[jax.Array, jax.Array]) -> tuple[Carry, jax.Array]:
+        x, is_first = inputs  # (B, D), (B,) bool
+        keep = 1.0 - is_first.astype(jnp.float32)[:, None]  # (B, 1)
+        carry = jax.tree.map(lambda c: c * keep, carry)
+        return nn.OptimizedLSTMCell(self.features, name="cell")(carry, x)
+
+
+class RecurrentEncoder(nn.Module):
+    """Observations and previous actions over time -> recurrent features (B, T, output_dim)."""
+
+    inputs: tuple[str, ...]
+    image_size: int
+    feature_dim: int
+    lstm_size: int
+    output_dim: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, carry: Carry, observations: Mapping[str, jax.Array], prev_action: jax.Array,
+                 is_first: jax.Array) -> tuple[Carry, jax.Array]:
+        """carry (B, L) pair; observations name -> uint8 (B, T, S, S, 3); prev_action (B, T, A);
+        is_first (B, T) bool -> (final carry, features (B, T, output_dim) float32)."""
+        embedded = sum(Encoder64(self.image_size, self.feature_dim, self.dtype, name=f"encoder_{name}")(
+            observations[name]) for name in self.inputs)  # (B, T, F)
+        x = jnp.concatenate([embedded, prev_action.astype(jnp.float32)], axis=-1)  # (B, T, F + A)
+        scan = nn.scan(_ResettingLSTM, variable_broadcast="params", split_rngs={"params": False},
+                       in_axes=1, out_axes=1)
+        carry, hidden = scan(self.lstm_size, name="lstm")(carry, (x, is_first))  # (B, T, L)
+        return carry, nn.relu(nn.Dense(self.output_dim, name="output")(hidden))
+
+
+def make_encoder(config: ml_collections.FrozenConfigDict) -> RecurrentEncoder:
+    return RecurrentEncoder(tuple(config.inputs), config.image_size, config.feature_dim, config.lstm_size,
+                            config.output_dim, compute_dtype(config.compute_dtype))
+
+
+def zero_carry(config: ml_collections.FrozenConfigDict, batch_shape: tuple[int, ...] = ()) -> Carry:
+    zeros = jnp.zeros(batch_shape + (config.lstm_size,), jnp.float32)
+    return zeros, zeros
+
+
+def init_encoder(key: jax.Array, config: ml_collections.FrozenConfigDict, action_dim: int) -> dict:
+    """Encoder parameters from a one-step dummy input."""
+    size = config.image_size
+    observations = {name: jnp.zeros((1, 1, size, size, 3), jnp.uint8) for name in config.inputs}
+    return make_encoder(config).init(key, zero_carry(config, (1,)), observations,
+                                     jnp.zeros((1, 1, action_dim)), jnp.zeros((1, 1), bool))
+
+
+class State(struct.PyTreeNode):
+    """A baseline's training state: online and target parameters, optimiser states, step count."""
+
+    params: dict  # {"encoder": ..., head name: ..., ...}
+    target_params: dict  # Polyak copies of the networks that have targets
+    opt_state: dict  # optimiser name -> optax state
+    step: jax.Array  # int32 scalar: train steps done
+    config: ml_collections.FrozenConfigDict = struct.field(pytree_node=False)
+    action_dim: int = struct.field(pytree_node=False)
+
+
+class FilterState(struct.PyTreeNode):
+    """What acting carries between steps: the LSTM carry and the exploration-noise state."""
+
+    carry: Carry  # each (lstm_size,)
+    noise: jax.Array  # (A,) temporally correlated exploration noise (zeros where unused)
+
+
+def initial_filter_state(state: State) -> FilterState:
+    """Zero LSTM carry and zero noise (``act`` also resets both where ``is_first``)."""
+    return FilterState(zero_carry(state.config), jnp.zeros((state.action_dim,), jnp.float32))
+
+
+class Transition(NamedTuple):
+    """The last transition of each window; leading shape (B,)."""
+
+    action: jax.Array  # (B, A): action[T]
+    reward: jax.Array  # (B,)
+    discount: jax.Array  # (B,) gamma · (1 − is_terminal[T])
+    weight: jax.Array  # (B,) 0 where is_first[T]
+
+
+def check_batch(batch: Mapping[str, jax.Array], config: ml_collections.FrozenConfigDict) -> None:
+    """Raises ValueError on a missing key or a shape that breaks the (B, T+1, ...) convention."""
+    for key in (*config.inputs, *BATCH_KEYS):
+        if key not in batch:
+            raise ValueError(f"batch is missing '{key}' (has: {sorted(batch)})")
+    if batch["action"].ndim != 3 or batch["action"].shape[1] < 2:
+        raise ValueError(f"batch['action'] must be (B, T+1 >= 2, A), got {batch['action'].shape}")
+    lead = batch["action"].shape[:2]
+    for key in (*BATCH_KEYS[1:], *config.inputs):
+        if batch[key].shape[:2] != lead:
+            raise ValueError(f"batch['{key}'] has leading shape {batch[key].shape[:2]}, expected {lead}")
+
+
+def last_transition(batch: Mapping[str, jax.Array], gamma: float) -> Transition:
+    return Transition(
+        action=batch["action"][:, -1].astype(jnp.float32),
+        reward=batch["reward"][:, -1].astype(jnp.float32),
+        discount=gamma * (1.0 - batch["is_terminal"][:, -1].astype(jnp.float32)),
+        weight=1.0 - batch["is_first"][:, -1].astype(jnp.float32))
+
+
+def window_features(config: ml_collections.FrozenConfigDict, encoder_params: dict,
+                    batch: Mapping[str, jax.Array]) -> jax.Array:
+    """Runs the encoder over each window from a zero carry -> features (B, T+1, output_dim)."""
+    observations = {name: batch[name] for name in config.inputs}
+    carry = zero_carry(config, batch["action"].shape[:1])
+    _, features = make_encoder(config).apply(encoder_params, carry, observations, batch["action"],
+                                             batch["is_first"])
+    return features
+
+
+def filter_step(config: ml_collections.FrozenConfigDict, encoder_params: dict, carry: Carry,
+                observation: Mapping[str, jax.Array], prev_action: jax.Array,
+                is_first: jax.Array) -> tuple[jax.Array, Carry]:
+    """One acting step: observation name -> uint8 (S, S, 3), prev_action (A,), is_first () ->
+    (features (output_dim,), carry); the carry is reset where ``is_first``."""
+    observations = {name: jnp.asarray(observation[name])[None, None] for name in config.inputs}
+    batched_carry = jax.tree.map(lambda c: c[None], carry)
+    batched_carry, features = make_encoder(config).apply(
+        encoder_params, batched_carry, observations, jnp.asarray(prev_action, jnp.float32)[None, None],
+        jnp.asarray(is_first, bool).reshape(1, 1))
+    return features[0, 0], jax.tree.map(lambda c: c[0], batched_carry)
+
+
+def td_loss(prediction: jax.Array, target: jax.Array, weight: jax.Array, kind: str) -> jax.Array:
+    """Σ over leading critic axes of weighted-mean l(prediction − target); prediction (..., B),
+    target and weight (B,); l = Huber (δ = 1) or ½·squared error."""
+    error = prediction - jax.lax.stop_gradient(target)
+    per_item = optax.huber_loss(error) if kind == "huber" else 0.5 * error ** 2
+    per_item = per_item.reshape((-1,) + target.shape)
+    return sum(weighted_mean(loss_i, weight) for loss_i in per_item)
+
+
+def adam_step(params: Any, opt_state: Any, grads: Any, learning_rate: float) -> tuple[Any, Any]:
+    """One Adam update (the optimiser is rebuilt from its static learning rate)."""
+    updates, opt_state = optax.adam(learning_rate).update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
+def select(condition: jax.Array, on_true: Any, on_false: Any) -> Any:
+    """Leaf-wise ``where(condition, on_true, on_false)`` over two pytrees of the same structure."""
+    return jax.tree.map(lambda a, b: jnp.where(condition, a, b), on_true, on_false)
