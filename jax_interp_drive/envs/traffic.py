@@ -28,6 +28,8 @@ signals (when the road has any).
 
 from __future__ import annotations
 
+import collections
+
 import numpy as np
 from highway_env import utils
 from highway_env.road.lane import AbstractLane, CircularLane, SineLane, StraightLane
@@ -699,12 +701,13 @@ class Traffic:
         self.signals: town_lib.SignalPlan | None = None
         self.rng: np.random.Generator | None = None
         self.time = 0.0
-        self.npc_crashes = 0
+        self.removed: collections.Counter = collections.Counter()
 
     # --- episode ---------------------------------------------------------------------------
     def reset(self, rng: np.random.Generator) -> RegulatedRoad:
         """A new empty road (add the ego, then call :meth:`populate`)."""
-        self.rng, self.time, self.npc_crashes, self.ego = rng, 0.0, 0, None
+        self.rng, self.time, self.ego = rng, 0.0, None
+        self.removed = collections.Counter()  # NPCs removed this episode, by reason
         self.road = self.road_cls(network=self.town.network, np_random=rng)
         if self.traffic_lights:
             self.signals = town_lib.SignalPlan(
@@ -719,6 +722,11 @@ class Traffic:
         """Spawns NPCs up to ``num_vehicles`` (as many as fit in ``tries`` attempts each)."""
         for _ in range(self.num_vehicles - self.npc_count):
             self.spawn_npc(tries)
+
+    @property
+    def npc_crashes(self) -> int:
+        """NPCs removed this episode because they crashed."""
+        return self.removed["crashed"]
 
     @property
     def npc_count(self) -> int:
@@ -789,31 +797,31 @@ class Traffic:
         return vehicle
 
     # --- removal -------------------------------------------------------------------------------
+    def _removal(self, v: Vehicle) -> str | None:
+        """Why NPC ``v`` must go (``crashed``, ``exited``, ``lost``, ``stuck``), or ``None``."""
+        if v.crashed:
+            return "crashed"
+        s, r = v.lane.local_coordinates(v.position)
+        if v.lane_index[1] in self.town.sinks and s >= v.lane.length - v.LENGTH:
+            return "exited"
+        if abs(r) > town_lib.LANE_WIDTH:
+            return "lost"
+        states, k = self.stop_states, self.town.stop_lane_ids.get(v.lane_index)
+        waiting = states is not None and k is not None and states[k] != town_lib.GREEN
+        v.stuck_time = v.stuck_time + self.dt if v.speed < self.STUCK_SPEED and not waiting else 0.0
+        return "stuck" if v.stuck_time > self.STUCK_S else None
+
     def _maintain(self) -> int:
-        crashed = 0
+        crashes = self.npc_crashes
         kept = []
-        states, stop_ids = self.stop_states, self.town.stop_lane_ids
         for v in self.road.vehicles:
-            if v is self.ego:
-                kept.append(v)
+            reason = None if v is self.ego else self._removal(v)
+            if reason is not None:
+                self.removed[reason] += 1
                 continue
-            if v.crashed:
-                crashed += 1
-                continue
-            s, r = v.lane.local_coordinates(v.position)
-            if v.lane_index[1] in self.town.sinks and s >= v.lane.length - v.LENGTH:
-                continue  # left the town
-            if abs(r) > town_lib.LANE_WIDTH:
-                continue  # lost
-            k = stop_ids.get(v.lane_index)
-            waiting = states is not None and k is not None and states[k] != town_lib.GREEN
-            v.stuck_time = v.stuck_time + self.dt if v.speed < self.STUCK_SPEED and not waiting else 0.0
-            if v.stuck_time > self.STUCK_S:
-                continue
-            if v.route is not None and len(v.route) < self.ROUTE_AHEAD and v.route[-1][1] not in self.town.sinks:
+            if v is not self.ego and len(v.route) < self.ROUTE_AHEAD and v.route[-1][1] not in self.town.sinks:
                 v.route.extend(self.random_route(v.route[-1][1], 8))
             kept.append(v)
         self.road.vehicles = kept
-        self.npc_crashes += crashed
         self.populate()
-        return crashed
+        return self.npc_crashes - crashes
