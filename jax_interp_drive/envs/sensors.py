@@ -21,12 +21,16 @@ Images (uint8 RGB, ``(S, S, 3)``):
   * ``birdeye``: off-road black, drivable area grey, lane markings white (striped or continuous
     per highway-env line type), the route as a thick blue polyline, stop lines coloured by signal
     state, other vehicles' boxes green with fading history frames (older = darker), ego box red.
-  * ``lidar``: a 2-D ray cast from the ego over an obstacle raster (off-road = kerb/buildings, and
-    vehicle boxes). Red channel: ground returns of the lower beams (rings), green channel: first
-    obstacle hit per ray, blue channel: the route.
-  * ``camera``: a pinhole camera on the ego looking forward: the ground (road, markings, stop
-    lines, grass) through a ground-plane homography of the label map, sky above the horizon,
-    vehicles as shaded 3-D boxes drawn far-to-near.
+  * ``lidar``: ``lidar_rays`` rays cast from the ego over an obstacle raster (off-road counts as
+    kerb/buildings, plus the vehicle boxes): one ``cv2.remap`` through a precomputed table of
+    ray samples, first hit by ``argmax``. Green channel: the first obstacle hit of each ray;
+    red channel: ground returns, where the downward beams of a ``lidar_channels``-beam sensor at
+    ``lidar_height_m`` meet the ground (rings) before that hit; blue channel: the route.
+    Obstacles are treated as taller than the sensor (no beam passes over a car).
+  * ``camera``: a pinhole camera on the ego looking forward: the ground (road, painted lines,
+    stop lines, grass) through one ``cv2.warpPerspective`` of the label map (the ground-plane
+    homography composed with the map transform), sky above the horizon, vehicles as shaded 3-D
+    boxes (back faces culled, clipped at the near plane) drawn far-to-near.
 """
 
 from __future__ import annotations
@@ -312,6 +316,38 @@ def _as_array(value, name: str, shape: tuple) -> np.ndarray:
     return array
 
 
+def _checked_inputs(ego, others, route, stop_lines, stop_states):
+    """``SensorRig.render``'s arguments as float arrays, with shapes and values checked."""
+
+    def rows(value, name, shape):  # an empty list or array of any shape is accepted as 0 rows
+        return _as_array(np.reshape(value, (-1, *shape[1:])) if np.size(value) == 0 else value,
+                         name, shape)
+
+    ego = _as_array(ego, "ego", (5,))
+    others = rows(others, "others", (-1, 5))
+    route = rows(route, "route", (-1, 2))
+    for name, boxes in (("ego", ego[None]), ("others", others)):
+        if np.any(boxes[:, 3:] <= 0):
+            raise ValueError(f"{name} length and width must be positive")
+    if (stop_lines is None) != (stop_states is None):
+        raise ValueError("stop_lines and stop_states must be given together")
+    if stop_lines is None:
+        stop_lines, stop_states = np.zeros((0, 2, 2)), np.zeros((0,), np.int8)
+    stop_lines = rows(stop_lines, "stop_lines", (-1, 2, 2))
+    stop_states = np.asarray(stop_states)
+    if stop_states.shape != (len(stop_lines),):
+        raise ValueError(
+            f"stop_states must have shape ({len(stop_lines)},) to match stop_lines, "
+            f"got {stop_states.shape}"
+        )
+    if stop_states.size and (
+        not np.issubdtype(stop_states.dtype, np.integer)
+        or stop_states.min() < 0 or stop_states.max() > 2
+    ):
+        raise ValueError(f"stop_states must be integers in {{0, 1, 2}}, got {stop_states}")
+    return ego, others, route, stop_lines, stop_states
+
+
 # ----------------------------------------------------------------------------- the rig
 
 
@@ -341,6 +377,8 @@ class SensorRig:
             (LABEL_MARKING_MARGIN, BIRDEYE_MARKING_RGB, CAMERA_ROAD_RGB),
         ):
             self._birdeye_palette[label, 0], self._camera_palette[label, 0] = bird, cam
+        self._world_from_map = np.linalg.inv(self.world_map.map_from_world())  # (3, 3)
+        self._canvas_from_ego_fine = self._canvas_from_ego()  # (3, 3)
         self._init_lidar_tables()
         self._init_camera()
 
@@ -434,37 +472,13 @@ class SensorRig:
         Returns:
           {"camera", "lidar", "birdeye"}: uint8 (S, S, 3) RGB images.
         """
-        ego = _as_array(ego, "ego", (5,))
-        others = _as_array(np.reshape(others, (-1, 5)) if np.size(others) == 0 else others,
-                           "others", (-1, 5))
-        route = _as_array(np.reshape(route, (-1, 2)) if np.size(route) == 0 else route,
-                          "route", (-1, 2))
-        for name, boxes in (("ego", ego[None]), ("others", others)):
-            if np.any(boxes[:, 3:] <= 0):
-                raise ValueError(f"{name} length and width must be positive")
-        if (stop_lines is None) != (stop_states is None):
-            raise ValueError("stop_lines and stop_states must be given together")
-        if stop_lines is None:
-            stop_lines, stop_states = np.zeros((0, 2, 2)), np.zeros((0,), np.int8)
-        stop_lines = _as_array(
-            np.reshape(stop_lines, (-1, 2, 2)) if np.size(stop_lines) == 0 else stop_lines,
-            "stop_lines", (-1, 2, 2),
+        ego, others, route, stop_lines, stop_states = _checked_inputs(
+            ego, others, route, stop_lines, stop_states
         )
-        stop_states = np.asarray(stop_states)
-        if stop_states.shape != (len(stop_lines),):
-            raise ValueError(
-                f"stop_states must have shape ({len(stop_lines)},) to match stop_lines, "
-                f"got {stop_states.shape}"
-            )
-        if stop_states.size and (
-            not np.issubdtype(stop_states.dtype, np.integer) or not np.isin(stop_states, (0, 1, 2)).all()
-        ):
-            raise ValueError(f"stop_states must be integers in {{0, 1, 2}}, got {stop_states}")
-
-        canvas_from_world = self._canvas_from_ego() @ _ego_from_world(ego)  # (3, 3)
+        canvas_from_world = self._canvas_from_ego_fine @ _ego_from_world(ego)  # (3, 3)
         labels = cv2.warpAffine(
             self.world_map.labels,
-            (canvas_from_world @ np.linalg.inv(self.world_map.map_from_world()))[:2],
+            (canvas_from_world @ self._world_from_map)[:2],
             (self.fine_size, self.fine_size), flags=cv2.INTER_NEAREST,
             borderMode=cv2.BORDER_CONSTANT, borderValue=LABEL_OFFROAD,
         )  # (Sf, Sf) uint8
@@ -524,7 +538,7 @@ class SensorRig:
             cv2.fillConvexPoly(obstacles, polygon, 1, cv2.LINE_8, _FIXED_SHIFT)
         hits = cv2.remap(obstacles, self._ray_map, None, cv2.INTER_NEAREST,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)  # (R, L) uint8
-        first = np.argmax(hits, axis=1)  # (R,)
+        first = np.argmax(hits.view(bool), axis=1)  # (R,) first obstacle sample (bool: faster)
         rays = np.arange(len(first))
         did_hit = hits[rays, first] > 0
         hit_distance = np.where(did_hit, self._ray_distance[first], np.inf)  # (R,)
@@ -543,9 +557,7 @@ class SensorRig:
         c = self.config
         ground_from_world = _ego_from_world(ego)  # camera-ground frame: (u - camera_forward_m, v)
         ground_from_world[0, 2] -= c.camera_forward_m
-        homography = (
-            self._cam_from_ground @ ground_from_world @ np.linalg.inv(self.world_map.map_from_world())
-        )
+        homography = self._cam_from_ground @ ground_from_world @ self._world_from_map
         labels = cv2.warpPerspective(
             self.world_map.labels, homography, (self.fine_size, self.fine_size),
             flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=LABEL_OFFROAD,
@@ -574,6 +586,14 @@ class SensorRig:
         others = others[np.hypot(others[:, 0] - ego[0], others[:, 1] - ego[1])
                         <= c.camera_max_distance_m]
         corners = _box_corners(others) @ to_ground[:, :2].T + to_ground[:, 2]  # (n, 4, 2) (u', v)
+        corners = corners[np.any(corners[:, :, 0] > 0.0, axis=1)]  # not wholly behind the camera
+        if len(corners):
+            self._draw_camera_boxes(canvas, corners)
+        return cv2.resize(canvas, (self.size, self.size), interpolation=cv2.INTER_AREA)
+
+    def _draw_camera_boxes(self, canvas: np.ndarray, corners: np.ndarray) -> None:
+        """Draws vehicle boxes, ground corners (n, 4, 2) in the camera-ground frame, far to near."""
+        c = self.config
         points = np.zeros((len(corners), 8, 3))  # bottom corners, then top ones (u', v, w)
         points[:, :4, :2] = points[:, 4:, :2] = corners
         points[:, 4:, 2] = c.vehicle_height_m
@@ -585,7 +605,7 @@ class SensorRig:
         off_image = in_front.all(1) & ((cols < -1).all(1) | (cols > self.fine_size).all(1))
         drawn = in_front.any(1) & ~off_image  # (n,)
         centres = corners.mean(axis=1)  # (n, 2)
-        middles = (corners + np.roll(corners, -1, axis=1)) / 2  # (n, 4, 2) side-face centres
+        middles = (corners + corners[:, [1, 2, 3, 0]]) / 2  # (n, 4, 2) side-face centres
         facing = np.einsum("nkd,nkd->nk", -middles, middles - centres[:, None]) > 0  # (n, 4)
         facing = np.concatenate(
             [facing, np.full((len(corners), 1), c.camera_height_m > c.vehicle_height_m)], 1
@@ -602,7 +622,6 @@ class SensorRig:
                 elif partial[n][face]:
                     self._fill_camera_polygon(canvas, camera[n, _BOX_FACES[face]],
                                               _BOX_FACE_RGB[face])
-        return cv2.resize(canvas, (self.size, self.size), interpolation=cv2.INTER_AREA)
 
     def _to_camera(self, ground_points: np.ndarray) -> np.ndarray:
         """(..., 3) camera-ground (u', v, height) -> (..., 3) camera (x right, y down, z depth)."""
