@@ -100,7 +100,9 @@ def _worker(spec):
 def _run(spec):
     env = {**os.environ, **dict.fromkeys(THREAD_VARS, "1")}
     out = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], env=env,
-                         capture_output=True, text=True, check=True)
+                         capture_output=True, text=True)
+    if out.returncode:
+        raise RuntimeError(f"benchmark worker {spec} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 

@@ -7,17 +7,21 @@ subclasses here remove them without changing a single trajectory:
   lists only the lanes that can be the closest one for a point in it (a provable bound, below),
   the distances to those are computed vectorised, and the stock per-lane computation runs only
   to break near-ties, so the answer is always the stock one.
-- :class:`FastRegulatedRoad` predicts each vehicle's trajectory once per regulation step instead
-  of twice per pair of vehicles, and runs highway-env's own conflict test only on the pairs that
-  come within a vehicle length of each other at some predicted time (a vectorised pre-filter).
-- Its ``neighbour_vehicles`` projects all vehicles onto the lane at once and runs the stock
-  on-lane test only on those that may be on it; its collision step runs the stock collision test
-  only on pairs within the stock test's own bounding-circle distance.
+- :class:`FastRegulatedRoad` predicts every vehicle's route-following trajectory once per
+  regulation step, vectorised (stock: twice per pair of vehicles), and decides highway-env's
+  conflict test (centres within a length, then ``rotated_rectangles_intersect``) for all pairs
+  and times at once; the stock test, on the stock predictions, runs only for a pair whose outcome
+  is within ``1e-6`` of flipping.
+- Its ``neighbour_vehicles`` uses a table, built once per ``act`` phase, of which vehicles may be
+  on which lane (vectorised on-lane test over the lane-index cells), so a query visits only those
+  vehicles; its collision step runs the stock collision test only on pairs that the vectorised
+  bounding-circle and separating-axis tests cannot rule out.
 - :class:`EgoVehicle` predicts its constant-steering trajectory without the stock ``deepcopy`` of
   the vehicle (which copies the whole road with it), integrating the same model on its state.
+- :class:`NPCVehicle`'s two controllers use ``min``/``max`` instead of ``np.clip`` on scalars.
 
-Every pre-filter keeps a pair or a lane whenever the vectorised figure is within ``1e-6`` of the
-stock threshold, and the stock scalar test decides; lane assignment is deferred to one batched
+Every vectorised pre-filter keeps a case whenever its figure is within ``1e-6`` of the stock
+threshold, and the stock scalar code decides it; lane assignment is deferred to one batched
 query after all vehicles have moved (nothing reads it in between). ``tests/test_traffic.py``
 checks that trajectories are bit-identical to the stock classes.
 
