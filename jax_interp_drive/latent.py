@@ -1,0 +1,243 @@
+"""The sequential latent model (SLAC two-level): posterior filtering, prior rollout, ELBO.
+
+Latent z = concat(z1, z2). Generative model: p(z1_1) = N(0, I); p(z2_1 | z1_1);
+p(z1_{t+1} | z2_t, a_{t+1}); p(z2_{t+1} | z1_{t+1}, z2_t, a_{t+1}); p(x_t | z_t) per
+reconstructed image. Inference: q(z1_1 | f_1); q(z1_{t+1} | f_{t+1}, z2_t, a_{t+1}); q(z2) is
+p(z2)'s network, so KL2 = 0. With the step convention (CONTRIBUTING.md), ``action[t]`` is the
+action that led to step ``t``, i.e. the one used for the transition into ``t``.
+
+Everything here is a pure function of ``(params, config, arrays, key)``, usable inside a caller's
+own ``jit``/``grad``/``vmap``. Time is unrolled with ``jax.lax.scan``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from jax_interp_drive.networks import Decoder64, Encoder64, GaussianHead, compute_dtype
+
+SENSORS = ("camera", "lidar", "birdeye")
+IMAGE_CHANNELS = 3  # every reconstructed image is (S, S, 3)
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """The paper's latent-model settings (proposed variant)."""
+    return ml_collections.ConfigDict(dict(
+        inputs=("camera", "lidar"),
+        reconstruct=("camera", "lidar", "birdeye"),
+        image_size=64,
+        z1_dim=32,
+        z2_dim=256,
+        feature_dim=256,
+        hidden_dim=256,
+        likelihood_std=float(np.sqrt(0.1)),
+        compute_dtype="float32",
+    ))
+
+
+def check_config(config: ml_collections.ConfigDict) -> None:
+    """Raises ValueError naming a bad ``inputs``/``reconstruct`` entry or dtype."""
+    for field in ("inputs", "reconstruct"):
+        names = tuple(config[field])
+        if not names:
+            raise ValueError(f"config.{field} must name at least one of {SENSORS}")
+        unknown = [name for name in names if name not in SENSORS]
+        if unknown:
+            raise ValueError(f"config.{field} has unknown image names {unknown}; known: {SENSORS}")
+    compute_dtype(config.compute_dtype)
+
+
+class Modules(NamedTuple):
+    """The Linen modules of the latent model (stateless; params live in a separate dict)."""
+
+    encoder: Encoder64
+    decoder: Decoder64
+    z1_post_first: GaussianHead  # q(z1_1 | f_1)
+    z1_post: GaussianHead  # q(z1_{t+1} | f_{t+1}, z2_t, a)
+    z1_prior: GaussianHead  # p(z1_{t+1} | z2_t, a)
+    z2_first: GaussianHead  # p(z2_1 | z1_1) = q(z2_1 | ·)
+    z2_prior: GaussianHead  # p(z2_{t+1} | z1_{t+1}, z2_t, a) = q(z2_{t+1} | ·)
+
+
+def modules(config: ml_collections.ConfigDict) -> Modules:
+    """Builds the modules for ``config`` (cheap: Linen modules are dataclasses)."""
+    dtype = compute_dtype(config.compute_dtype)
+    z1_head = GaussianHead(config.z1_dim, config.hidden_dim, dtype)
+    z2_head = GaussianHead(config.z2_dim, config.hidden_dim, dtype)
+    return Modules(
+        encoder=Encoder64(config.image_size, config.feature_dim, dtype),
+        decoder=Decoder64(config.image_size, IMAGE_CHANNELS, dtype),
+        z1_post_first=z1_head, z1_post=z1_head, z1_prior=z1_head, z2_first=z2_head, z2_prior=z2_head,
+    )
+
+
+def latent_dim(config: ml_collections.ConfigDict) -> int:
+    return config.z1_dim + config.z2_dim
+
+
+def init_params(key: jax.Array, config: ml_collections.ConfigDict,
+                observation_spec: Mapping[str, tuple[int, int, int]], action_dim: int) -> dict:
+    """Initial parameters: {"encoders": {name}, "decoders": {name}, and the five Gaussian heads}."""
+    check_config(config)
+    m = modules(config)
+    keys = iter(jax.random.split(key, 5 + len(config.inputs) + len(config.reconstruct)))
+    z1, z2 = jnp.zeros((1, config.z1_dim)), jnp.zeros((1, config.z2_dim))
+    feature, action = jnp.zeros((1, config.feature_dim)), jnp.zeros((1, action_dim))
+    params = {
+        "encoders": {name: m.encoder.init(next(keys), jnp.zeros((1,) + tuple(observation_spec[name]), jnp.uint8))
+                     for name in config.inputs},
+        "decoders": {name: m.decoder.init(next(keys), jnp.zeros((1, latent_dim(config))))
+                     for name in config.reconstruct},
+        "z1_post_first": m.z1_post_first.init(next(keys), feature),
+        "z1_post": m.z1_post.init(next(keys), jnp.concatenate([feature, z2, action], -1)),
+        "z1_prior": m.z1_prior.init(next(keys), jnp.concatenate([z2, action], -1)),
+        "z2_first": m.z2_first.init(next(keys), z1),
+        "z2_prior": m.z2_prior.init(next(keys), jnp.concatenate([z1, z2, action], -1)),
+    }
+    return params
+
+
+def encode(params: dict, config: ml_collections.ConfigDict, observation: Mapping[str, jax.Array]) -> jax.Array:
+    """Σ over ``config.inputs`` of the per-sensor features: uint8 (..., S, S, C) -> (..., feature_dim)."""
+    encoder = modules(config).encoder
+    return sum(encoder.apply(params["encoders"][name], observation[name]) for name in config.inputs)
+
+
+def decode(params: dict, config: ml_collections.ConfigDict, latent: jax.Array) -> dict[str, jax.Array]:
+    """Latent (..., z) -> {name: image mean (..., S, S, 3) float32} for ``config.reconstruct``."""
+    decoder = modules(config).decoder
+    return {name: decoder.apply(params["decoders"][name], latent) for name in config.reconstruct}
+
+
+def kl_diag_normal(mean_q: jax.Array, std_q: jax.Array, mean_p: jax.Array, std_p: jax.Array) -> jax.Array:
+    """KL(N(mean_q, std_q²) ‖ N(mean_p, std_p²)) summed over the last axis -> (...)."""
+    var_ratio = (std_q / std_p) ** 2
+    return 0.5 * jnp.sum(var_ratio + ((mean_q - mean_p) / std_p) ** 2 - 1.0 - jnp.log(var_ratio), axis=-1)
+
+
+def normal_log_likelihood(x: jax.Array, loc: jax.Array, std: float) -> jax.Array:
+    """Σ over (H, W, C) of log N(x; loc, std²): images (..., H, W, C) -> (...)."""
+    log_density = -0.5 * ((x - loc) / std) ** 2 - np.log(std) - 0.5 * np.log(2.0 * np.pi)
+    return jnp.sum(log_density, axis=(-3, -2, -1))
+
+
+def filter_step(params: dict, config: ml_collections.ConfigDict, prev_latent: jax.Array, action: jax.Array,
+                feature: jax.Array, is_first: jax.Array, key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """One posterior step, broadcasting over leading axes.
+
+    prev_latent (..., z) (ignored where is_first), action (..., A) (the action into this step),
+    feature (..., F), is_first (...) bool. Returns the sampled latent (..., z) and z1's posterior
+    and prior parameters {"post_mean", "post_std", "prior_mean", "prior_std"} each (..., z1).
+    """
+    m = modules(config)
+    z2_prev = prev_latent[..., config.z1_dim:]  # (..., z2)
+    first = jnp.asarray(is_first, bool)[..., None]  # (..., 1)
+    key_z1, key_z2 = jax.random.split(key)
+
+    post_mean_first, post_std_first = m.z1_post_first.apply(params["z1_post_first"], feature)
+    post_mean_next, post_std_next = m.z1_post.apply(
+        params["z1_post"], jnp.concatenate([feature, z2_prev, action], -1))
+    prior_mean_next, prior_std_next = m.z1_prior.apply(params["z1_prior"], jnp.concatenate([z2_prev, action], -1))
+    post_mean = jnp.where(first, post_mean_first, post_mean_next)  # (..., z1)
+    post_std = jnp.where(first, post_std_first, post_std_next)
+    prior_mean = jnp.where(first, 0.0, prior_mean_next)
+    prior_std = jnp.where(first, 1.0, prior_std_next)
+    z1 = post_mean + post_std * jax.random.normal(key_z1, post_mean.shape)
+
+    z2_mean_first, z2_std_first = m.z2_first.apply(params["z2_first"], z1)
+    z2_mean_next, z2_std_next = m.z2_prior.apply(params["z2_prior"], jnp.concatenate([z1, z2_prev, action], -1))
+    z2_mean = jnp.where(first, z2_mean_first, z2_mean_next)  # (..., z2)
+    z2_std = jnp.where(first, z2_std_first, z2_std_next)
+    z2 = z2_mean + z2_std * jax.random.normal(key_z2, z2_mean.shape)
+    stats = dict(post_mean=post_mean, post_std=post_std, prior_mean=prior_mean, prior_std=prior_std)
+    return jnp.concatenate([z1, z2], -1), stats
+
+
+def posterior(params: dict, config: ml_collections.ConfigDict, features: jax.Array, actions: jax.Array,
+              is_first: jax.Array, key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Filters a window: features (B, T, F), actions (B, T, A), is_first (B, T) bool.
+
+    Step 0 of every window is treated as a first step. Returns latents (B, T, z) and the z1
+    statistics of :func:`filter_step`, each (B, T, z1).
+    """
+    batch, steps = features.shape[:2]
+    is_first = jnp.asarray(is_first, bool).at[:, 0].set(True)
+    keys = jax.random.split(key, steps)
+
+    def step(prev_latent, inputs):
+        feature, action, first, step_key = inputs
+        latent, stats = filter_step(params, config, prev_latent, action, feature, first, step_key)
+        return latent, (latent, stats)
+
+    init = jnp.zeros((batch, latent_dim(config)), jnp.float32)
+    time_major = (features.swapaxes(0, 1), actions.swapaxes(0, 1), is_first.swapaxes(0, 1), keys)
+    _, (latents, stats) = jax.lax.scan(step, init, time_major)
+    return latents.swapaxes(0, 1), jax.tree.map(lambda x: x.swapaxes(0, 1), stats)
+
+
+def prior_rollout(params: dict, config: ml_collections.ConfigDict, latent: jax.Array, actions: jax.Array,
+                  key: jax.Array) -> jax.Array:
+    """Open-loop imagination: latent (..., z), actions (..., H, A) -> latents (..., H, z).
+
+    ``actions[..., h, :]`` leads from latent h−1 (h = 0: the given latent) to output latent h.
+    """
+    m = modules(config)
+    horizon = actions.shape[-2]
+    keys = jax.random.split(key, horizon)
+
+    def step(prev_latent, inputs):
+        action, step_key = inputs
+        key_z1, key_z2 = jax.random.split(step_key)
+        z2_prev = prev_latent[..., config.z1_dim:]
+        z1_mean, z1_std = m.z1_prior.apply(params["z1_prior"], jnp.concatenate([z2_prev, action], -1))
+        z1 = z1_mean + z1_std * jax.random.normal(key_z1, z1_mean.shape)
+        z2_mean, z2_std = m.z2_prior.apply(params["z2_prior"], jnp.concatenate([z1, z2_prev, action], -1))
+        z2 = z2_mean + z2_std * jax.random.normal(key_z2, z2_mean.shape)
+        latent = jnp.concatenate([z1, z2], -1)
+        return latent, latent
+
+    _, latents = jax.lax.scan(step, latent, (jnp.moveaxis(actions, -2, 0), keys))  # (H, ..., z)
+    return jnp.moveaxis(latents, 0, -2)
+
+
+def elbo_terms(params: dict, config: ml_collections.ConfigDict, batch: Mapping[str, jax.Array],
+               key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array], jax.Array]:
+    """Like :func:`elbo`, also returning the posterior latent samples (B, T, z)."""
+    features = encode(params, config, batch)  # (B, T, F)
+    latents, stats = posterior(params, config, features, batch["action"], batch["is_first"], key)
+    kl1 = kl_diag_normal(stats["post_mean"], stats["post_std"], stats["prior_mean"], stats["prior_std"])  # (B, T)
+    decoded = decode(params, config, latents)  # name -> (B, T, S, S, 3)
+    metrics = {}
+    log_likelihood = jnp.zeros_like(kl1)  # (B, T)
+    for name, mean in decoded.items():
+        target = batch[name].astype(jnp.float32) / 255.0  # (B, T, S, S, 3)
+        image_ll = normal_log_likelihood(target, mean, config.likelihood_std)  # (B, T)
+        log_likelihood = log_likelihood + image_ll
+        metrics[f"model/log_likelihood/{name}"] = jnp.mean(jnp.sum(image_ll, axis=1))
+        metrics[f"model/mse/{name}"] = jnp.mean((mean - target) ** 2)
+        metrics[f"model/mae/{name}"] = jnp.mean(jnp.abs(mean - target))
+    elbo_value = jnp.mean(jnp.sum(log_likelihood - kl1, axis=1))
+    metrics["model/kl1"] = jnp.mean(jnp.sum(kl1, axis=1))
+    metrics["model/kl2"] = jnp.zeros((), jnp.float32)  # q(z2) is p(z2)'s network
+    metrics["model/elbo"] = elbo_value
+    metrics["model/loss"] = -elbo_value
+    return -elbo_value, metrics, latents
+
+
+def elbo(params: dict, config: ml_collections.ConfigDict, batch: Mapping[str, jax.Array],
+         key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Model loss −mean_B Σ_t [Σ_images log N(x | decoded, std) − KL1_t − KL2_t] and its metrics.
+
+    batch: images uint8 (B, T, S, S, C) for ``config.inputs``/``reconstruct``, ``action``
+    (B, T, A), ``is_first`` (B, T). Metrics (f32 scalars): model/loss, model/elbo, model/kl1,
+    model/kl2 (= 0), and per image model/log_likelihood/{name}, model/mse/{name}, model/mae/{name}.
+    """
+    loss, metrics, _ = elbo_terms(params, config, batch, key)
+    return loss, metrics
+

@@ -1,0 +1,173 @@
+"""Latent model: KL and likelihood against hand values, posterior first-step handling, ELBO, overfit."""
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import pytest
+
+from jax_interp_drive import latent
+from jax_interp_drive.config import merge_config
+
+SIZE, B, T, A = 16, 3, 5, 2
+TINY = dict(image_size=SIZE, z1_dim=4, z2_dim=6, feature_dim=8, hidden_dim=16)
+SPEC = {name: (SIZE, SIZE, 3) for name in latent.SENSORS}
+
+
+def tiny_config(**overrides) -> ml_collections.ConfigDict:
+    return merge_config(latent.default_config(), {**TINY, **overrides})
+
+
+def random_batch(seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    batch = {name: rng.integers(0, 256, (B, T, SIZE, SIZE, 3), dtype=np.uint8) for name in latent.SENSORS}
+    batch["action"] = rng.uniform(-1, 1, (B, T, A)).astype(np.float32)
+    batch["is_first"] = np.zeros((B, T), bool)
+    return batch
+
+
+@pytest.fixture(scope="module")
+def setup():
+    """Tiny config, params and jitted closures (one compilation each for the whole module)."""
+    config = tiny_config()
+    params = latent.init_params(jax.random.PRNGKey(0), config, SPEC, A)
+    jitted = dict(
+        elbo_and_grad=jax.jit(lambda p, batch, key: jax.value_and_grad(latent.elbo, has_aux=True)(
+            p, config, batch, key)),
+        posterior=jax.jit(lambda p, feats, actions, is_first, key: latent.posterior(
+            p, config, feats, actions, is_first, key)),
+        encode=jax.jit(lambda p, batch: latent.encode(p, config, batch)),
+    )
+    return config, params, jitted
+
+
+def test_kl_matches_hand_computation_and_is_nonnegative():
+    # KL(N(1, 0.5²) ‖ N(0, 1)) = log(1/0.5) + (0.25 + 1)/2 − 1/2
+    kl = latent.kl_diag_normal(jnp.array([1.0]), jnp.array([0.5]), jnp.array([0.0]), jnp.array([1.0]))
+    np.testing.assert_allclose(kl, np.log(2.0) + 0.625 - 0.5, rtol=1e-6)
+    # Two dims sum; KL(N(0, 2²) ‖ N(1, 1)) = −log 2 + (4 + 1)/2 − 1/2
+    kl2 = latent.kl_diag_normal(jnp.array([1.0, 0.0]), jnp.array([0.5, 2.0]), jnp.array([0.0, 1.0]),
+                                jnp.array([1.0, 1.0]))
+    np.testing.assert_allclose(kl2, np.log(2.0) + 0.125 - np.log(2.0) + 2.0, rtol=1e-6)
+    keys = jax.random.split(jax.random.PRNGKey(1), 4)
+    mean_q, mean_p = jax.random.normal(keys[0], (100, 7)), jax.random.normal(keys[1], (100, 7))
+    std_q, std_p = jnp.exp(jax.random.normal(keys[2], (100, 7))), jnp.exp(jax.random.normal(keys[3], (100, 7)))
+    assert bool(jnp.all(latent.kl_diag_normal(mean_q, std_q, mean_p, std_p) >= 0))
+    np.testing.assert_allclose(latent.kl_diag_normal(mean_q, std_q, mean_q, std_q), 0.0, atol=1e-5)
+
+
+def test_normal_log_likelihood_matches_hand_computation():
+    x, loc = jnp.zeros((2, 1, 2, 1)), jnp.ones((2, 1, 2, 1))
+    per_pixel = -0.5 * (1.0 / 2.0) ** 2 - np.log(2.0) - 0.5 * np.log(2 * np.pi)
+    np.testing.assert_allclose(latent.normal_log_likelihood(x, loc, 2.0), [2 * per_pixel] * 2, rtol=1e-6)
+
+
+def test_params_follow_config_variants():
+    for inputs, reconstruct in [(("camera", "lidar"), ("camera", "lidar", "birdeye")),
+                                (("camera", "lidar"), ("camera", "lidar")), (("birdeye",), ("birdeye",))]:
+        config = tiny_config(inputs=inputs, reconstruct=reconstruct)
+        params = latent.init_params(jax.random.PRNGKey(0), config, SPEC, A)
+        assert set(params["encoders"]) == set(inputs) and set(params["decoders"]) == set(reconstruct)
+    with pytest.raises(ValueError, match="radar"):
+        latent.init_params(jax.random.PRNGKey(0), tiny_config(inputs=("radar",)), SPEC, A)
+
+
+def test_posterior_shapes_and_first_step_priors(setup):
+    _, params, jitted = setup
+    batch = random_batch()
+    features = jitted["encode"](params, batch)
+    assert features.shape == (B, T, 8)
+    latents, stats = jitted["posterior"](params, features, batch["action"], batch["is_first"], jax.random.PRNGKey(1))
+    assert latents.shape == (B, T, 10) and latents.dtype == jnp.float32
+    assert stats["prior_mean"].shape == (B, T, 4)
+    # Step 0 of every window uses p(z1_1) = N(0, I); later steps the learned transition prior.
+    np.testing.assert_array_equal(stats["prior_mean"][:, 0], 0.0)
+    np.testing.assert_array_equal(stats["prior_std"][:, 0], 1.0)
+    assert not np.allclose(stats["prior_std"][:, 1], 1.0)
+
+
+def test_episode_start_inside_window_cuts_the_past(setup):
+    """With is_first[t], latents from t on do not depend on anything before t."""
+    _, params, jitted = setup
+    batch = random_batch()
+    features = jitted["encode"](params, batch)
+    perturbed = features.at[:, :2].add(5.0)  # change the steps before t = 2
+
+    def run(feats, is_first):
+        return jitted["posterior"](params, feats, batch["action"], is_first, jax.random.PRNGKey(2))
+
+    start = np.zeros((B, T), bool)
+    start[:, 2] = True
+    base, base_stats = run(features, start)
+    changed, _ = run(perturbed, start)
+    np.testing.assert_allclose(base[:, 2:], changed[:, 2:], atol=1e-6)
+    assert not np.allclose(base[:, :2], changed[:, :2])
+    np.testing.assert_array_equal(base_stats["prior_std"][:, 2], 1.0)
+    # Without the flag the perturbation propagates into later steps.
+    no_start_base, _ = run(features, np.zeros((B, T), bool))
+    no_start_changed, _ = run(perturbed, np.zeros((B, T), bool))
+    assert not np.allclose(no_start_base[:, 2:], no_start_changed[:, 2:])
+    # Steps before the flag are identical to the run without it (the flag acts exactly at t = 2).
+    np.testing.assert_allclose(base[:, :2], no_start_base[:, :2], atol=1e-6)
+
+
+def test_elbo_terms_and_gradients(setup):
+    _, params, jitted = setup
+    (loss, metrics), grads = jitted["elbo_and_grad"](params, random_batch(), jax.random.PRNGKey(3))
+    assert loss.shape == () and bool(jnp.isfinite(loss))
+    assert float(metrics["model/kl2"]) == 0.0 and float(metrics["model/kl1"]) >= 0.0
+    log_likelihood = sum(metrics[f"model/log_likelihood/{name}"] for name in latent.SENSORS)
+    np.testing.assert_allclose(metrics["model/elbo"], log_likelihood - metrics["model/kl1"], rtol=1e-5)
+    np.testing.assert_allclose(loss, -metrics["model/elbo"], rtol=1e-6)
+    for name in latent.SENSORS:
+        assert 0.0 < float(metrics[f"model/mse/{name}"]) and 0.0 < float(metrics[f"model/mae/{name}"])
+    # Every part of the model gets a gradient: encoders, decoders and all five heads.
+    for group, tree in grads.items():
+        norm = optax.global_norm(tree)
+        assert float(norm) > 0.0, f"no gradient reaches {group}"
+    assert set(grads) == {"encoders", "decoders", "z1_post_first", "z1_post", "z1_prior", "z2_first", "z2_prior"}
+
+
+def test_elbo_is_deterministic_under_a_key(setup):
+    _, params, jitted = setup
+    batch = random_batch()
+    loss = lambda seed: float(jitted["elbo_and_grad"](params, batch, jax.random.PRNGKey(seed))[0][0])
+    assert loss(4) == loss(4) != loss(5)
+
+
+def test_prior_rollout_and_decode_shapes(setup):
+    config, params, _ = setup
+    start = jnp.zeros((3, 10))
+    actions = jnp.ones((3, 7, A))
+    rollout = latent.prior_rollout(params, config, start, actions, jax.random.PRNGKey(6))
+    assert rollout.shape == (3, 7, 10)
+    assert not np.allclose(rollout[:, 0], rollout[:, 1])
+    images = latent.decode(params, config, rollout)
+    assert {name: image.shape for name, image in images.items()} == {n: (3, 7, SIZE, SIZE, 3) for n in latent.SENSORS}
+
+
+def test_overfits_a_fixed_batch():
+    """Adam on one fixed batch: the ELBO improves by a large margin within 60 steps."""
+    config = tiny_config(inputs=("camera",), reconstruct=("camera",))
+    params = latent.init_params(jax.random.PRNGKey(0), config, SPEC, A)
+    batch = random_batch(seed=1)
+    # A learnable image: a bright square whose position depends on the step.
+    images = np.zeros((B, T, SIZE, SIZE, 3), np.uint8)
+    for t in range(T):
+        images[:, t, 2 * t:2 * t + 4, 3:9] = 255
+    batch["camera"] = images
+    optimizer = optax.adam(3e-3)
+
+    @jax.jit
+    def update(params, opt_state, key):
+        (loss, _), grads = jax.value_and_grad(latent.elbo, has_aux=True)(params, config, batch, key)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss
+
+    opt_state = optimizer.init(params)
+    losses = []
+    for step in range(60):
+        params, opt_state, loss = update(params, opt_state, jax.random.PRNGKey(step))
+        losses.append(float(loss))
+    assert np.mean(losses[-5:]) < 0.6 * losses[0], (losses[0], losses[-5:])
