@@ -1,0 +1,172 @@
+"""Agent: one compiled train step, determinism, validation, stop-gradients, acting, learning check."""
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from jax_interp_drive import agent, latent, sac
+
+import toy_task
+
+SIZE, B, M, T1, A = 16, 6, 3, 4, 2
+TINY = dict(image_size=SIZE, z1_dim=4, z2_dim=8, feature_dim=16, hidden_dim=32, sac_batch=B, model_batch=M,
+            seq_len=T1)
+SPEC = {name: (SIZE, SIZE, 3) for name in latent.SENSORS}
+
+
+def make_batch(seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    batch = {name: rng.integers(0, 256, (B, T1, SIZE, SIZE, 3), dtype=np.uint8) for name in latent.SENSORS}
+    batch.update(action=rng.uniform(-1, 1, (B, T1, A)).astype(np.float32),
+                 reward=rng.normal(size=(B, T1)).astype(np.float32),
+                 is_first=np.zeros((B, T1), bool), is_terminal=np.zeros((B, T1), bool),
+                 is_truncated=np.zeros((B, T1), bool))
+    batch["is_first"][1, 2] = True
+    batch["is_first"][2, -1] = True  # no valid last transition in window 2
+    batch["is_terminal"][3, -1] = True
+    return batch
+
+
+def new_state(seed: int = 0) -> agent.AgentState:
+    return agent.init(jax.random.PRNGKey(seed), TINY, SPEC, A)
+
+
+def test_default_config_is_the_paper():
+    config = agent.default_config()
+    assert (config.z1_dim, config.z2_dim, config.sac_batch, config.model_batch, config.seq_len) == (32, 256, 256, 32, 11)
+    assert tuple(config.inputs) == ("camera", "lidar") and "birdeye" in config.reconstruct
+    np.testing.assert_allclose(config.likelihood_std, np.sqrt(0.1))
+
+
+def test_train_step_compiles_once_and_is_deterministic():
+    batch = make_batch()
+    before = agent._train_step_jit._cache_size()
+    state_a, state_b = new_state(), new_state()
+    metrics_a = []
+    for step in range(3):
+        state_a, metrics = agent.train_step(state_a, make_batch(step), jax.random.PRNGKey(step))
+        metrics_a.append(metrics)
+    assert agent._train_step_jit._cache_size() - before <= 1  # at most this config's one compilation
+    assert int(state_a.step) == 3
+    for name, value in metrics_a[-1].items():
+        assert value.shape == () and value.dtype == jnp.float32, name
+    assert float(metrics_a[-1]["loss/finite"]) == 1.0
+    assert 0.0 < float(metrics_a[-1]["sac/valid_fraction"]) < 1.0  # window 2 has weight 0
+    for step in range(3):
+        state_b, metrics = agent.train_step(state_b, make_batch(step), jax.random.PRNGKey(step))
+    assert agent._train_step_jit._cache_size() - before <= 1
+    for name in metrics:
+        assert float(metrics[name]) == float(metrics_a[-1][name]), name
+    jax.tree.map(np.testing.assert_array_equal, state_a.model_params, state_b.model_params)
+    # Every parameter group moved; the target critic moved by Polyak averaging only.
+    fresh = new_state()
+    for group in ("model_params", "actor_params", "critic_params", "target_critic_params"):
+        delta = jax.tree.map(lambda a, b: a - b, getattr(state_a, group), getattr(fresh, group))
+        assert float(optax.global_norm(delta)) > 0.0, group
+    target_delta = optax.global_norm(jax.tree.map(jnp.subtract, state_a.target_critic_params, fresh.critic_params))
+    online_delta = optax.global_norm(jax.tree.map(jnp.subtract, state_a.critic_params, fresh.critic_params))
+    assert float(target_delta) < 0.1 * float(online_delta)
+    del batch
+
+
+def test_sac_transition_flags():
+    batch = make_batch()
+    latents = jnp.arange(B * T1 * 3, dtype=jnp.float32).reshape(B, T1, 3)
+    transition = agent.sac_transition(latents, batch, 0.9)
+    np.testing.assert_array_equal(transition.latent, latents[:, -2])
+    np.testing.assert_array_equal(transition.next_latent, latents[:, -1])
+    np.testing.assert_allclose(transition.discount, [0.9, 0.9, 0.9, 0.0, 0.9, 0.9])
+    np.testing.assert_array_equal(transition.weight, [1, 1, 0, 1, 1, 1])
+    truncated = dict(batch, is_truncated=np.ones((B, T1), bool))  # truncation still bootstraps
+    np.testing.assert_allclose(agent.sac_transition(latents, truncated, 0.9).discount, transition.discount)
+
+
+def test_sac_losses_do_not_reach_the_model():
+    state = new_state()
+    batch = jax.tree.map(jnp.asarray, make_batch())
+    networks = agent._sac_networks(state.config, A)
+
+    def sac_losses(model_params):
+        _, _, latents = latent.elbo_terms(model_params, state.config, batch, jax.random.PRNGKey(0))
+        transition = agent.sac_transition(latents, batch, 0.99)
+        critic, _ = sac.critic_loss(state.critic_params, state.target_critic_params, state.actor_params,
+                                    state.log_alpha, networks, transition, jax.random.PRNGKey(1))
+        actor, _ = sac.actor_loss(state.actor_params, state.critic_params, state.log_alpha, networks,
+                                  transition.latent, transition.weight, jax.random.PRNGKey(2))
+        return critic + actor
+
+    grads = jax.jit(jax.grad(sac_losses))(state.model_params)
+    assert float(optax.global_norm(grads)) == 0.0
+
+
+def test_batch_validation_names_the_problem():
+    state = new_state()
+    batch = make_batch()
+    with pytest.raises(ValueError, match="lidar"):
+        agent.train_step(state, {k: v for k, v in batch.items() if k != "lidar"}, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="camera"):
+        agent.train_step(state, dict(batch, camera=batch["camera"][:, :, :8]), jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="birdeye.*dtype"):
+        agent.train_step(state, dict(batch, birdeye=batch["birdeye"].astype(np.float32)), jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="reward"):
+        agent.train_step(state, dict(batch, reward=batch["reward"][:, :2]), jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="unknown config key"):
+        agent.init(jax.random.PRNGKey(0), {"zdim": 3}, SPEC, A)
+    with pytest.raises(ValueError, match="birdeye"):
+        agent.init(jax.random.PRNGKey(0), TINY, {"camera": (SIZE, SIZE, 3), "lidar": (SIZE, SIZE, 3)}, A)
+    with pytest.raises(ValueError, match="camera"):
+        agent.init(jax.random.PRNGKey(0), TINY, dict(SPEC, camera=(32, 32, 3)), A)
+
+
+def test_act_decode_predict_batched_and_unbatched():
+    space = gym.spaces.Dict({name: gym.spaces.Box(0, 255, (SIZE, SIZE, 3), np.uint8) for name in latent.SENSORS})
+    state = agent.init(jax.random.PRNGKey(0), TINY, space, A)  # a gymnasium Dict space works as the spec
+    rng = np.random.default_rng(0)
+    observation = {name: rng.integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8) for name in latent.SENSORS}
+    filter_state = agent.initial_filter_state(state)
+    action, filter_state = agent.act(state, filter_state, observation, np.zeros(A, np.float32), True,
+                                     jax.random.PRNGKey(1))
+    assert action.shape == (A,) and filter_state.latent.shape == (12,)
+    assert bool(jnp.all(jnp.abs(action) < 1.0))
+    # is_first ignores the previous latent; otherwise the previous latent matters.
+    garbage = agent.FilterState(latent=jnp.full((12,), 7.0))
+    key = jax.random.PRNGKey(2)
+    first_a = agent.act(state, filter_state, observation, action, True, key)[1].latent
+    first_b = agent.act(state, garbage, observation, action, True, key)[1].latent
+    np.testing.assert_allclose(first_a, first_b)
+    next_a = agent.act(state, filter_state, observation, action, False, key)[1].latent
+    next_b = agent.act(state, garbage, observation, action, False, key)[1].latent
+    assert not np.allclose(next_a, next_b)
+    deterministic = [agent.act(state, filter_state, observation, action, False, jax.random.PRNGKey(s),
+                               deterministic=True)[0] for s in (3, 4)]
+    assert deterministic[0].shape == (A,)
+    # Batched over N = 3 environments.
+    batched = {name: np.stack([image] * 3) for name, image in observation.items()}
+    actions, batched_state = agent.act(state, agent.initial_filter_state(state, (3,)), batched,
+                                       np.zeros((3, A), np.float32), np.array([True, False, True]), key)
+    assert actions.shape == (3, A) and batched_state.latent.shape == (3, 12)
+    with pytest.raises(ValueError, match="prev_action"):
+        agent.act(state, filter_state, observation, np.zeros(5, np.float32), False, key)
+    images = agent.decode(state, batched_state.latent)
+    assert {name: image.shape for name, image in images.items()} == {n: (3, SIZE, SIZE, 3) for n in latent.SENSORS}
+    assert all(float(image.min()) >= 0.0 and float(image.max()) <= 1.0 for image in images.values())
+    rollout = agent.predict(state, batched_state.latent, jnp.zeros((3, 5, A)), key)
+    assert rollout.shape == (3, 5, 12)
+
+
+TOY = dict(inputs=("camera",), reconstruct=("camera",), image_size=16, z1_dim=8, z2_dim=32, feature_dim=32,
+           hidden_dim=64, sac_batch=32, model_batch=8, seq_len=4, model_lr=1e-3, actor_lr=1e-3, critic_lr=1e-3,
+           alpha_lr=1e-3, gamma=0.8, tau=0.02, init_log_alpha=-2.3)
+
+
+@pytest.mark.slow
+def test_agent_beats_random_policy_on_point_mass():
+    state = toy_task.train(TOY, env_steps=1000, random_steps=300, seed=0)
+    rng = np.random.default_rng(1)
+    random_return = toy_task.evaluate(toy_task.PointMassEnv(16, seed=123), lambda *_: rng.uniform(-1, 1, 2), 10)
+    agent_return = toy_task.evaluate(toy_task.PointMassEnv(16, seed=123),
+                                     toy_task.agent_policy(state, jax.random.PRNGKey(5)), 10)
+    assert agent_return > random_return + 5.0, (agent_return, random_return)
