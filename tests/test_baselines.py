@@ -77,7 +77,7 @@ def changed(before, after) -> bool:
 @pytest.mark.parametrize("name", list(CASES))
 def test_update_is_finite_changes_every_network_and_compiles_once(runs, name):
     run = runs[name]
-    assert run["compiles"] <= 1  # 0 when another test already compiled the same config
+    assert run["compiles"] == 1  # one compilation for 3 calls (the fixture runs before any other update)
     for metrics in run["metrics"]:
         assert metrics and all(np.isfinite(v) and v.shape == () and v.dtype == np.float32 for v in metrics.values())
     (params0, targets0), (params3, targets3) = run["snapshots"][0], run["snapshots"][-1]
@@ -171,6 +171,8 @@ def test_window_features_reset_where_is_first():
     np.testing.assert_allclose(features[:, 2:], tail, atol=1e-5)
     other = {**batch, "camera": batch["camera"][::-1].copy()}
     other["camera"][:, 2:] = batch["camera"][:, 2:]
+    np.testing.assert_allclose(jax.jit(lambda b: recurrent.features_at(config, params, b, 1))(batch),
+                               features[:, -2], atol=1e-5)  # h[T-1] without encoding step T
     other_features = features_of(other)
     np.testing.assert_allclose(other_features[:, 2:], tail, atol=1e-5)
     assert not np.allclose(features[:, 1], other_features[:, 1])
@@ -252,7 +254,7 @@ def test_dqn_learns_the_toy_task():
     state = dqn.init(init_key, DQN_TINY, SPEC, 2)
     store, filter_state = toy_task.StepStore(), dqn.initial_filter_state(state)
     observation, prev_action, is_first, reward = env.reset(), np.zeros(2, np.float32), True, 0.0
-    env_steps, random_steps = 1000, 200
+    env_steps, random_steps = 800, 200
     for step in range(env_steps):
         store.add(observation, prev_action, reward, is_first)
         key, act_key, train_key = jax.random.split(key, 3)

@@ -110,7 +110,7 @@ def train_step(state: State, batch: Mapping[str, jax.Array], key: jax.Array) -> 
     critic, actor = _networks(config, state.action_dim)
     transition = recurrent.last_transition(batch, config.gamma)
 
-    next_features = recurrent.window_features(config, targets["encoder"], batch)[:, -1]  # (B, H)
+    next_features = recurrent.features_at(config, targets["encoder"], batch, 0)  # (B, H)
     next_action = actor.apply(targets["actor"], next_features)  # (B, A)
     smoothing = jnp.clip(config.target_noise * jax.random.normal(key, next_action.shape),
                          -config.target_noise_clip, config.target_noise_clip)
@@ -119,7 +119,7 @@ def train_step(state: State, batch: Mapping[str, jax.Array], key: jax.Array) -> 
     target = transition.reward + transition.discount * next_q  # (B,)
 
     def critic_loss(trained: dict) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
-        features = recurrent.window_features(config, trained["encoder"], batch)[:, -2]  # (B, H)
+        features = recurrent.features_at(config, trained["encoder"], batch, 1)  # (B, H)
         q = critic.apply(trained["critic"], features, transition.action)  # (num_critics, B)
         return recurrent.td_loss(q, target, transition.weight, config.td_loss), (features, q)
 

@@ -98,12 +98,12 @@ def _update(state: State, batch: Mapping[str, jax.Array], action_index: jax.Arra
     config = state.config
     recurrent.check_batch(batch, config)
     last = recurrent.last_transition(batch, config.gamma)
-    next_features = recurrent.window_features(config, state.target_params["encoder"], batch)[:, -1]  # (B, H)
+    next_features = recurrent.features_at(config, state.target_params["encoder"], batch, 0)  # (B, H)
     next_q = jnp.max(Q_HEAD.apply(state.target_params["q"], next_features), axis=-1)  # (B,)
     target = last.reward + last.discount * next_q  # (B,)
 
     def loss_fn(params: dict) -> tuple[jax.Array, jax.Array]:
-        features = recurrent.window_features(config, params["encoder"], batch)[:, -2]  # (B, H)
+        features = recurrent.features_at(config, params["encoder"], batch, 1)  # (B, H)
         q_all = Q_HEAD.apply(params["q"], features)  # (B, 9)
         q = jnp.take_along_axis(q_all, action_index[:, None], axis=-1)[:, 0]  # (B,)
         return recurrent.td_loss(q, target, last.weight, config.td_loss), q

@@ -6,10 +6,11 @@ small heads on its output. The encoder is trained by the TD loss of the critic (
 heads read its features through ``stop_gradient`` (as in SAC-AE / DrQ-v2 and as the latent SAC
 agent reads its latent). Target networks are Polyak copies of the encoder and the heads.
 
-Training follows the step convention of CONTRIBUTING.md: the encoder runs over a whole window
-(B, T+1) with ``jax.lax.scan``, starting from a zero carry and resetting it where ``is_first``;
+Training follows the step convention of CONTRIBUTING.md: the encoder runs over a window
+(B, T+1) with ``jax.lax.scan`` (``nn.scan``), from a zero carry that is reset where ``is_first``;
 the TD update uses the last transition ``(h[T-1], action[T], reward[T], h[T])``, discount
-``gamma · (1 − is_terminal[T])`` and weight 0 where ``is_first[T]``.
+``gamma · (1 − is_terminal[T])`` and weight 0 where ``is_first[T]``. The online encoder runs over
+steps 0..T−1 (for h[T−1]), the target encoder over 0..T (for h̄[T]).
 """
 
 from __future__ import annotations
@@ -150,7 +151,7 @@ class FilterState(struct.PyTreeNode):
     """What acting carries between steps: the LSTM carry and the exploration-noise state."""
 
     carry: Carry  # each (lstm_size,)
-    noise: jax.Array  # (A,) temporally correlated exploration noise (zeros where unused)
+    noise: jax.Array  # (A,) DDPG's OU / TD3's Gaussian noise; stays zero for DQN and SAC
 
 
 def initial_filter_state(state: State) -> FilterState:
@@ -196,6 +197,15 @@ def window_features(config: ml_collections.FrozenConfigDict, encoder_params: dic
     _, features = make_encoder(config).apply(encoder_params, carry, observations, batch["action"],
                                              batch["is_first"])
     return features
+
+
+def features_at(config: ml_collections.FrozenConfigDict, encoder_params: dict,
+                batch: Mapping[str, jax.Array], steps_before_end: int) -> jax.Array:
+    """h[T − steps_before_end] (B, output_dim), encoding only the steps up to it: 0 gives h[T],
+    1 gives h[T−1] (the last step's images are then never encoded)."""
+    length = batch["action"].shape[1] - steps_before_end
+    window = {key: batch[key][:, :length] for key in (*config.inputs, "action", "is_first")}
+    return window_features(config, encoder_params, window)[:, -1]
 
 
 def filter_step(config: ml_collections.FrozenConfigDict, encoder_params: dict, carry: Carry,

@@ -65,10 +65,10 @@ def train_step(state: State, batch: Mapping[str, jax.Array], key: jax.Array) -> 
     last = recurrent.last_transition(batch, config.gamma)
     critic_key, actor_key = jax.random.split(key)
     next_features = jax.lax.stop_gradient(
-        recurrent.window_features(config, state.target_params["encoder"], batch)[:, -1])  # (B, H)
+        recurrent.features_at(config, state.target_params["encoder"], batch, 0))  # (B, H)
 
     def critic_loss(trained: dict) -> tuple[jax.Array, tuple[dict, jax.Array]]:
-        features = recurrent.window_features(config, trained["encoder"], batch)[:, -2]  # (B, H)
+        features = recurrent.features_at(config, trained["encoder"], batch, 1)  # (B, H)
         transition = sac.Transition(features, last.action, last.reward, next_features, last.discount, last.weight)
         loss, metrics = sac.critic_loss(trained["critic"], state.target_params["critic"], params["actor"],
                                         params["log_alpha"], networks, transition, critic_key)
