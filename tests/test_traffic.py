@@ -12,12 +12,13 @@ from jax_interp_drive.envs import traffic as traffic_lib
 def _simulate(fast: bool, ticks: int, num_vehicles: int = 10, seed: int = 3):
     """Ticks a small town with a scripted ego; returns the per-tick states of every vehicle."""
     town = town_lib.build_town(2, 150.0, True, traffic_lib.FastRoadNetwork if fast else RoadNetwork)
-    traffic = traffic_lib.Traffic(town, num_vehicles, traffic_lights=False, fast=fast)
+    traffic = traffic_lib.Traffic(town, num_vehicles, traffic_lights=False, fast=fast,
+                                  npc_cls=traffic_lib.FastIDMVehicle if fast else None)
     rng = np.random.default_rng(seed)
     road = traffic.reset(rng)
     lane_index, s = traffic.free_position(8.0, tries=100)
     lane = town.network.get_lane(lane_index)
-    ego = (traffic_lib.EgoVehicle if fast else Vehicle)(road, lane.position(s, 0.0), lane.heading_at(s), 2.0)
+    ego = (traffic_lib.FastVehicle if fast else Vehicle)(road, lane.position(s, 0.0), lane.heading_at(s), 2.0)
     road.vehicles.append(ego)
     traffic.ego = ego
     traffic.populate(tries=100)
@@ -58,17 +59,19 @@ def test_closest_lane_index_matches_stock_everywhere():
         assert index == stock.get_closest_lane_index(p, h)
 
 
-def test_neighbour_vehicles_match_stock():
+@pytest.mark.parametrize("connected", [False, True])
+def test_neighbour_vehicles_match_stock(connected):
     town = town_lib.build_town(2, 150.0, True, traffic_lib.FastRoadNetwork)
-    traffic = traffic_lib.Traffic(town, 40, traffic_lights=False)
+    traffic = traffic_lib.Traffic(town, 40, traffic_lights=False, npc_cls=traffic_lib.FastIDMVehicle)
     traffic.reset(np.random.default_rng(1))
     traffic.populate(tries=100)
     road = traffic.road
     for _ in range(20):
         traffic.tick()
+    road.neighbour_vehicles_connected_lanes = connected
     stock = traffic_lib.RegulatedRoad.__mro__[1]  # highway-env's Road
     for v in road.vehicles:
-        for lane_index in {v.lane_index, v.target_lane_index}:
+        for lane_index in {v.lane_index, v.target_lane_index, *town.successors[v.lane_index[1]]}:
             assert road.neighbour_vehicles(v, lane_index) == stock.neighbour_vehicles(road, v, lane_index)
 
 
@@ -114,11 +117,23 @@ def test_npcs_stop_at_red_lights():
     assert npc.speed < 0.5 and lane.length - 6.0 < s + npc.LENGTH / 2 < lane.length
 
 
-@pytest.mark.parametrize("fast", [True, False])
-def test_traffic_rejects_lights_without_fast_classes(fast):
+def test_traffic_rejects_lights_without_signal_aware_npcs():
     town = town_lib.build_town(2, 150.0, True, traffic_lib.FastRoadNetwork)
-    if fast:
-        traffic_lib.Traffic(town, 1, traffic_lights=True, fast=True)
-    else:
+    traffic_lib.Traffic(town, 1, traffic_lights=True, fast=True)
+    for kwargs in ({"fast": False}, {"npc_cls": traffic_lib.FastIDMVehicle}):
         with pytest.raises(ValueError, match="traffic_lights"):
-            traffic_lib.Traffic(town, 1, traffic_lights=True, fast=False)
+            traffic_lib.Traffic(town, 1, traffic_lights=True, **kwargs)
+
+
+@pytest.mark.parametrize("cls", [traffic_lib.NPCVehicle, traffic_lib.EgoVehicle])
+def test_town_vehicles_brake_to_a_stop_not_into_reverse(cls):
+    town = town_lib.build_town(2, 150.0, True, traffic_lib.FastRoadNetwork)
+    traffic = traffic_lib.Traffic(town, 0, traffic_lights=False)
+    road = traffic.reset(np.random.default_rng(0))
+    lane = town.network.get_lane(town.road_lanes[0])
+    v = cls(road, lane.position(10.0, 0.0), lane.heading_at(10.0), 1.0)
+    v.act({"acceleration": -6.0, "steering": 0.0})
+    Vehicle.act(v, {"acceleration": -6.0, "steering": 0.0})
+    for _ in range(5):
+        v.step(0.1)
+    assert v.speed == 0.0

@@ -52,7 +52,7 @@ ROAD_SPEED = 10.0  # [m/s] speed limit on roads
 JUNCTION_SPEED = 8.0  # [m/s] speed limit inside junctions and on the ring
 
 # Signal cycle [s]: green, yellow, all-red for the horizontal arms, then for the vertical arms.
-GREEN_S, YELLOW_S, ALL_RED_S = 12.0, 3.0, 1.0
+GREEN_S, YELLOW_S, ALL_RED_S = 12.0, 3.0, 4.0
 CYCLE_S = 2 * (GREEN_S + YELLOW_S + ALL_RED_S)
 GREEN, YELLOW, RED = 0, 1, 2
 

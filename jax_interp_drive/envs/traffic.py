@@ -16,18 +16,18 @@ subclasses here remove them without changing a single trajectory:
   on which lane (vectorised on-lane test over the lane-index cells), so a query visits only those
   vehicles; its collision step runs the stock collision test only on pairs that the vectorised
   bounding-circle and separating-axis tests cannot rule out.
-- :class:`EgoVehicle` predicts its constant-steering trajectory without the stock ``deepcopy`` of
+- :class:`FastVehicle` predicts its constant-steering trajectory without the stock ``deepcopy`` of
   the vehicle (which copies the whole road with it), integrating the same model on its state.
-- :class:`NPCVehicle`'s two controllers use ``min``/``max`` instead of ``np.clip`` on scalars.
+- :class:`FastIDMVehicle`'s two controllers use ``min``/``max`` instead of ``np.clip`` on scalars.
 
 Every vectorised pre-filter keeps a case whenever its figure is within ``1e-6`` of the stock
 threshold, and the stock scalar code decides it; lane assignment is deferred to one batched
 query after all vehicles have moved (nothing reads it in between). ``tests/test_traffic.py``
 checks that trajectories are bit-identical to the stock classes.
 
-Two deliberate behaviour changes, both outside the stock classes' scope: :class:`EgoVehicle`
-does not reverse (its speed is clamped at 0), and :class:`NPCVehicle` stops at red and yellow
-signals (when the road has any).
+The town's vehicles add behaviour on top of those exact classes (and are tested on their own):
+:class:`NPCVehicle` (a :class:`FastIDMVehicle`) stops at red and yellow signals and never
+reverses, and :class:`EgoVehicle` (a :class:`FastVehicle`) never reverses.
 """
 
 from __future__ import annotations
@@ -206,10 +206,12 @@ class FastRoadNetwork(RoadNetwork):
     def __init__(self):
         super().__init__()
         self._arrays: _LaneArrays | None = None
+        self._search_lanes: dict = {}
 
     def add_lane(self, _from: str, _to: str, lane) -> None:
         super().add_lane(_from, _to, lane)
         self._arrays = None
+        self._search_lanes = {}
 
     @property
     def arrays(self) -> _LaneArrays:
@@ -263,10 +265,10 @@ class FastRoadNetwork(RoadNetwork):
             cand = full
         return cand
 
-    def vehicles_on_lanes(self, positions: np.ndarray) -> dict[int, tuple[list, list, list]]:
+    def vehicles_on_lanes(self, positions: np.ndarray) -> dict[int, dict[int, tuple[float, bool]]]:
         """Which positions may be on which lane (stock ``on_lane`` with a 1 m margin).
 
-        Returns lane id -> ``(rows, s, sure)``, rows ascending: the positions that may be on the
+        Returns lane id -> {row: (s, sure)}, rows ascending: the positions that may be on the
         lane, their vectorised longitudinal coordinate on it, and whether the vectorised test is
         more than ``1e-6`` from every threshold (else the stock test must decide).
         """
@@ -282,15 +284,35 @@ class FastRoadNetwork(RoadNetwork):
         sure = inside & ~ambiguous
         rows, ids, s, sure = rows[maybe], ids[maybe], s[maybe], sure[maybe]
         order = np.lexsort((rows, ids))
-        rows, ids, s, sure = rows[order], ids[order], s[order], sure[order]
-        splits = np.flatnonzero(np.diff(ids)) + 1
-        return {
-            int(g_ids[0]): (g_rows.tolist(), g_s.tolist(), g_sure.tolist())
-            for g_ids, g_rows, g_s, g_sure in zip(
-                np.split(ids, splits), np.split(rows, splits), np.split(s, splits), np.split(sure, splits),
-                strict=True)
-            if len(g_ids)
-        }
+        table: dict[int, dict[int, tuple[float, bool]]] = {}
+        for row, lane_id, s_k, sure_k in zip(rows[order].tolist(), ids[order].tolist(), s[order].tolist(),
+                                             sure[order].tolist(), strict=True):
+            table.setdefault(lane_id, {})[row] = (s_k, sure_k)
+        return table
+
+    def search_lanes(self, lane_index: LaneIndex, connected: bool) -> list[tuple[int, float]]:
+        """The lanes ``Road.neighbour_vehicles`` searches, in its order: ``(lane id, offset)``.
+
+        The lane itself (offset 0); with ``connected``, also the same-id (else first) lane of
+        every next road (offset: this lane's length) and of every previous road (offset: minus
+        that lane's length), as the stock search builds them.
+        """
+        key = (lane_index, connected)
+        if key not in self._search_lanes:
+            ids = self.arrays.ids
+            lane = self.get_lane(lane_index)
+            out = [(ids[lane_index], 0)]
+            if connected:
+                _from, _to, _id = lane_index
+                for to, lanes in self.graph.get(_to, {}).items():
+                    if lanes:
+                        out.append((ids[(_to, to, _id if _id < len(lanes) else 0)], lane.length))
+                for from_, to_dict in self.graph.items():
+                    if to_dict.get(_from):
+                        k = _id if _id < len(to_dict[_from]) else 0
+                        out.append((ids[(from_, _from, k)], -to_dict[_from][k].length))
+            self._search_lanes[key] = out
+        return self._search_lanes[key]
 
     def closest_lane_indices(self, positions: np.ndarray, headings: np.ndarray) -> list[LaneIndex]:
         """Batched ``get_closest_lane_index``: ``positions (N, 2)``, ``headings (N,)``."""
@@ -353,45 +375,57 @@ class FastRoadMixin(Road):
 
     def neighbour_vehicles(self, vehicle: Vehicle, lane_index: LaneIndex = None):
         network = self.network
-        if self.neighbour_vehicles_connected_lanes or not isinstance(network, FastRoadNetwork):
+        if not isinstance(network, FastRoadNetwork):
             return super().neighbour_vehicles(vehicle, lane_index)
         lane_index = lane_index or vehicle.lane_index
         if not lane_index:
             return None, None
-        lane = network.get_lane(lane_index)
-        s = lane.local_coordinates(vehicle.position)[0]
+        s = network.get_lane(lane_index).local_coordinates(vehicle.position)[0]
         others, table = self._neighbours or self._neighbour_table()
-        rows, approx, sure = table.get(network.arrays.ids[lane_index], ((), (), ()))
+        search = [(network.arrays.lanes[k], offset, table.get(k, {}))
+                  for k, offset in network.search_lanes(lane_index, self.neighbour_vehicles_connected_lanes)]
+        rows = sorted({row for *_, entries in search for row in entries}) if len(search) > 1 else list(search[0][2])
+        # The stock loop over the vehicles that may be on a searched lane: each one's coordinate
+        # (plus offset) on the first searched lane it is on, vectorised, with its exact value
+        # computed when the stock on-lane test is needed or a comparison is too close to call.
+        found = []  # (vehicle, approximate s, lane, offset)
         exact: dict[int, float] = {}
-
-        def value(k: int) -> float:  # the stock coordinate of candidate k (-1: the vehicle's own)
-            if k < 0:
-                return s
-            if k not in exact:
-                exact[k] = lane.local_coordinates(others[rows[k]].position)[0]
-            return exact[k]
-
-        def le(i: int, j: int) -> bool:  # value(i) <= value(j), vectorised unless too close to call
-            a_i, a_j = (s if i < 0 else approx[i]), (s if j < 0 else approx[j])
-            return a_i <= a_j if abs(a_i - a_j) > _TOL else value(i) <= value(j)
-
-        # The stock loop over the vehicles that may be on the lane.
-        front = rear = None
-        for k, row in enumerate(rows):
+        for row in rows:
             v = others[row]
             if v is vehicle:
                 continue
-            if not sure[k]:
-                exact[k], lat_v = lane.local_coordinates(v.position)
-                if not lane.on_lane(v.position, exact[k], lat_v, margin=1):
+            for search_lane, offset, entries in search:
+                entry = entries.get(row)
+                if entry is None:
                     continue
+                if not entry[1]:
+                    s_v, lat_v = search_lane.local_coordinates(v.position)
+                    if not search_lane.on_lane(v.position, s_v, lat_v, margin=1):
+                        continue
+                    exact[len(found)] = s_v + offset
+                found.append((v, entry[0] + offset, search_lane, offset))
+                break
+
+        def value(k: int) -> float:  # the stock coordinate of found[k] (-1: the vehicle's own)
+            if k < 0:
+                return s
+            if k not in exact:
+                v, _, search_lane, offset = found[k]
+                exact[k] = search_lane.local_coordinates(v.position)[0] + offset
+            return exact[k]
+
+        def le(i: int, j: int) -> bool:  # value(i) <= value(j), vectorised unless too close to call
+            a_i, a_j = (s if i < 0 else found[i][1]), (s if j < 0 else found[j][1])
+            return a_i <= a_j if abs(a_i - a_j) > _TOL else value(i) <= value(j)
+
+        front = rear = None
+        for k in range(len(found)):
             ahead = le(-1, k)
             if ahead and (front is None or le(k, front)):
                 front = k
             if not ahead and (rear is None or not le(k, rear)):
                 rear = k
-        return (None if front is None else others[rows[front]],
-                None if rear is None else others[rows[rear]])
+        return (None if front is None else found[front][0], None if rear is None else found[rear][0])
 
     def step(self, dt: float) -> None:
         self.deferring_lane_updates = True
@@ -562,14 +596,12 @@ class _StopLine:
         self.position, self.velocity = position, np.zeros(2)
 
 
-class NPCVehicle(_DeferredLaneMixin, IDMVehicle):
-    """highway-env's IDM/MOBIL vehicle, with its parameters pinned and signals obeyed.
+class FastIDMVehicle(_DeferredLaneMixin, IDMVehicle):
+    """highway-env's IDM/MOBIL vehicle, sped up only (same trajectories), parameters pinned.
 
     The parameters are the stock ``IDMVehicle`` defaults, set on this class so that other
     highway-env environments that overwrite ``IDMVehicle``'s class attributes (``intersection-v1``
-    does) cannot change this traffic. On a lane that ends at a red stop line, or a yellow one it
-    can still stop before at a comfortable deceleration, it brakes as IDM would behind a stopped
-    vehicle whose jam distance ends 1 m before the line.
+    does) cannot change this traffic.
     """
 
     ACC_MAX = 6.0
@@ -608,6 +640,21 @@ class NPCVehicle(_DeferredLaneMixin, IDMVehicle):
                 self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2)
         return acceleration
 
+
+class NPCVehicle(FastIDMVehicle):
+    """The town's NPC: :class:`FastIDMVehicle` that obeys signals and never reverses.
+
+    On a lane that ends at a red stop line, or a yellow one it can still stop before at a
+    comfortable deceleration, it brakes as IDM would behind a stopped vehicle whose jam distance
+    ends 1 m before the line. Stock IDM brakes a stopping vehicle into reverse (to -3 m/s when it
+    yields inside a junction), which caused most NPC crashes in the town; its speed is clamped at 0.
+    """
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        if self.speed < 0:
+            self.speed = 0.0
+
     def act(self, action=None) -> None:
         super().act(action)
         states, ids = getattr(self.road, "stop_states", None), getattr(self.road, "stop_lane_ids", None)
@@ -625,13 +672,8 @@ class NPCVehicle(_DeferredLaneMixin, IDMVehicle):
         self.action["acceleration"] = float(np.clip(min(self.action["acceleration"], stop), -self.ACC_MAX, self.ACC_MAX))
 
 
-class EgoVehicle(_DeferredLaneMixin, Vehicle):
-    """highway-env's kinematic bicycle ``Vehicle``, predicted without a deepcopy, never reversing."""
-
-    def step(self, dt: float) -> None:
-        super().step(dt)
-        if self.speed < 0:
-            self.speed = 0.0
+class FastVehicle(_DeferredLaneMixin, Vehicle):
+    """highway-env's kinematic bicycle ``Vehicle``, predicted without a deepcopy (same results)."""
 
     def predict_trajectory_constant_speed(self, times: np.ndarray):
         """The stock prediction (``Vehicle.step`` under constant steering) on a copy of the state."""
@@ -666,6 +708,15 @@ class EgoVehicle(_DeferredLaneMixin, Vehicle):
         return positions, headings
 
 
+class EgoVehicle(FastVehicle):
+    """The ego: :class:`FastVehicle` that never reverses (braking stops it; speed clamped at 0)."""
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        if self.speed < 0:
+            self.speed = 0.0
+
+
 class Traffic:
     """The NPC traffic of one town: spawning, random routes, signals, removal and respawn.
 
@@ -682,6 +733,7 @@ class Traffic:
       traffic_lights: whether NPCs obey the town's signals (needs ``fast``).
       fast: the subclasses of this module (``FastRegulatedRoad``, ``NPCVehicle``); ``False``
         gives the stock ``RegulatedRoad`` and ``IDMVehicle``.
+      npc_cls: overrides the NPC class (e.g. ``FastIDMVehicle``, to compare with stock).
     """
 
     STUCK_S = 15.0  # [s]
@@ -692,13 +744,13 @@ class Traffic:
     ROUTE_AHEAD = 4  # extend a route when it has fewer lanes left than this
 
     def __init__(self, town: town_lib.Town, num_vehicles: int, dt: float = 0.1,
-                 traffic_lights: bool = True, fast: bool = True):
-        if traffic_lights and not fast:
-            raise ValueError("traffic_lights needs the fast classes (stock IDMVehicle ignores signals)")
+                 traffic_lights: bool = True, fast: bool = True, npc_cls: type[IDMVehicle] | None = None):
+        if traffic_lights and not issubclass(npc_cls or (NPCVehicle if fast else IDMVehicle), NPCVehicle):
+            raise ValueError("traffic_lights needs NPCVehicle NPCs (stock IDMVehicle ignores signals)")
         self.town, self.num_vehicles, self.dt = town, num_vehicles, dt
         self.traffic_lights = traffic_lights
         self.road_cls = FastRegulatedRoad if fast else RegulatedRoad
-        self.npc_cls = NPCVehicle if fast else IDMVehicle
+        self.npc_cls = npc_cls or (NPCVehicle if fast else IDMVehicle)
         self.spawn_lanes = tuple(i for i in town.road_lanes if i[1] not in town.sinks)
         self.road: RegulatedRoad | None = None
         self.ego: Vehicle | None = None
@@ -712,7 +764,9 @@ class Traffic:
         """A new empty road (add the ego, then call :meth:`populate`)."""
         self.rng, self.time, self.ego = rng, 0.0, None
         self.removed = collections.Counter()  # NPCs removed this episode, by reason
-        self.road = self.road_cls(network=self.town.network, np_random=rng)
+        # highway-env's connected-lane neighbour search: a vehicle sees the leader beyond its
+        # lane's end (without it, queues spilling into a junction were rear-ended).
+        self.road = self.road_cls(network=self.town.network, np_random=rng, neighbour_vehicles_connected_lanes=True)
         if self.traffic_lights:
             self.signals = town_lib.SignalPlan(
                 self.town, rng.uniform(0.0, town_lib.CYCLE_S, len(self.town.signalised)))
