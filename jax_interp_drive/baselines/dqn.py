@@ -28,7 +28,7 @@ from jax_interp_drive.envs import default_config as env_default_config
 from jax_interp_drive.sac import polyak_update, weighted_mean
 
 __all__ = ["default_config", "init", "train_step", "initial_filter_state", "act", "ACTIONS",
-           "index_to_action", "action_to_index"]
+           "index_to_action", "action_to_index", "random_action"]
 
 _ENV = env_default_config()
 # (9, 2) normalised [acc, steer], row i = DiscreteActions' action i (acc index i // 3, steer i % 3).
@@ -43,6 +43,11 @@ def default_config() -> ml_collections.ConfigDict:
     config = recurrent.base_config()
     config.update({"lr": 1e-3, "epsilon": 0.1, "td_loss": "huber", "action_tolerance": 1e-4})
     return config
+
+
+def random_action(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly random row of the action table (the warm-up phase's action), (2,) float32."""
+    return ACTIONS[rng.integers(NUM_ACTIONS)].copy()
 
 
 def index_to_action(index: jax.Array) -> jax.Array:

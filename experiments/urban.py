@@ -1,0 +1,51 @@
+"""The paper's setting: 100 vehicles, camera + lidar inputs, camera + lidar + bird-eye decoders,
+batch 256 (SAC) / 32 (model), tau = 10, one train iteration per environment step after 1000
+random steps, action repeat 4, replay 1e5, evaluation every 5000 steps over 10 episodes.
+
+Paper-scale training is meant for an accelerator (one train step is ~380 GFLOP); see
+`urban_cpu.py` for a preset that makes progress on 2 CPU cores.
+"""
+
+import ml_collections
+
+from jax_interp_drive import agent, baselines, envs, replay
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = ml_collections.ConfigDict()
+    config.seed = 0
+    # Which algorithm trains: latent_sac (the paper's method) or a baseline (dqn, ddpg, td3, sac).
+    config.agent = "latent_sac"
+    config.env = envs.default_config()
+    config.latent_sac = agent.default_config()
+    for name, module in baselines.ALGORITHMS.items():   # dqn, ddpg, td3, sac
+        config[name] = module.default_config()
+    # One source for the image size: every agent's field follows env.sensors.image_size
+    # (so --config.env.sensors.image_size=32 changes them all).
+    for name in ("latent_sac", *baselines.ALGORITHMS):
+        config[name].image_size = config.env.sensors.get_ref("image_size")
+    config.replay = replay.default_config()
+
+    config.train = ml_collections.ConfigDict()
+    config.train.total_steps = 1_000_000    # environment steps (one step = action_repeat ticks)
+    config.train.action_repeat = 4
+    config.train.random_steps = 1000         # uniform random actions before the policy acts
+    config.train.learning_starts = 1000      # first train iteration after this many steps
+    config.train.train_every = 1             # environment steps per train iteration
+    config.train.log_every = 1000            # environment steps between metric lines
+    config.train.checkpoint_every = 5000
+    config.train.log_dir = "runs"
+    config.train.name = "urban"
+
+    config.eval = ml_collections.ConfigDict()
+    config.eval.every = 5000
+    config.eval.episodes = 10
+    config.eval.action_repeat = 1            # the paper evaluates every simulator tick
+    config.eval.deterministic = False        # the paper evaluates the stochastic policy
+    config.eval.seed = 1_000_000             # episode i of every evaluation uses seed + i
+    config.eval.record_episodes = 1          # episodes whose frames feed the figures and video
+    config.eval.grid_frames = 6              # sampled frames in the true/decoded PNG grid
+    config.eval.failure_frames = 8           # frames kept before each collision
+    config.eval.prediction_horizon = 10      # open-loop prior rollout length
+    config.eval.video_fps = 10
+    return config

@@ -1,0 +1,33 @@
+"""A preset that trains on 2 CPU cores within hours (see README, "CPU preset").
+
+Trade-offs against `urban.py`: 32x32 images (1 m per pixel instead of 0.5 m), 30 vehicles, batch
+32 (SAC) / 8 (model) windows of 8 steps, one train iteration every 2 environment steps, a 2e4-step
+replay, and shorter evaluations. The README's main command runs it for a bounded budget.
+"""
+
+import ml_collections
+
+from experiments import urban
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = urban.get_config()
+    config.train.name = "urban_cpu"
+    config.env.num_vehicles = 30
+    config.env.sensors.image_size = 32      # every agent's image_size follows this field
+    config.latent_sac.sac_batch = 32
+    config.latent_sac.model_batch = 8
+    config.latent_sac.seq_len = 8
+    for name in ("dqn", "ddpg", "td3", "sac"):
+        config[name].batch_size = 32
+        config[name].seq_len = 8
+    config.replay.capacity = 20_000
+    config.train.total_steps = 3000
+    config.train.random_steps = 500
+    config.train.learning_starts = 500
+    config.train.train_every = 2
+    config.train.log_every = 250
+    config.train.checkpoint_every = 1000
+    config.eval.every = 1500
+    config.eval.episodes = 3
+    return config

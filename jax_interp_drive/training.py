@@ -1,0 +1,269 @@
+"""The host training loop: collect with the filtered latent policy, train, evaluate, checkpoint, log.
+
+The environment and the replay live on the host; `agent.train_step` is the one jitted function.
+Every piece of state the loop owns (agent state, filter state, keys, replay, the pickled
+environment mid-episode, numpy generators, counters) goes into each checkpoint, so an interrupted
+run resumed with `resume=True` continues exactly where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import time
+from pathlib import Path
+
+import jax
+import ml_collections
+import numpy as np
+
+from jax_interp_drive import agent, baselines, envs, evaluation
+from jax_interp_drive.checkpoint import Checkpointer
+from jax_interp_drive.logger import MetricsLogger, Progress, make_run_dir
+from jax_interp_drive.replay import SequenceReplay
+
+CONFIG_FILE = "config.json"
+
+
+
+def algorithm(name: str):
+    """The module implementing agent `name` with the agent API (default_config, init, train_step,
+    initial_filter_state, act; decode and predict where it has a latent model). Each agent's
+    hyperparameters live in the config group of the same name."""
+    if name == "latent_sac":
+        return agent
+    if name not in baselines.ALGORITHMS:
+        raise ValueError(f"unknown agent '{name}' (known: latent_sac, {', '.join(baselines.ALGORITHMS)})")
+    return baselines.ALGORITHMS[name]
+
+
+def save_config(config: ml_collections.ConfigDict, run_dir: Path) -> None:
+    """Writes the resolved config as JSON (and YAML-like text for people) into the run directory."""
+    (run_dir / CONFIG_FILE).write_text(config.to_json_best_effort(indent=2, sort_keys=True))
+
+
+def load_config(run_dir: Path) -> ml_collections.ConfigDict:
+    """Reads the resolved config saved with a run."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: is {run_dir} a run directory?")
+    return ml_collections.ConfigDict(_lists_to_tuples(json.loads(path.read_text())))
+
+
+def _lists_to_tuples(value):
+    """JSON has no tuples; the configs hold sequences as tuples (hashable, for jit)."""
+    if isinstance(value, dict):
+        return {k: _lists_to_tuples(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return tuple(_lists_to_tuples(v) for v in value)
+    return value
+
+
+class Trainer:
+    """Owns one run: its environment, agent state, replay, logger and checkpoints."""
+
+    def __init__(self, config: ml_collections.ConfigDict, run_dir: Path | None = None,
+                 resume: bool = False):
+        self.algo = algorithm(config.agent)
+        if config.agent not in config:
+            raise ValueError(f"config has no group '{config.agent}' for agent '{config.agent}'")
+        self.agent_config = config[config.agent]
+        self.config = config
+        self.run_dir = Path(run_dir) if run_dir else make_run_dir(config.train.log_dir,
+                                                                  config.train.name)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if not resume:
+            save_config(config, self.run_dir)
+        self.env = envs.make_env(config.env, action_repeat=config.train.action_repeat)
+        self.eval_env = envs.make_env(config.env, action_repeat=config.eval.action_repeat)
+        spec = {name: space.shape for name, space in self.env.observation_space.spaces.items()}
+        self.action_dim = int(self.env.action_space.shape[0])
+
+        root = jax.random.key(config.seed)
+        init_key, self.key = jax.random.split(root)
+        self.state = self.algo.init(init_key, self.agent_config, spec, self.action_dim)
+        self.filter_state = self.algo.initial_filter_state(self.state)
+        self.replay = SequenceReplay(config.replay.capacity, self.agent_config.seq_len, spec,
+                                     self.action_dim, seed=np.random.default_rng([config.seed, 1]))
+        self.rng = np.random.default_rng([config.seed, 2])   # random-phase actions
+        self.step = 0
+        self.episodes = 0
+        self.obs: dict[str, np.ndarray] | None = None          # None: the next step resets
+        self.prev_action = np.zeros(self.action_dim, np.float32)
+        self.is_first = True
+        self.episode_return = 0.0
+        self.episode_length = 0
+        self.latest = {}                                        # latest returns for the progress bar
+
+        self.checkpointer = Checkpointer(self.run_dir / "checkpoints")
+        if resume:
+            self._restore()
+        self.logger = MetricsLogger(self.run_dir)
+
+    # ----------------------------------------------------------------------------------- state
+    def _checkpoint_trees(self):
+        return {"agent": self.state, "filter": self.filter_state,
+                "key": jax.random.key_data(self.key)}
+
+    def _host_state(self) -> dict:
+        counters = {"step": self.step, "episodes": self.episodes, "is_first": self.is_first,
+                    "episode_return": self.episode_return, "episode_length": self.episode_length,
+                    "rng": self.rng.bit_generator.state, "latest": self.latest}
+        host = {"replay": self.replay.state_dict(),
+                "env": np.frombuffer(pickle.dumps(self.env), np.uint8),
+                "prev_action": self.prev_action,
+                "counters": json.dumps(counters),
+                "config": self.config.to_json_best_effort(sort_keys=True)}
+        if self.obs is not None:
+            host["obs"] = dict(self.obs)
+        return host
+
+    def save(self) -> None:
+        """Checkpoints everything the loop owns at the current step (once per step)."""
+        if self.checkpointer.latest_step() == self.step:
+            return
+        self.checkpointer.save(self.step, self._checkpoint_trees(), self._host_state())
+
+    def _restore(self) -> None:
+        step, trees, host = self.checkpointer.restore(self._checkpoint_trees())
+        saved = ml_collections.ConfigDict(_lists_to_tuples(json.loads(str(host["config"]))))
+        name = self.config.agent
+        if saved.agent != name or saved[name].to_dict() != self.agent_config.to_dict():
+            raise ValueError(f"checkpoint in {self.run_dir} was written for another agent config "
+                             f"({saved.agent}); resume with the run's own config "
+                             f"({self.run_dir / CONFIG_FILE})")
+        self.state, self.filter_state = trees["agent"], trees["filter"]
+        self.key = jax.random.wrap_key_data(trees["key"])
+        self.replay.load_state_dict(host["replay"])
+        self.env = pickle.loads(np.asarray(host["env"]).tobytes())
+        self.prev_action = np.asarray(host["prev_action"], np.float32)
+        counters = json.loads(str(host["counters"]))
+        self.step, self.episodes = counters["step"], counters["episodes"]
+        self.is_first = counters["is_first"]
+        self.episode_return = counters["episode_return"]
+        self.episode_length = counters["episode_length"]
+        self.rng.bit_generator.state = counters["rng"]
+        self.latest = counters["latest"]
+        self.obs = {k: np.asarray(v) for k, v in host["obs"].items()} if "obs" in host else None
+        assert step == self.step, (step, self.step)
+
+    # ------------------------------------------------------------------------------ collection
+    def _reset_episode(self) -> None:
+        seed = self.config.seed * 1_000_003 + self.episodes if self.episodes == 0 else None
+        self.obs, _ = self.env.reset(seed=seed)
+        self.prev_action = np.zeros(self.action_dim, np.float32)
+        self.is_first = True
+        self.episode_return, self.episode_length = 0.0, 0
+        self.replay.add({**self.obs, "action": self.prev_action, "reward": np.float32(0.0),
+                         "is_first": True, "is_terminal": False, "is_truncated": False})
+
+    def collect_step(self) -> dict[str, float] | None:
+        """One environment step (action_repeat ticks); returns episode stats when one ends."""
+        if self.obs is None:
+            self._reset_episode()
+        self.key, act_key = jax.random.split(self.key)
+        action, self.filter_state = self.algo.act(self.state, self.filter_state, self.obs,
+                                                  self.prev_action, self.is_first, act_key)
+        if self.step < self.config.train.random_steps:
+            random_action = getattr(self.algo, "random_action", None)   # e.g. DQN's table rows
+            action = (random_action(self.rng) if random_action else
+                      self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
+        action = np.asarray(action, np.float32)
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.replay.add({**obs, "action": action, "reward": np.float32(reward),
+                         "is_first": False, "is_terminal": bool(terminated),
+                         "is_truncated": bool(truncated)})
+        self.obs, self.prev_action, self.is_first = obs, action, False
+        self.episode_return += float(reward)
+        self.episode_length += 1
+        self.step += 1
+        if not (terminated or truncated):
+            return None
+        self.episodes += 1
+        self.obs = None
+        return {"return": self.episode_return, "length": float(self.episode_length),
+                "collision": float(info.get("collision", False)),
+                "route_completed": float(info.get("route_completed", False)),
+                "route_progress": float(info.get("route_progress", 0.0))}
+
+    # ------------------------------------------------------------------------------- training
+    def train_iteration(self):
+        """One jitted train step on a fresh replay batch; returns the (device) metrics."""
+        batch_size = self.agent_config.get("sac_batch", self.agent_config.get("batch_size"))
+        batch = self.replay.sample(batch_size)
+        self.key, train_key = jax.random.split(self.key)
+        self.state, metrics = self.algo.train_step(self.state, batch, train_key)
+        return metrics
+
+    def evaluate(self) -> dict[str, float]:
+        """Evaluation episodes (no action repeat) with the figures written under eval/<step>/."""
+        cfg = self.config.eval
+        # Keys of their own, so evaluating (or not) never changes the training stream.
+        eval_key, figure_key = jax.random.split(
+            jax.random.fold_in(jax.random.key(self.config.seed + 1), self.step))
+        summary, episodes = evaluation.evaluate(
+            self.algo, self.state, self.eval_env, eval_key, episodes=cfg.episodes, seed=cfg.seed,
+            deterministic=cfg.deterministic, gamma=self.agent_config.gamma,
+            record_episodes=cfg.record_episodes, keep_last=cfg.failure_frames)
+        out = self.run_dir / "eval" / f"{self.step:08d}"
+        evaluation.write_figures(out, self.algo, self.state, episodes, cfg, figure_key)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        self.logger.write(self.step, summary, prefix="eval/")
+        self.latest["eval_return"] = summary["return"]
+        return summary
+
+    def run(self) -> dict[str, float]:
+        """Trains until `train.total_steps`; checkpoints on the way, at the end and on Ctrl-C.
+
+        A non-finite loss stops the run with FloatingPointError and writes no checkpoint, so the
+        last good one stays the latest.
+        """
+        cfg = self.config.train
+        progress = Progress(cfg.total_steps, initial=self.step)
+        pending = None                       # the previous iteration's metrics (fetched late)
+        start_time, start_step = time.perf_counter(), self.step
+        summary = {}
+        try:
+            while self.step < cfg.total_steps:
+                episode = self.collect_step()
+                if episode is not None:
+                    self.logger.write(self.step, episode, prefix="train_episode/")
+                    self.latest["train_return"] = round(episode["return"], 2)
+                if (self.step >= cfg.learning_starts and self.step % cfg.train_every == 0
+                        and self.replay.can_sample()):
+                    metrics = self.train_iteration()
+                    if pending is not None:
+                        self._check_and_log(jax.device_get(pending), start_time, start_step)
+                    pending = metrics
+                if self.step % self.config.eval.every == 0:
+                    summary = self.evaluate()
+                if self.step % cfg.checkpoint_every == 0:
+                    self.save()
+                progress.update(1, **self.latest)
+            if pending is not None:
+                self._check_and_log(jax.device_get(pending), start_time, start_step, force=True)
+            if not summary or self.step % self.config.eval.every != 0:
+                summary = self.evaluate()
+        except KeyboardInterrupt:
+            self.save()
+            print(f"\ninterrupted at step {self.step}: checkpoint written; continue with "
+                  f"python -m experiments.run --resume {self.run_dir}")
+            raise
+        finally:
+            progress.close()
+            self.logger.close()
+        self.save()
+        (self.run_dir / "final_eval.json").write_text(json.dumps(summary, indent=2))
+        return summary
+
+    def _check_and_log(self, metrics: dict, start_time: float, start_step: int,
+                       force: bool = False) -> None:
+        """Stops on a non-finite metric; writes one line every `train.log_every` steps."""
+        metrics = {k: float(v) for k, v in metrics.items()}
+        bad = sorted(k for k, v in metrics.items() if not np.isfinite(v))
+        if bad:
+            raise FloatingPointError(f"non-finite training metrics at step {self.step}: {bad}")
+        if force or self.step % self.config.train.log_every < self.config.train.train_every:
+            elapsed = time.perf_counter() - start_time
+            metrics["steps_per_second"] = (self.step - start_step) / max(elapsed, 1e-9)
+            self.logger.write(self.step, metrics, prefix="train/")

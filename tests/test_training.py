@@ -1,0 +1,125 @@
+"""End-to-end: a tiny training run produces every output; resume equals an uninterrupted run."""
+
+import json
+import subprocess
+import sys
+
+import imageio.v3 as iio
+import jax
+import numpy as np
+import pytest
+
+from experiments import urban_cpu
+from jax_interp_drive import training
+from jax_interp_drive.logger import read_metrics
+
+
+def tiny_config(log_dir, total_steps=40):
+    config = urban_cpu.get_config()
+    config.env.num_vehicles = 8
+    config.env.max_ticks = 30
+    config.env.sensors.image_size = 16
+    config.latent_sac.update(dict(sac_batch=4, model_batch=2, seq_len=4, z1_dim=4,
+                                  z2_dim=8, feature_dim=16, hidden_dim=16))
+    config.replay.capacity = 500
+    config.train.update(dict(total_steps=total_steps, random_steps=10, learning_starts=10,
+                             train_every=2, log_every=10, checkpoint_every=20,
+                             log_dir=str(log_dir)))
+    config.eval.update(dict(every=20, episodes=1, failure_frames=3, prediction_horizon=4,
+                            grid_frames=4))
+    return config
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    config = tiny_config(tmp_path_factory.mktemp("runs"))
+    trainer = training.Trainer(config)
+    summary = trainer.run()
+    return trainer.run_dir, summary
+
+
+def test_run_directory_has_every_output(finished_run):
+    run_dir, summary = finished_run
+    saved = training.load_config(run_dir)
+    assert saved.train.total_steps == 40 and saved.latent_sac.inputs == ("camera", "lidar")
+    records = read_metrics(run_dir / "metrics.jsonl")
+    train = [r for r in records if "train/steps_per_second" in r]
+    assert train, "no train metrics logged"
+    for record in train:
+        values = [v for k, v in record.items() if k.startswith("train/")]
+        assert all(np.isfinite(values))
+    assert any("train_episode/return" in r for r in records)
+    evals = [r for r in records if "eval/return" in r]
+    assert [r["step"] for r in evals] == [20, 40]
+    assert 0.0 <= summary["mask_error_e"] <= 1.0
+    assert summary["episodes"] == 1 and 1 <= summary["episode_length"] <= 30
+    assert json.loads((run_dir / "final_eval.json").read_text()) == summary
+    assert list(run_dir.glob("events.out.tfevents*"))
+    assert (run_dir / "checkpoints" / "40").is_dir()
+
+    figures = run_dir / "eval" / "00000040"
+    length = int(summary["episode_length"])
+    grid = iio.imread(figures / "frames.png")
+    assert grid.dtype == np.uint8 and grid.ndim == 3 and grid.shape[2] == 3
+    assert grid.shape[0] >= 2 * 16 and grid.shape[1] >= 3 * 16
+    import imageio
+    with imageio.get_reader(figures / "episode.mp4") as video:
+        assert video.count_frames() == length
+    assert iio.imread(figures / "prediction.png").shape[1] >= 4 * 16
+    assert json.loads((figures / "summary.json").read_text())["return"] == pytest.approx(
+        summary["return"])
+
+
+def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path):
+    first = training.Trainer(tiny_config(tmp_path / "a", total_steps=20))
+    first.run()
+    resumed = training.Trainer(tiny_config(tmp_path / "a", total_steps=40), run_dir=first.run_dir,
+                               resume=True)
+    assert resumed.step == 20 and len(resumed.replay) == len(first.replay)
+    resumed.run()
+    straight = training.Trainer(tiny_config(tmp_path / "b", total_steps=40))
+    straight.run()
+    assert int(straight.state.step) > int(first.state.step) > 0
+    jax.tree.map(np.testing.assert_array_equal, resumed.state, straight.state)
+    np.testing.assert_array_equal(resumed.replay.sample(4)["reward"],
+                                  straight.replay.sample(4)["reward"])
+
+
+def test_resume_with_another_model_config_is_refused(finished_run):
+    run_dir, _ = finished_run
+    config = training.load_config(run_dir)
+    config.latent_sac.z2_dim = 12          # other shapes: the checkpoint names the leaf
+    with pytest.raises(ValueError, match=r"kernel.*in the checkpoint but.*in the template"):
+        training.Trainer(config, run_dir=run_dir, resume=True)
+    config = training.load_config(run_dir)
+    config.latent_sac.model_lr = 1e-3      # same shapes, other hyperparameters
+    with pytest.raises(ValueError, match="another agent config"):
+        training.Trainer(config, run_dir=run_dir, resume=True)
+
+
+def test_non_finite_loss_stops_the_run(finished_run):
+    run_dir, _ = finished_run
+    trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
+    with pytest.raises(FloatingPointError, match="model_loss"):
+        trainer._check_and_log({"model_loss": np.float32("nan"), "q": 1.0}, 0.0, 0)
+
+
+def _run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "experiments.run", *args],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_cli_refuses_unknown_field_and_bad_value():
+    result = _run_cli("--config", "urban_cpu.py", "--config.train.no_such_field=3")
+    assert result.returncode != 0 and "no_such_field" in result.stderr
+    result = _run_cli("--config", "urban_cpu.py", "--config.train.total_steps=many")
+    assert result.returncode != 0 and "total_steps" in result.stderr
+    result = _run_cli("--config", "no_such_config.py")
+    assert result.returncode != 0 and "urban_cpu.py" in result.stderr
+
+
+def test_unknown_agent_is_refused(tmp_path):
+    config = tiny_config(tmp_path)
+    config.agent = "ppo"
+    with pytest.raises(ValueError, match="unknown agent 'ppo'"):
+        training.Trainer(config)
