@@ -65,9 +65,9 @@ def test_train_step_compiles_once_and_is_deterministic():
     fresh = new_state()
     for group in ("model_params", "actor_params", "critic_params", "target_critic_params"):
         delta = jax.tree.map(lambda a, b: a - b, getattr(state_a, group), getattr(fresh, group))
-        assert float(optax.global_norm(delta)) > 0.0, group
-    target_delta = optax.global_norm(jax.tree.map(jnp.subtract, state_a.target_critic_params, fresh.critic_params))
-    online_delta = optax.global_norm(jax.tree.map(jnp.subtract, state_a.critic_params, fresh.critic_params))
+        assert float(optax.tree.norm(delta)) > 0.0, group
+    target_delta = optax.tree.norm(jax.tree.map(jnp.subtract, state_a.target_critic_params, fresh.critic_params))
+    online_delta = optax.tree.norm(jax.tree.map(jnp.subtract, state_a.critic_params, fresh.critic_params))
     assert float(target_delta) < 0.1 * float(online_delta)
     del batch
 
@@ -99,7 +99,7 @@ def test_sac_losses_do_not_reach_the_model():
         return critic + actor
 
     grads = jax.jit(jax.grad(sac_losses))(state.model_params)
-    assert float(optax.global_norm(grads)) == 0.0
+    assert float(optax.tree.norm(grads)) == 0.0
 
 
 def test_batch_validation_names_the_problem():

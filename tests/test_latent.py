@@ -124,7 +124,7 @@ def test_elbo_terms_and_gradients(setup):
         assert 0.0 < float(metrics[f"model/mse/{name}"]) and 0.0 < float(metrics[f"model/mae/{name}"])
     # Every part of the model gets a gradient: encoders, decoders and all five heads.
     for group, tree in grads.items():
-        norm = optax.global_norm(tree)
+        norm = optax.tree.norm(tree)
         assert float(norm) > 0.0, f"no gradient reaches {group}"
     assert set(grads) == {"encoders", "decoders", "z1_post_first", "z1_post", "z1_prior", "z2_first", "z2_prior"}
 

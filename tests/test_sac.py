@@ -65,9 +65,9 @@ def test_critic_loss_does_not_move_actor_or_target(setup):
     grads, _ = jax.grad(sac.critic_loss, argnums=(0, 1, 2, 3), has_aux=True)(
         critic_params, target_params, actor_params, jnp.zeros(()), networks, transition, jax.random.PRNGKey(3))
     critic_grad, target_grad, actor_grad, alpha_grad = grads
-    assert float(optax.global_norm(critic_grad)) > 0.0
-    assert float(optax.global_norm(target_grad)) == 0.0
-    assert float(optax.global_norm(actor_grad)) == 0.0
+    assert float(optax.tree.norm(critic_grad)) > 0.0
+    assert float(optax.tree.norm(target_grad)) == 0.0
+    assert float(optax.tree.norm(actor_grad)) == 0.0
     assert float(alpha_grad) == 0.0
 
 
@@ -77,7 +77,7 @@ def test_actor_loss_moves_only_the_actor_and_raises_q(setup):
                                             transition.weight, jax.random.PRNGKey(4))[0]
     critic_grad = jax.grad(lambda c: sac.actor_loss(actor_params, c, 0.0, networks, transition.latent,
                                                     transition.weight, jax.random.PRNGKey(4))[0])(critic_params)
-    assert float(optax.global_norm(critic_grad)) > 0.0  # the critic's gradient exists but is not applied
+    assert float(optax.tree.norm(critic_grad)) > 0.0  # the critic's gradient exists but is not applied
     optimizer = optax.adam(1e-2)
     params, opt_state = actor_params, optimizer.init(actor_params)
     first = float(loss_fn(params))
