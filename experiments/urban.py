@@ -8,7 +8,7 @@ Paper-scale training is meant for an accelerator (one train step is ~380 GFLOP);
 
 import ml_collections
 
-from jax_interp_drive import agent, baselines, envs, replay
+from jax_interp_drive import actors, agent, baselines, envs, replay, sharding
 
 
 def get_config() -> ml_collections.ConfigDict:
@@ -36,6 +36,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.train.checkpoint_every = 5000
     config.train.log_dir = "runs"
     config.train.name = "urban"
+    # Collection backend (inline | thread | process | ray), actors, policy pushes: actors.py.
+    config.train.actors = actors.default_config()
+    # Data-parallel learner over a device mesh, multi-host via jax.distributed: sharding.py.
+    config.train.sharding = sharding.default_config()
 
     config.eval = ml_collections.ConfigDict()
     config.eval.every = 5000

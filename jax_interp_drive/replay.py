@@ -16,6 +16,9 @@ never end a window: a bias of ``(seq_len - 1) / capacity`` (1e-4 at the defaults
 for storing each step once. Windows may cross episode boundaries; ``add`` enforces that the
 step after a terminal or truncated step has ``is_first`` set, so ``is_first`` always marks where
 a window changes episode.
+
+Optional scalar side fields (``side_fields``, e.g. ``{"policy_version": np.int32}``) are stored
+and sampled like the reward: one value per step, ``(B, L)`` in a batch.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ class SequenceReplay:
         observation_spec: Mapping[str, tuple[int, ...]],
         action_dim: int,
         seed: int | np.random.Generator,
+        side_fields: Mapping[str, Any] | None = None,
     ):
         """Allocates the storage after checking that it fits in available memory.
 
@@ -65,6 +69,8 @@ class SequenceReplay:
           observation_spec: observation name -> uint8 image shape, e.g. ``{"camera": (64, 64, 3)}``.
           action_dim: size A of the float32 action vector.
           seed: an int seed or a numpy ``Generator`` (used directly, not copied).
+          side_fields: extra per-step scalar fields, name -> numeric numpy dtype (e.g. the
+            policy version that produced the step); ``add`` then requires them.
 
         Raises:
           ValueError: a non-positive size, ``capacity < seq_len``, or a bad observation name/shape.
@@ -90,6 +96,15 @@ class SequenceReplay:
         self._fields["reward"] = ((), np.dtype(np.float32))
         for flag in FLAG_KEYS:
             self._fields[flag] = ((), np.dtype(np.bool_))
+        self.side_fields = {}
+        for name, dtype in (side_fields or {}).items():
+            if name in self._fields:
+                raise ValueError(f"side field '{name}' clashes with a replay field {sorted(self._fields)}")
+            dtype = np.dtype(dtype)
+            if dtype.kind not in "iuf":
+                raise ValueError(f"side field '{name}' needs a numeric dtype, got {dtype}")
+            self.side_fields[name] = dtype
+            self._fields[name] = ((), dtype)
         needed = self.nbytes
         available = available_memory_bytes()
         if needed > available:
@@ -261,8 +276,9 @@ class SequenceReplay:
     def _checked_value(self, key: str, value: Any) -> np.ndarray:
         """Returns ``value`` as an array of the field's exact dtype/shape, or raises naming ``key``."""
         shape, dtype = self._fields[key]
-        if key == "reward" and isinstance(value, float | int) and not isinstance(value, bool):
-            return np.asarray(value, np.float32)
+        if (key == "reward" or key in self.side_fields) and isinstance(value, float | int) \
+                and not isinstance(value, bool):
+            return np.asarray(value, dtype)
         if key in FLAG_KEYS and isinstance(value, bool):
             return np.asarray(value)
         if not isinstance(value, np.ndarray | np.generic):

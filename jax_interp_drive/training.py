@@ -1,29 +1,41 @@
 """The host training loop: collect with the filtered latent policy, train, evaluate, checkpoint, log.
 
-The environment and the replay live on the host; `agent.train_step` is the one jitted function.
-Every piece of state the loop owns (agent state, filter state, keys, replay, the pickled
-environment mid-episode, numpy generators, counters) goes into each checkpoint, so an interrupted
-run resumed with `resume=True` continues exactly where it stopped.
+The replay lives on the host; `agent.train_step` is the one jitted function (optionally compiled
+over a device mesh, `train.sharding`). Collection follows `train.actors.backend`:
+  inline   the loop steps its own environment between train steps. Every piece of state it owns
+           (agent state, filter state, keys, replay, the pickled environment mid-episode, numpy
+           generators, counters) goes into each checkpoint, so an interrupted run resumed with
+           `resume=True` continues exactly where it stopped.
+  thread / process / ray
+           `actors.py`: N actors step their own environments concurrently with training and
+           stream steps into one replay shard each; the loop counts the environment steps it
+           receives and trains once every `train_every` of them (the same train ratio as inline),
+           pushing a policy copy to the actors every `param_sync_every` train steps. Resume
+           restores agent, replay and counters; actors restart with new episodes (not exact).
+Each stored step records `policy_version`: the number of train steps done by the acting policy.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import pickle
 import time
+from collections import defaultdict
 from pathlib import Path
 
 import jax
 import ml_collections
 import numpy as np
 
-from jax_interp_drive import agent, baselines, envs, evaluation
+from jax_interp_drive import actors, agent, baselines, envs, evaluation, sharding
 from jax_interp_drive.checkpoint import Checkpointer
+from jax_interp_drive.config import merge_config
 from jax_interp_drive.logger import MetricsLogger, Progress, make_run_dir
 from jax_interp_drive.replay import SequenceReplay
 
 CONFIG_FILE = "config.json"
-
+WAIT_S = 0.2                  # actor mode: longest wait for a message between fault checks
 
 
 def algorithm(name: str):
@@ -69,24 +81,41 @@ class Trainer:
             raise ValueError(f"config has no group '{config.agent}' for agent '{config.agent}'")
         self.agent_config = config[config.agent]
         self.config = config
+        self.actors_config = merge_config(actors.default_config(), config.train.get("actors"),
+                                          "train.actors")
+        actors.validate_config(self.actors_config)
+        self.inline = self.actors_config.backend == "inline"
+        # First, before any computation: it may join a multi-host job (jax.distributed).
+        self.learner = sharding.make_learner(self.algo.train_step, config.train.get("sharding"))
         self.run_dir = Path(run_dir) if run_dir else make_run_dir(config.train.log_dir,
                                                                   config.train.name)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if not resume:
             save_config(config, self.run_dir)
-        self.env = envs.make_env(config.env, action_repeat=config.train.action_repeat)
+        # Actors own their environments; inline, the loop steps its own.
+        self.env = (envs.make_env(config.env, action_repeat=config.train.action_repeat)
+                    if self.inline else None)
         self.eval_env = envs.make_env(config.env, action_repeat=config.eval.action_repeat)
-        spec = {name: space.shape for name, space in self.env.observation_space.spaces.items()}
-        self.action_dim = int(self.env.action_space.shape[0])
+        spec = {name: space.shape for name, space in self.eval_env.observation_space.spaces.items()}
+        self.action_dim = int(self.eval_env.action_space.shape[0])
 
         root = jax.random.key(config.seed)
         init_key, self.key = jax.random.split(root)
-        self.state = self.algo.init(init_key, self.agent_config, spec, self.action_dim)
+        self.state = self.learner.place_state(
+            self.algo.init(init_key, self.agent_config, spec, self.action_dim))
         self.filter_state = self.algo.initial_filter_state(self.state)
-        self.replay = SequenceReplay(config.replay.capacity, self.agent_config.seq_len, spec,
-                                     self.action_dim, seed=np.random.default_rng([config.seed, 1]))
+        replay_rng = np.random.default_rng([config.seed, 1])
+        if self.inline:
+            self.replay = SequenceReplay(config.replay.capacity, self.agent_config.seq_len, spec,
+                                         self.action_dim, seed=replay_rng,
+                                         side_fields={"policy_version": np.int32})
+        else:
+            self.replay = actors.ActorReplay(self.actors_config.num_actors, config.replay.capacity,
+                                             self.agent_config.seq_len, spec, self.action_dim,
+                                             seed=replay_rng)
         self.rng = np.random.default_rng([config.seed, 2])   # random-phase actions
-        self.step = 0
+        self.step = 0                                           # environment steps stored
+        self.updates = 0                                        # train steps done
         self.episodes = 0
         self.obs: dict[str, np.ndarray] | None = None          # None: the next step resets
         self.prev_action = np.zeros(self.action_dim, np.float32)
@@ -94,6 +123,10 @@ class Trainer:
         self.episode_return = 0.0
         self.episode_length = 0
         self.latest = {}                                        # latest returns for the progress bar
+        self.timings: dict[str, float] = defaultdict(float)     # seconds per loop phase
+        self.pool: actors.ActorPool | None = None               # actor mode, while run() runs
+        self.actor_events: list[str] = []                       # actor deaths and hangs seen
+        self.policy_lag = 0                                     # updates - version of the last step
 
         self.checkpointer = Checkpointer(self.run_dir / "checkpoints")
         if resume:
@@ -106,14 +139,16 @@ class Trainer:
                 "key": jax.random.key_data(self.key)}
 
     def _host_state(self) -> dict:
-        counters = {"step": self.step, "episodes": self.episodes, "is_first": self.is_first,
-                    "episode_return": self.episode_return, "episode_length": self.episode_length,
-                    "rng": self.rng.bit_generator.state, "latest": self.latest}
+        counters = {"step": self.step, "updates": self.updates, "episodes": self.episodes,
+                    "is_first": self.is_first, "episode_return": self.episode_return,
+                    "episode_length": self.episode_length, "rng": self.rng.bit_generator.state,
+                    "latest": self.latest, "backend": self.actors_config.backend}
         host = {"replay": self.replay.state_dict(),
-                "env": np.frombuffer(pickle.dumps(self.env), np.uint8),
                 "prev_action": self.prev_action,
                 "counters": json.dumps(counters),
                 "config": self.config.to_json_best_effort(sort_keys=True)}
+        if self.inline:
+            host["env"] = np.frombuffer(pickle.dumps(self.env), np.uint8)
         if self.obs is not None:
             host["obs"] = dict(self.obs)
         return host
@@ -122,7 +157,8 @@ class Trainer:
         """Checkpoints everything the loop owns at the current step (once per step)."""
         if self.checkpointer.latest_step() == self.step:
             return
-        self.checkpointer.save(self.step, self._checkpoint_trees(), self._host_state())
+        with self._timed("checkpoint"):
+            self.checkpointer.save(self.step, self._checkpoint_trees(), self._host_state())
 
     def _restore(self) -> None:
         step, trees, host = self.checkpointer.restore(self._checkpoint_trees())
@@ -132,13 +168,21 @@ class Trainer:
             raise ValueError(f"checkpoint in {self.run_dir} was written for another agent config "
                              f"({saved.agent}); resume with the run's own config "
                              f"({self.run_dir / CONFIG_FILE})")
-        self.state, self.filter_state = trees["agent"], trees["filter"]
+        counters = json.loads(str(host["counters"]))
+        if counters["backend"] != self.actors_config.backend and "inline" in (
+                counters["backend"], self.actors_config.backend):
+            raise ValueError(f"checkpoint in {self.run_dir} was written with train.actors.backend="
+                             f"'{counters['backend']}'; inline and actor runs store different "
+                             f"replays: resume with that backend")
+        self.state = self.learner.place_state(trees["agent"])
+        self.filter_state = trees["filter"]
         self.key = jax.random.wrap_key_data(trees["key"])
         self.replay.load_state_dict(host["replay"])
-        self.env = pickle.loads(np.asarray(host["env"]).tobytes())
+        if self.inline:
+            self.env = pickle.loads(np.asarray(host["env"]).tobytes())
         self.prev_action = np.asarray(host["prev_action"], np.float32)
-        counters = json.loads(str(host["counters"]))
         self.step, self.episodes = counters["step"], counters["episodes"]
+        self.updates = counters["updates"]
         self.is_first = counters["is_first"]
         self.episode_return = counters["episode_return"]
         self.episode_length = counters["episode_length"]
@@ -155,24 +199,32 @@ class Trainer:
         self.is_first = True
         self.episode_return, self.episode_length = 0.0, 0
         self.replay.add({**self.obs, "action": self.prev_action, "reward": np.float32(0.0),
-                         "is_first": True, "is_terminal": False, "is_truncated": False})
+                         "is_first": True, "is_terminal": False, "is_truncated": False,
+                         "policy_version": self.updates})
 
     def collect_step(self) -> dict[str, float] | None:
         """One environment step (action_repeat ticks); returns episode stats when one ends."""
+        if not self.inline:
+            raise RuntimeError(f"collect_step steps the inline environment; with train.actors."
+                               f"backend='{self.actors_config.backend}' the actors collect")
         if self.obs is None:
-            self._reset_episode()
-        self.key, act_key = jax.random.split(self.key)
-        action, self.filter_state = self.algo.act(self.state, self.filter_state, self.obs,
-                                                  self.prev_action, self.is_first, act_key)
-        if self.step < self.config.train.random_steps:
-            random_action = getattr(self.algo, "random_action", None)   # e.g. DQN's table rows
-            action = (random_action(self.rng) if random_action else
-                      self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
-        action = np.asarray(action, np.float32)
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self.replay.add({**obs, "action": action, "reward": np.float32(reward),
-                         "is_first": False, "is_terminal": bool(terminated),
-                         "is_truncated": bool(truncated)})
+            with self._timed("env"):
+                self._reset_episode()
+        with self._timed("act"):
+            self.key, act_key = jax.random.split(self.key)
+            action, self.filter_state = self.algo.act(self.state, self.filter_state, self.obs,
+                                                      self.prev_action, self.is_first, act_key)
+            if self.step < self.config.train.random_steps:
+                random_action = getattr(self.algo, "random_action", None)   # e.g. DQN's table rows
+                action = (random_action(self.rng) if random_action else
+                          self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
+            action = np.asarray(action, np.float32)
+        with self._timed("env"):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+        with self._timed("replay_add"):
+            self.replay.add({**obs, "action": action, "reward": np.float32(reward),
+                             "is_first": False, "is_terminal": bool(terminated),
+                             "is_truncated": bool(truncated), "policy_version": self.updates})
         self.obs, self.prev_action, self.is_first = obs, action, False
         self.episode_return += float(reward)
         self.episode_length += 1
@@ -186,13 +238,44 @@ class Trainer:
                 "route_completed": float(info.get("route_completed", False)),
                 "route_progress": float(info.get("route_progress", 0.0))}
 
+    def _receive_step(self) -> dict[str, float] | None:
+        """Actor mode: stores actor messages until one environment step arrived (restarting dead
+        or hung actors meanwhile); returns episode stats when that step ended an episode."""
+        while True:
+            with self._timed("wait"):
+                message = self.pool.get(timeout=WAIT_S)
+                self.actor_events += self.pool.check()
+            if message is None:
+                continue
+            index, record, episode, actor_timings = message
+            for phase, seconds in actor_timings.items():
+                self.timings[f"actor_{phase}"] += seconds
+            with self._timed("replay_add"):
+                self.replay.add(index, record)
+            self.policy_lag = self.updates - int(record["policy_version"])
+            if not record["is_first"]:
+                self.step += 1
+                if episode is not None:
+                    self.episodes += 1
+                return episode
+
+    def _sync_policy(self) -> None:
+        """Pushes a host copy of the current policy to the actors (before the next donation)."""
+        with self._timed("sync"):
+            self.pool.push_policy(actors.policy_snapshot(self.state), self.updates)
+
     # ------------------------------------------------------------------------------- training
     def train_iteration(self):
         """One jitted train step on a fresh replay batch; returns the (device) metrics."""
         batch_size = self.agent_config.get("sac_batch", self.agent_config.get("batch_size"))
-        batch = self.replay.sample(batch_size)
-        self.key, train_key = jax.random.split(self.key)
-        self.state, metrics = self.algo.train_step(self.state, batch, train_key)
+        with self._timed("sample"):
+            batch = self.replay.sample(self.learner.local_batch_size(batch_size))
+            for name in actors.SIDE_FIELDS:              # bookkeeping, not a training input
+                batch.pop(name, None)
+        with self._timed("train"):
+            self.key, train_key = jax.random.split(self.key)
+            self.state, metrics = self.learner.train_step(self.state, batch, train_key)
+        self.updates += 1
         return metrics
 
     def evaluate(self) -> dict[str, float]:
@@ -216,7 +299,9 @@ class Trainer:
         """Trains until `train.total_steps`; checkpoints on the way, at the end and on Ctrl-C.
 
         A non-finite loss stops the run with FloatingPointError and writes no checkpoint, so the
-        last good one stays the latest.
+        last good one stays the latest. In actor mode the actors are started here and stopped
+        (every thread, process or Ray actor) before it returns or raises; steps they sent beyond
+        `total_steps` are not stored.
         """
         cfg = self.config.train
         progress = Progress(cfg.total_steps, initial=self.step)
@@ -224,37 +309,65 @@ class Trainer:
         start_time, start_step = time.perf_counter(), self.step
         summary = {}
         try:
+            if not self.inline:
+                self.pool = actors.make_pool(self.config, self.actors_config,
+                                             actors.policy_snapshot(self.state), self.updates,
+                                             self.step)
+                self.pool.start()
             while self.step < cfg.total_steps:
-                episode = self.collect_step()
-                if episode is not None:
-                    self.logger.write(self.step, episode, prefix="train_episode/")
-                    self.latest["train_return"] = round(episode["return"], 2)
+                episode = self.collect_step() if self.inline else self._receive_step()
+                with self._timed("log"):
+                    if episode is not None:
+                        self.logger.write(self.step, episode, prefix="train_episode/")
+                        self.latest["train_return"] = round(episode["return"], 2)
                 if (self.step >= cfg.learning_starts and self.step % cfg.train_every == 0
                         and self.replay.can_sample()):
                     metrics = self.train_iteration()
-                    if pending is not None:
-                        self._check_and_log(jax.device_get(pending), start_time, start_step)
+                    if self.pool is not None and self.updates % self.actors_config.param_sync_every == 0:
+                        self._sync_policy()
+                    with self._timed("log"):
+                        if pending is not None:
+                            self._check_and_log(jax.device_get(pending), start_time, start_step)
                     pending = metrics
                 if self.step % self.config.eval.every == 0:
-                    summary = self.evaluate()
+                    with self._timed("evaluate"):
+                        summary = self.evaluate()
                 if self.step % cfg.checkpoint_every == 0:
                     self.save()
-                progress.update(1, **self.latest)
+                with self._timed("log"):
+                    progress.update(1, **self.latest)
             if pending is not None:
                 self._check_and_log(jax.device_get(pending), start_time, start_step, force=True)
             if not summary or self.step % self.config.eval.every != 0:
-                summary = self.evaluate()
+                with self._timed("evaluate"):
+                    summary = self.evaluate()
         except KeyboardInterrupt:
+            self._close_pool()
             self.save()
             print(f"\ninterrupted at step {self.step}: checkpoint written; continue with "
                   f"python -m experiments.run --resume {self.run_dir}")
             raise
         finally:
+            self._close_pool()
             progress.close()
             self.logger.close()
         self.save()
         (self.run_dir / "final_eval.json").write_text(json.dumps(summary, indent=2))
         return summary
+
+    def _close_pool(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
+
+    @contextlib.contextmanager
+    def _timed(self, phase: str):
+        """Adds the block's wall seconds to `timings[phase]`."""
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[phase] += time.perf_counter() - start
 
     def _check_and_log(self, metrics: dict, start_time: float, start_step: int,
                        force: bool = False) -> None:
@@ -266,4 +379,7 @@ class Trainer:
         if force or self.step % self.config.train.log_every < self.config.train.train_every:
             elapsed = time.perf_counter() - start_time
             metrics["steps_per_second"] = (self.step - start_step) / max(elapsed, 1e-9)
+            if self.pool is not None:
+                metrics["actor_restarts"] = float(self.pool.restarts)
+                metrics["actor_policy_lag"] = float(self.policy_lag)   # train steps behind
             self.logger.write(self.step, metrics, prefix="train/")

@@ -1,0 +1,717 @@
+"""Collection backends: environment actors streaming finished steps into the learner's replay.
+
+``train.actors.backend`` picks one: ``inline`` (the Trainer steps its own environment; no actors),
+``thread`` (actor threads in the learner process), ``process`` (spawned local subprocesses) or
+``ray`` (Ray actors, on a local instance or a cluster). Each of the ``num_actors`` actors owns an
+environment seeded from the root seed and its index, a copy of the policy (host numpy arrays put
+on its own device, never the learner's donated buffers) and its own filter state. It sends one
+message per replay record (the reset observation or one environment step) together with the
+policy version that chose the action, its episode statistics when an episode ends, and its own
+env / act seconds.
+
+The learner keeps one replay shard per actor (:class:`ActorReplay`), so a window never mixes two
+actors; a restarted actor begins a new episode (``is_first``) in its own shard, after every step
+its previous incarnation delivered. A pool (:func:`make_pool`) feeds one bounded message queue,
+detects actors that died or sent nothing for ``actor_timeout_s`` (``startup_timeout_s`` before
+their first message; time the learner spends back-pressuring does not count), logs them, restarts
+them, and on ``close`` stops every thread, process or Ray actor it started.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import multiprocessing
+import multiprocessing.connection
+import os
+import pickle
+import queue
+import signal
+import threading
+import time
+import traceback
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+
+from jax_interp_drive import envs
+from jax_interp_drive.replay import SequenceReplay
+
+BACKENDS = ("inline", "thread", "process", "ray")
+# Per-step side fields of the actor replay: the policy version (train steps done when the acting
+# parameters were copied) and the actor that produced the step.
+SIDE_FIELDS = {"policy_version": np.int32, "actor": np.int16}
+POLL_S = 0.05                      # how often waiting threads look at their stop flags
+
+log = logging.getLogger(__name__)
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """The ``train.actors`` group: inline collection (no actors) by default."""
+    return ml_collections.ConfigDict({
+        "backend": "inline",          # inline | thread | process | ray
+        "num_actors": 1,
+        "param_sync_every": 20,       # train steps between policy pushes to the actors
+        "actor_timeout_s": 60.0,      # no step for this long: the actor is hung and restarted
+        "startup_timeout_s": 600.0,   # allowance for an actor's first step (imports, compiling)
+        "max_pending_steps": 16,      # received, not yet stored steps before back-pressure (bounds policy lag)
+        "max_restarts": 100,          # per run; beyond it the run stops with RuntimeError
+        "actor_platform": "cpu",      # JAX_PLATFORMS of process / Ray actors ("" inherits)
+        "actor_xla_flags": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+        "ray_address": "",            # "": start a local Ray instance; else e.g. "auto", "ray://h:10001"
+        "ray_chunk_steps": 4,         # steps per Ray call
+        "ray_actor_cpus": 1.0,
+    })
+
+
+def validate_config(config: ml_collections.ConfigDict) -> None:
+    """Raises ValueError naming a bad ``train.actors`` field."""
+    if config.backend not in BACKENDS:
+        raise ValueError(f"train.actors.backend must be one of {BACKENDS}, got '{config.backend}'")
+    for name in ("num_actors", "param_sync_every", "max_pending_steps", "ray_chunk_steps"):
+        if config[name] < 1:
+            raise ValueError(f"train.actors.{name} must be >= 1, got {config[name]}")
+    for name in ("actor_timeout_s", "startup_timeout_s"):
+        if config[name] <= 0:
+            raise ValueError(f"train.actors.{name} must be > 0, got {config[name]}")
+
+
+def policy_snapshot(state: Any) -> Any:
+    """A host (numpy) copy of the agent state for acting: optimizer states become 0-d
+    placeholders (``act`` never reads them), so pushes carry parameters only. Blocks until the
+    state is computed; safe to call right before ``train_step`` donates it."""
+    def copy(path, leaf):
+        if "opt_state" in jax.tree_util.keystr(path):
+            return np.zeros((), np.asarray(leaf).dtype)
+        return np.array(leaf)
+    return jax.tree_util.tree_map_with_path(copy, jax.device_get(state))
+
+
+class ActorReplay:
+    """One :class:`SequenceReplay` shard per actor behind one uniform window sampler.
+
+    ``capacity`` is split evenly. ``sample`` draws each row's shard with probability proportional
+    to the shard's window count (``len − seq_len + 1``; once a shard wraps this overcounts by at
+    most ``seq_len − 1`` windows, the same for every full shard), then the window inside it.
+    """
+
+    def __init__(self, num_actors: int, capacity: int, seq_len: int,
+                 observation_spec: Mapping[str, tuple[int, ...]], action_dim: int,
+                 seed: np.random.Generator):
+        if capacity // num_actors < seq_len:
+            raise ValueError(f"replay.capacity={capacity} split over {num_actors} actors leaves "
+                             f"{capacity // num_actors} steps per shard, fewer than seq_len={seq_len}")
+        self.seq_len = seq_len
+        self._rng = seed
+        self.shards = [SequenceReplay(capacity // num_actors, seq_len, observation_spec, action_dim,
+                                      seed=np.random.default_rng(seed.integers(2**63)),
+                                      side_fields=SIDE_FIELDS) for _ in range(num_actors)]
+
+    def __len__(self) -> int:
+        return sum(len(shard) for shard in self.shards)
+
+    def add(self, actor: int, step: Mapping[str, Any]) -> None:
+        """Stores one step of ``actor`` (its ``actor`` field must match)."""
+        if int(step["actor"]) != actor:
+            raise ValueError(f"step of actor {int(step['actor'])} added to shard {actor}")
+        self.shards[actor].add(step)
+
+    def can_sample(self) -> bool:
+        return any(shard.can_sample() for shard in self.shards)
+
+    def sample(self, batch_size: int) -> dict[str, np.ndarray]:
+        """``batch_size`` windows (B, seq_len, ...), each from one actor's shard, rows in random order."""
+        eligible = [i for i, shard in enumerate(self.shards) if shard.can_sample()]
+        if not eligible:
+            raise ValueError(f"cannot sample: no shard holds a window of {self.seq_len} steps")
+        weights = np.array([len(self.shards[i]) - self.seq_len + 1 for i in eligible], np.float64)
+        owners = self._rng.choice(len(eligible), size=batch_size, p=weights / weights.sum())  # (B,)
+        batch = None
+        for position, shard_index in enumerate(eligible):
+            rows = np.flatnonzero(owners == position)
+            if rows.size == 0:
+                continue
+            part = self.shards[shard_index].sample(int(rows.size))
+            if batch is None:
+                batch = {key: np.empty((batch_size, *value.shape[1:]), value.dtype)
+                         for key, value in part.items()}
+            for key, value in part.items():
+                batch[key][rows] = value
+        return batch
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"rng_state": json.dumps(self._rng.bit_generator.state),
+                "shards": {str(i): shard.state_dict() for i, shard in enumerate(self.shards)}}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        shards = state["shards"]
+        if len(shards) != len(self.shards):
+            raise ValueError(f"replay state has {len(shards)} actor shards, this run has "
+                             f"{len(self.shards)} actors (train.actors.num_actors)")
+        for i, shard in enumerate(self.shards):
+            shard.load_state_dict(shards[str(i)])
+        self._rng.bit_generator.state = json.loads(str(state["rng_state"]))
+
+
+class EnvActor:
+    """One actor: its environment, policy copy, filter state and random phase; ``step`` produces
+    the next replay record."""
+
+    def __init__(self, algo, config: ml_collections.ConfigDict, index: int, seed_words: tuple,
+                 random_steps: int):
+        self.algo, self.index = algo, index
+        self.env = envs.make_env(config.env, action_repeat=config.train.action_repeat)
+        self.action_dim = int(self.env.action_space.shape[0])
+        self.rng = np.random.default_rng([config.seed, 3, index, *seed_words])
+        self.key = jax.random.key(int(self.rng.integers(2**31)))
+        self.first_seed = int(self.rng.integers(2**31))
+        self.random_steps = random_steps       # remaining uniform-random steps of this actor
+        self.state = self.filter_state = None
+        self.version = -1
+        self.obs = None
+        self.prev_action = np.zeros(self.action_dim, np.float32)
+        self.episode_return, self.episode_length = 0.0, 0
+
+    def set_policy(self, snapshot: Any, version: int) -> None:
+        """Acts from now on with ``snapshot`` (a host copy of the agent state), put on this actor's device."""
+        if version <= self.version:
+            return
+        self.state = jax.device_put(snapshot)
+        if self.filter_state is None:
+            self.filter_state = self.algo.initial_filter_state(self.state)
+            self._compile_act()
+        self.version = version
+
+    def _compile_act(self) -> None:
+        """Compiles ``act`` before the first step, so that the hang clock never counts compiling."""
+        blank = {name: np.zeros(space.shape, space.dtype)
+                 for name, space in self.env.observation_space.spaces.items()}
+        action, _ = self.algo.act(self.state, self.filter_state, blank,
+                                  np.zeros(self.action_dim, np.float32), True, jax.random.key(0))
+        np.asarray(action)
+
+    def step(self) -> tuple[dict, dict | None, dict[str, float]]:
+        """(replay record, episode stats when one ended, {"env": s, "act": s})."""
+        if self.state is None:
+            raise RuntimeError(f"actor {self.index} has no policy yet: call set_policy first")
+        start = time.perf_counter()
+        if self.obs is None:
+            self.obs, _ = self.env.reset(seed=self.first_seed)
+            self.first_seed = None
+            self.prev_action = np.zeros(self.action_dim, np.float32)
+            self.episode_return, self.episode_length = 0.0, 0
+            record = self._record(self.obs, self.prev_action, 0.0, True, False, False)
+            return record, None, {"env": time.perf_counter() - start, "act": 0.0}
+        self.key, act_key = jax.random.split(self.key)
+        action, self.filter_state = self.algo.act(self.state, self.filter_state, self.obs,
+                                                  self.prev_action, self.episode_length == 0, act_key)
+        action = np.asarray(action, np.float32)
+        if self.random_steps > 0:
+            self.random_steps -= 1
+            random_action = getattr(self.algo, "random_action", None)   # e.g. DQN's table rows
+            action = (random_action(self.rng) if random_action else
+                      self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
+        acted = time.perf_counter()
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        record = self._record(obs, action, float(reward), False, bool(terminated), bool(truncated))
+        self.obs, self.prev_action = obs, action
+        self.episode_return += float(reward)
+        self.episode_length += 1
+        episode = None
+        if terminated or truncated:
+            self.obs = None
+            episode = {"return": self.episode_return, "length": float(self.episode_length),
+                       "collision": float(info.get("collision", False)),
+                       "route_completed": float(info.get("route_completed", False)),
+                       "route_progress": float(info.get("route_progress", 0.0))}
+        return record, episode, {"env": time.perf_counter() - acted, "act": acted - start}
+
+    def _record(self, obs, action, reward, is_first, is_terminal, is_truncated) -> dict:
+        return {**obs, "action": action, "reward": np.float32(reward), "is_first": is_first,
+                "is_terminal": is_terminal, "is_truncated": is_truncated,
+                "policy_version": np.int32(self.version), "actor": np.int16(self.index)}
+
+
+def _make_env_actor(config, index: int, seed_words: tuple, random_steps: int) -> EnvActor:
+    from jax_interp_drive.training import algorithm   # training imports this module
+    return EnvActor(algorithm(config.agent), config, index, seed_words, random_steps)
+
+
+class ActorPool:
+    """The backend-independent part: message queue, liveness clocks, restarts, shutdown.
+
+    Messages from ``get`` are ``(actor, record, episode | None, timings)``. Subclasses implement
+    ``_launch(i)``, ``_ended(i)`` (the incarnation is gone and everything it sent is queued),
+    ``_kill(i)``, ``_send_policy()`` and ``_stop_all()``.
+    """
+
+    backend = ""
+
+    def __init__(self, config: ml_collections.ConfigDict, actors_config: ml_collections.ConfigDict,
+                 snapshot: Any, version: int, learner_step: int):
+        self.config, self.actors_config = config, actors_config
+        self.num_actors = self.actors_config.num_actors
+        self.messages: queue.Queue = queue.Queue()
+        self.policy = (snapshot, version)
+        self.policy_bytes = pickle.dumps(self.policy, protocol=pickle.HIGHEST_PROTOCOL)
+        share = math.ceil(max(0, config.train.random_steps - learner_step) / self.num_actors)
+        self.random_share = [share] * self.num_actors
+        self.learner_step = learner_step
+        self.incarnation = [0] * self.num_actors
+        self.received = [0] * self.num_actors          # env steps delivered, all incarnations
+        self.last_seen = [0.0] * self.num_actors
+        self.started = [False] * self.num_actors      # sent its first message
+        self.errors: dict[int, str] = {}
+        self.restarts = 0
+        self.pids: list[int] = []                      # every process started, for shutdown checks
+        self._lock = threading.Lock()
+        self._closed = False
+
+    # ---------------------------------------------------------------- used by the learner
+    def start(self) -> None:
+        for index in range(self.num_actors):
+            self._launch_fresh(index)
+
+    def get(self, timeout: float) -> tuple | None:
+        """The next message, or None after ``timeout`` seconds."""
+        try:
+            message = self.messages.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        if not message[1]["is_first"]:
+            self.received[message[0]] += 1
+        return message
+
+    def push_policy(self, snapshot: Any, version: int) -> None:
+        """Makes ``snapshot`` (a :func:`policy_snapshot`) the policy every actor acts with next."""
+        with self._lock:
+            self.policy = (snapshot, version)
+            self.policy_bytes = pickle.dumps(self.policy, protocol=pickle.HIGHEST_PROTOCOL)
+        self._send_policy()
+
+    def check(self) -> list[str]:
+        """Restarts actors that died or hung; returns one line per event (also logged)."""
+        events = []
+        now = time.monotonic()
+        for index in range(self.num_actors):
+            limit = (self.actors_config.actor_timeout_s if self.started[index]
+                     else self.actors_config.startup_timeout_s)
+            if self._ended(index):
+                reason = self.errors.pop(index, "exited")
+            elif now - self.last_seen[index] > limit:
+                self._kill(index)
+                reason = f"sent nothing for {now - self.last_seen[index]:.1f} s (limit {limit} s)"
+                if not self._wait_ended(index):
+                    continue                          # next check restarts it
+            else:
+                continue
+            self.restarts += 1
+            event = (f"{self.backend} actor {index} (incarnation {self.incarnation[index]}) "
+                     f"{reason}; restart {self.restarts} after {self.received[index]} steps")
+            log.warning(event)
+            events.append(event)
+            if self.restarts > self.actors_config.max_restarts:
+                raise RuntimeError(f"{self.restarts} actor restarts exceed train.actors.max_restarts"
+                                   f"={self.actors_config.max_restarts}; last: {event}")
+            self.incarnation[index] += 1
+            self._launch_fresh(index)
+        return events
+
+    def close(self) -> None:
+        """Stops every actor (and process) this pool started; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop_all()
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ----------------------------------------------------------------------- helpers
+    def _launch_fresh(self, index: int) -> None:
+        self.started[index] = False
+        self.last_seen[index] = time.monotonic()
+        self._launch(index)
+
+    def _actor_args(self, index: int) -> tuple:
+        """(config, index, seed words, random steps left) for this incarnation."""
+        random_left = max(0, self.random_share[index] - self.received[index])
+        return (self.config, index, (self.learner_step, self.incarnation[index]), random_left)
+
+    def _deliver(self, index: int, incarnation: int, message: tuple) -> bool:
+        """Queues a message of ``index``'s ``incarnation``; False (dropped) if that incarnation was
+        replaced. Blocks (back-pressure, refreshing the liveness clocks) while the queue is full."""
+        while True:
+            with self._lock:
+                if self._closed or incarnation != self.incarnation[index]:
+                    return False
+                if self.messages.qsize() < self.actors_config.max_pending_steps:
+                    kind, *payload = message
+                    if kind == "error":
+                        self.errors[index] = payload[0]
+                        return True
+                    self.started[index] = True
+                    self.last_seen[index] = time.monotonic()
+                    self.messages.put((index, *payload))
+                    return True
+                now = time.monotonic()
+                for other in range(self.num_actors):    # back-pressure is not a hang
+                    self.last_seen[other] = now
+            time.sleep(POLL_S / 5)
+
+    def _wait_ended(self, index: int, timeout: float = 10.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self._ended(index):
+                return True
+            time.sleep(POLL_S)
+        return False
+
+    def _launch(self, index: int) -> None:
+        raise NotImplementedError
+
+    def _ended(self, index: int) -> bool:
+        raise NotImplementedError
+
+    def _kill(self, index: int) -> None:
+        raise NotImplementedError
+
+    def _send_policy(self) -> None:
+        raise NotImplementedError
+
+    def _stop_all(self) -> None:
+        raise NotImplementedError
+
+
+class ThreadActors(ActorPool):
+    """Actor threads in the learner process (they share its GIL and devices)."""
+
+    backend = "thread"
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        self.threads: list[threading.Thread | None] = [None] * self.num_actors
+        self.stops: list[threading.Event | None] = [None] * self.num_actors
+        self.finished: list[threading.Event | None] = [None] * self.num_actors
+
+    def _launch(self, index):
+        stop, finished = threading.Event(), threading.Event()
+        thread = threading.Thread(target=self._loop, args=(index, self.incarnation[index], stop, finished),
+                                  name=f"env-actor-{index}", daemon=True)
+        self.threads[index], self.stops[index], self.finished[index] = thread, stop, finished
+        thread.start()
+
+    def _loop(self, index, incarnation, stop, finished):
+        try:
+            actor = _make_env_actor(*self._actor_args(index))
+            version = -1
+            while not stop.is_set():
+                if self.policy[1] != version:
+                    snapshot, version = self.policy
+                    actor.set_policy(snapshot, version)
+                if not self._deliver(index, incarnation, ("step", *actor.step())):
+                    break
+        except Exception:   # reported to the learner, which restarts the actor
+            self._deliver(index, incarnation, ("error", traceback.format_exc(limit=5)))
+        finally:
+            finished.set()
+
+    def _ended(self, index):
+        return self.finished[index].is_set()
+
+    def _kill(self, index):
+        # A thread cannot be killed: it stops at its next step, and _deliver drops what a
+        # replaced incarnation sends; the replacement starts now.
+        self.stops[index].set()
+        self.finished[index].set()
+
+    def _send_policy(self):
+        pass                                   # threads read self.policy before each step
+
+    def _stop_all(self):
+        for stop in self.stops:
+            if stop is not None:
+                stop.set()
+        for thread in self.threads:
+            if thread is not None:
+                thread.join(timeout=30)
+
+
+def _process_main(config, index, seed_words, random_steps, step_conn, policy_conn) -> None:
+    """Entry point of an actor process: step, send, and take the newest pushed policy."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the learner's to handle
+    try:
+        actor = _make_env_actor(config, index, seed_words, random_steps)
+        actor.set_policy(*pickle.loads(policy_conn.recv_bytes()))
+        while True:
+            latest = None
+            while policy_conn.poll():
+                latest = policy_conn.recv_bytes()
+            if latest is not None:
+                actor.set_policy(*pickle.loads(latest))
+            step_conn.send(("step", *actor.step()))
+    except (EOFError, BrokenPipeError):
+        return                                     # the learner went away
+    except Exception:
+        step_conn.send(("error", traceback.format_exc(limit=5)))
+        raise
+
+
+class ProcessActors(ActorPool):
+    """Spawned local actor processes: steps come back on a pipe read by a receiver thread,
+    policies go out through one sender thread per actor (so a hung actor never blocks the learner)."""
+
+    backend = "process"
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        self.context = multiprocessing.get_context("spawn")
+        self.processes: list = [None] * self.num_actors
+        self.step_conns: list = [None] * self.num_actors
+        self.policy_conns: list = [None] * self.num_actors
+        self.eof = [True] * self.num_actors
+        self.policy_changed = threading.Condition(self._lock)
+        self.receiver = threading.Thread(target=self._receive, name="actor-receiver", daemon=True)
+        self.senders: list[threading.Thread] = []
+
+    def start(self):
+        super().start()
+        self.receiver.start()
+
+    def _launch(self, index):
+        step_reader, step_writer = self.context.Pipe(duplex=False)
+        policy_reader, policy_writer = self.context.Pipe(duplex=False)
+        environment = {"JAX_PLATFORMS": self.actors_config.actor_platform,
+                       "XLA_FLAGS": self.actors_config.actor_xla_flags}
+        process = self.context.Process(
+            target=_process_main, args=(*self._actor_args(index), step_writer, policy_reader),
+            name=f"env-actor-{index}", daemon=True)
+        with _environment(environment):            # spawn copies os.environ at start
+            process.start()
+        step_writer.close()                         # the child's end: EOF once the child exits
+        policy_reader.close()
+        self.pids.append(process.pid)
+        with self._lock:
+            self.processes[index], self.step_conns[index] = process, step_reader
+            self.policy_conns[index], self.eof[index] = policy_writer, False
+        sender = threading.Thread(target=self._send_loop, args=(index, policy_writer),
+                                  name=f"policy-sender-{index}", daemon=True)
+        self.senders.append(sender)
+        sender.start()
+
+    def _send_loop(self, index, conn):
+        sent = None
+        try:
+            while True:
+                with self._lock:
+                    while (self.policy[1] == sent and not self._closed
+                           and self.policy_conns[index] is conn):
+                        self.policy_changed.wait(POLL_S * 10)
+                    if self._closed or self.policy_conns[index] is not conn:
+                        return
+                    payload, sent = self.policy_bytes, self.policy[1]
+                conn.send_bytes(payload)
+        except OSError:
+            return                                  # the actor died; its restart gets a new sender
+        finally:
+            conn.close()
+
+    def _send_policy(self):
+        with self._lock:
+            self.policy_changed.notify_all()
+
+    def _receive(self):
+        while not self._closed:
+            with self._lock:
+                conns = {conn: i for i, conn in enumerate(self.step_conns) if not self.eof[i]}
+            if not conns:
+                time.sleep(POLL_S)
+                continue
+            for conn in multiprocessing.connection.wait(list(conns), timeout=POLL_S):
+                index = conns[conn]
+                incarnation = self.incarnation[index]
+                try:
+                    message = conn.recv()
+                except (EOFError, OSError):
+                    with self._lock:
+                        self.eof[index] = True      # everything the process sent is read
+                    conn.close()
+                    continue
+                self._deliver(index, incarnation, message)
+
+    def _ended(self, index):
+        process = self.processes[index]
+        return self.eof[index] and not process.is_alive()
+
+    def _kill(self, index):
+        self.processes[index].kill()               # SIGKILL works on stopped processes too
+
+    def _stop_all(self):
+        with self._lock:
+            self.policy_changed.notify_all()
+        for process in self.processes:
+            if process is not None and process.is_alive():
+                process.terminate()
+        for process in self.processes:
+            if process is not None:
+                process.join(timeout=10)
+                if process.is_alive():
+                    process.kill()
+                    process.join()
+        if self.receiver.is_alive():
+            self.receiver.join(timeout=10)
+        for sender in self.senders:
+            sender.join(timeout=10)
+        for conn in self.step_conns:
+            if conn is not None:
+                conn.close()
+
+
+class RayActors(ActorPool):
+    """Ray actors (one CPU each by default): a receiver thread keeps one ``collect`` call of
+    ``ray_chunk_steps`` steps in flight per actor; a new policy is put in the object store once
+    and handed to each actor with its next call."""
+
+    backend = "ray"
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        import ray
+        self.ray = ray
+        self.started_ray = not ray.is_initialized()
+        if self.started_ray:
+            address = self.actors_config.ray_address or None
+            ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                     configure_logging=False)
+        self.remote_class = ray.remote(_RayEnvActor)
+        self.handles: list = [None] * self.num_actors
+        self.inflight: dict = {}                   # object ref -> (index, incarnation, submitted)
+        self.sent_version = [-1] * self.num_actors
+        self.dead = [False] * self.num_actors
+        self.policy_ref = None
+        self.policy_ref_version = None
+        self.receiver = threading.Thread(target=self._receive, name="ray-receiver", daemon=True)
+
+    def start(self):
+        super().start()
+        self.receiver.start()
+
+    def _launch(self, index):
+        environment = {"JAX_PLATFORMS": self.actors_config.actor_platform,
+                       "XLA_FLAGS": self.actors_config.actor_xla_flags}
+        handle = self.remote_class.options(
+            num_cpus=self.actors_config.ray_actor_cpus, max_restarts=0,
+            runtime_env={"env_vars": {k: v for k, v in environment.items() if v}},
+        ).remote(*self._actor_args(index))
+        with self._lock:
+            self.handles[index], self.dead[index], self.sent_version[index] = handle, False, -1
+        self._submit(index)
+
+    def _submit(self, index):
+        with self._lock:
+            version = self.policy[1]
+            if self.policy_ref_version != version:
+                self.policy_ref, self.policy_ref_version = self.ray.put(self.policy), version
+            policy = self.policy_ref if self.sent_version[index] != version else None
+            self.sent_version[index] = version
+            ref = self.handles[index].collect.remote(self.actors_config.ray_chunk_steps, policy)
+            self.inflight[ref] = (index, self.incarnation[index])
+
+    def _receive(self):
+        while not self._closed:
+            with self._lock:
+                refs = list(self.inflight)
+            if not refs:
+                time.sleep(POLL_S)
+                continue
+            ready, _ = self.ray.wait(refs, num_returns=1, timeout=POLL_S)
+            for ref in ready:
+                with self._lock:
+                    index, incarnation = self.inflight.pop(ref)
+                try:
+                    steps = self.ray.get(ref)
+                except Exception as error:      # RayActorError / RayTaskError: the actor is gone
+                    with self._lock:
+                        if incarnation == self.incarnation[index]:
+                            self.errors[index] = f"failed: {type(error).__name__}: {error}"[:2000]
+                            self.dead[index] = True
+                    continue
+                delivered = all([self._deliver(index, incarnation, ("step", *step)) for step in steps])
+                if delivered and not self._closed:
+                    self._submit(index)
+
+    def _ended(self, index):
+        return self.dead[index]
+
+    def _kill(self, index):
+        self.ray.kill(self.handles[index], no_restart=True)
+
+    def _send_policy(self):
+        pass                                        # sent with each actor's next call
+
+    def _stop_all(self):
+        if self.receiver.is_alive():
+            self.receiver.join(timeout=10)
+        for handle in self.handles:
+            if handle is not None:
+                self.ray.kill(handle, no_restart=True)
+        if self.started_ray:
+            self.ray.shutdown()
+
+
+class _RayEnvActor:
+    """The Ray actor class (decorated with ``ray.remote`` at pool creation)."""
+
+    def __init__(self, config, index, seed_words, random_steps):
+        self.actor = _make_env_actor(config, index, seed_words, random_steps)
+
+    def collect(self, num_steps: int, policy: tuple | None) -> list:
+        if policy is not None:
+            self.actor.set_policy(*policy)
+        return [self.actor.step() for _ in range(num_steps)]
+
+
+POOLS: dict[str, Callable[..., ActorPool]] = {
+    "thread": ThreadActors, "process": ProcessActors, "ray": RayActors}
+
+
+def make_pool(config: ml_collections.ConfigDict, actors_config: ml_collections.ConfigDict,
+              snapshot: Any, version: int, learner_step: int) -> ActorPool:
+    """The pool for ``actors_config.backend`` (not ``inline``), not yet started.
+
+    config: the experiment config (env, agent, train.action_repeat / random_steps, seed);
+    snapshot / version: the initial :func:`policy_snapshot` and its train-step count;
+    learner_step: environment steps already stored (seeds new episodes, shortens the random phase).
+    """
+    validate_config(actors_config)
+    if actors_config.backend == "inline":
+        raise ValueError("train.actors.backend='inline' collects in the Trainer: there is no pool")
+    return POOLS[actors_config.backend](config, actors_config, snapshot, version, learner_step)
+
+
+class _environment:
+    """Temporarily sets environment variables (empty values are left unset)."""
+
+    def __init__(self, values: Mapping[str, str]):
+        self.values = {k: v for k, v in values.items() if v}
+        self.saved: dict[str, str | None] = {}
+
+    def __enter__(self):
+        for key, value in self.values.items():
+            self.saved[key] = os.environ.get(key)
+            os.environ[key] = value
+
+    def __exit__(self, *exc):
+        for key, value in self.saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value

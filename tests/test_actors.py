@@ -1,0 +1,232 @@
+"""Collection backends: exact step counts, per-actor shards, policy versions, restarts, shutdown."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import jax
+import numpy as np
+import psutil
+import pytest
+
+from jax_interp_drive import actors, agent, training
+from jax_interp_drive.replay import SequenceReplay
+from test_training import tiny_config
+
+SPEC = {"camera": (2, 2, 3)}
+
+
+def actor_config(log_dir, backend, total_steps=40, **actor_fields):
+    config = tiny_config(log_dir, total_steps=total_steps)
+    config.train.actors.update(dict(backend=backend, num_actors=2, param_sync_every=1,
+                                    max_pending_steps=2, **actor_fields))
+    config.eval.every = 10_000            # only the final evaluation
+    config.train.checkpoint_every = 10_000
+    return config
+
+
+def step(actor, t, is_first=False, version=0):
+    return {"camera": np.full((2, 2, 3), t % 256, np.uint8),
+            "action": np.zeros(2, np.float32) if is_first else np.full(2, 0.5, np.float32),
+            "reward": np.float32(0.0 if is_first else 1.0), "is_first": is_first,
+            "is_terminal": False, "is_truncated": False,
+            "policy_version": np.int32(version), "actor": np.int16(actor)}
+
+
+def stored_records(trainer):
+    """Per actor shard: (policy_version, is_first, actor) in insertion order."""
+    out = []
+    for shard in trainer.replay.shards:
+        data = shard.state_dict()["data"]
+        out.append((data["policy_version"], data["is_first"], data["actor"]))
+    return out
+
+
+def check_run(trainer, total_steps):
+    """Exactly total_steps environment steps stored, each in its actor's shard, versions rising."""
+    assert trainer.step == total_steps
+    records = stored_records(trainer)
+    assert sum(int((~first).sum()) for _, first, _ in records) == total_steps
+    for index, (versions, first, actor) in enumerate(records):
+        assert (actor == index).all()
+        assert first[0] and len(versions) > 0
+        assert (np.diff(versions) >= 0).all(), versions      # one policy stream per shard
+    assert max(int(v.max()) for v, _, _ in records) > 0     # steps acted by pushed policies
+    assert trainer.updates > 0 and int(trainer.state.step) == trainer.updates
+
+
+def actor_processes():
+    """Live descendant processes of this test process, other than multiprocessing's tracker."""
+    return [p for p in psutil.Process().children(recursive=True)
+            if p.is_running() and p.status() != psutil.STATUS_ZOMBIE
+            and "resource_tracker" not in " ".join(p.cmdline())]
+
+
+def test_config_errors_name_the_field():
+    config = actors.default_config()
+    config.backend = "mpi"
+    with pytest.raises(ValueError, match="train.actors.backend"):
+        actors.validate_config(config)
+    config = actors.default_config()
+    config.num_actors = 0
+    with pytest.raises(ValueError, match="num_actors"):
+        actors.validate_config(config)
+    with pytest.raises(ValueError, match="inline"):
+        actors.make_pool(None, actors.default_config(), None, 0, 0)
+
+
+def test_side_fields_are_stored_sampled_and_required():
+    replay = SequenceReplay(16, 3, SPEC, 2, seed=0, side_fields=actors.SIDE_FIELDS)
+    replay.add(step(1, 0, is_first=True, version=7))
+    for t in range(1, 5):
+        replay.add(step(1, t, version=7 + t))
+    batch = replay.sample(8)
+    assert batch["policy_version"].dtype == np.int32 and batch["policy_version"].shape == (8, 3)
+    np.testing.assert_array_equal(batch["policy_version"] - 7, batch["camera"][:, :, 0, 0, 0])
+    missing = step(1, 5)
+    del missing["policy_version"]
+    with pytest.raises(ValueError, match="policy_version"):
+        replay.add(missing)
+    with pytest.raises(ValueError, match="clashes"):
+        SequenceReplay(16, 3, SPEC, 2, seed=0, side_fields={"reward": np.float32})
+
+
+def test_actor_replay_windows_never_mix_actors():
+    replay = actors.ActorReplay(2, 40, 4, SPEC, 2, seed=np.random.default_rng(0))
+    # Interleaved arrival, as from two concurrent actors; actor 1 restarts mid-way.
+    for t in range(20):
+        for actor in (0, 1):
+            replay.add(actor, step(actor, t, is_first=(t == 0 or (actor == 1 and t == 9))))
+    assert len(replay) == 40
+    with pytest.raises(ValueError, match="shard 0"):
+        replay.add(0, step(1, 21))
+    batch = replay.sample(256)
+    assert batch["camera"].shape == (256, 4, 2, 2, 3)
+    changes = batch["actor"][:, 1:] != batch["actor"][:, :-1]
+    assert not changes.any()                                  # one actor per window
+    frames = batch["camera"][:, :, 0, 0, 0].astype(int)      # the step index t
+    contiguous = np.diff(frames, axis=1) == 1
+    assert (contiguous | batch["is_first"][:, 1:]).all()
+    assert 0.35 < (batch["actor"][:, 0] == 0).mean() < 0.65   # both shards sampled, uniformly
+    restored = actors.ActorReplay(2, 40, 4, SPEC, 2, seed=np.random.default_rng(5))
+    restored.load_state_dict(replay.state_dict())
+    np.testing.assert_array_equal(restored.sample(8)["camera"], replay.sample(8)["camera"])
+    with pytest.raises(ValueError, match="num_actors"):
+        actors.ActorReplay(3, 60, 4, SPEC, 2, seed=np.random.default_rng(0)).load_state_dict(
+            replay.state_dict())
+
+
+def test_policy_snapshot_is_a_host_copy_without_optimizer_state():
+    config = tiny_config("unused").latent_sac
+    state = agent.init(jax.random.key(0), config, {"camera": (16, 16, 3), "lidar": (16, 16, 3),
+                                                   "birdeye": (16, 16, 3)}, 2)
+    snapshot = actors.policy_snapshot(state)
+    leaves = jax.tree_util.tree_leaves_with_path(snapshot)
+    assert all(isinstance(leaf, np.ndarray) for _, leaf in leaves)
+    assert all(leaf.shape == () for path, leaf in leaves if "opt_state" in jax.tree_util.keystr(path))
+    np.testing.assert_array_equal(jax.tree.leaves(snapshot.actor_params)[0],
+                                  np.asarray(jax.tree.leaves(state.actor_params)[0]))
+
+
+def test_thread_backend_collects_exactly_and_trains(tmp_path):
+    trainer = training.Trainer(actor_config(tmp_path, "thread"))
+    trainer.run()
+    check_run(trainer, 40)
+    assert trainer.timings["train"] > 0 and trainer.timings["actor_env"] > 0
+    assert not trainer.actor_events
+
+
+def _kill_and_stop(trainer, events):
+    """Kills actor 0 at step 12 and freezes actor 1 (SIGSTOP: a hang) at step 30."""
+    def wait_for(step):
+        while trainer.step < step:
+            time.sleep(0.02)
+    wait_for(12)
+    events["received_before_kill"] = trainer.pool.received[0]
+    os.kill(trainer.pool.processes[0].pid, signal.SIGKILL)
+    wait_for(30)
+    os.kill(trainer.pool.processes[1].pid, signal.SIGSTOP)
+    events["pool"] = trainer.pool
+
+
+def test_process_backend_restarts_dead_and_hung_actors_without_losing_steps(tmp_path):
+    total = 60
+    trainer = training.Trainer(actor_config(tmp_path, "process", total_steps=total,
+                                            actor_timeout_s=4.0))
+    events = {}
+    faults = threading.Thread(target=_kill_and_stop, args=(trainer, events), daemon=True)
+    faults.start()
+    trainer.run()
+    faults.join(timeout=5)
+    check_run(trainer, total)
+    joined = "\n".join(trainer.actor_events)
+    assert "process actor 0 (incarnation 0) exited" in joined
+    assert "process actor 1 (incarnation 0) sent nothing" in joined
+    versions0, first0, _ = stored_records(trainer)[0]
+    # Every step actor 0 sent before it died is stored, then its new incarnation's episode.
+    assert int((~first0).sum()) >= events["received_before_kill"]
+    assert first0[1:].sum() >= 1
+    pids = events["pool"].pids
+    assert len(pids) == 4                               # 2 actors + 2 restarts
+    assert not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+                   for pid in pids)
+    assert actor_processes() == []
+
+
+def test_ctrl_c_stops_every_actor_process(tmp_path):
+    script = textwrap.dedent(f"""
+        import sys, threading, time
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
+        from test_training import tiny_config
+        from jax_interp_drive import training
+        config = tiny_config({str(tmp_path)!r}, total_steps=100_000)
+        config.train.actors.update(dict(backend="process", num_actors=2))
+        trainer = training.Trainer(config)
+        def report():
+            while trainer.step < 3:
+                time.sleep(0.05)
+            print("PIDS", *trainer.pool.pids, flush=True)
+        threading.Thread(target=report, daemon=True).start()
+        trainer.run()
+    """)
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        line = ""
+        while not line.startswith("PIDS"):
+            line = child.stdout.readline()
+            assert line or child.poll() is None, child.stderr.read()
+        pids = [int(p) for p in line.split()[1:]]
+        assert len(pids) == 2 and all(psutil.pid_exists(p) for p in pids)
+        child.send_signal(signal.SIGINT)
+        stdout, stderr = child.communicate(timeout=60)
+    finally:
+        child.kill()
+    assert child.returncode != 0 and "interrupted at step" in stdout, stderr[-2000:]
+    deadline = time.monotonic() + 10
+    while any(psutil.pid_exists(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(psutil.pid_exists(p) for p in pids)
+
+
+def test_ray_backend_collects_exactly_and_restarts_a_killed_actor(tmp_path):
+    ray = pytest.importorskip("ray")
+    total = 40
+    trainer = training.Trainer(actor_config(tmp_path, "ray", total_steps=total))
+
+    def kill_first_actor():
+        while trainer.step < 12:
+            time.sleep(0.02)
+        ray.kill(trainer.pool.handles[0], no_restart=True)
+
+    killer = threading.Thread(target=kill_first_actor, daemon=True)
+    killer.start()
+    trainer.run()
+    killer.join(timeout=5)
+    check_run(trainer, total)
+    assert any("ray actor 0 (incarnation 0) failed" in event for event in trainer.actor_events)
+    assert not ray.is_initialized()                 # the local instance it started is shut down

@@ -1,0 +1,111 @@
+"""Data-parallel learner: on 2 forced host devices the sharded step equals the unsharded one.
+
+Runs in a subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=2 so the rest of the
+suite keeps one device. Tolerance: parameters and optimizer states within atol 2e-5 + rtol 1e-4
+after two steps (the sharded step sums the batch in another order; Adam's first steps are
+sign-like, so near-zero gradients may differ by ~lr · 1e-1 at most in a handful of elements).
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import pytest
+
+from jax_interp_drive import sharding
+
+SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    sys.path.insert(0, sys.argv[1])
+    from test_training import tiny_config
+    from jax_interp_drive import agent, sharding
+
+    assert len(jax.devices()) == 2, jax.devices()
+    config = tiny_config("unused").latent_sac
+    spec = {name: (16, 16, 3) for name in ("camera", "lidar", "birdeye")}
+    rng = np.random.default_rng(0)
+    lead = (config.sac_batch, config.seq_len)                        # (4, 4)
+    def batch():
+        out = {name: rng.integers(0, 256, lead + shape, dtype=np.uint8) for name, shape in spec.items()}
+        out.update(action=rng.uniform(-1, 1, lead + (2,)).astype(np.float32),
+                   reward=rng.normal(size=lead).astype(np.float32),
+                   is_first=np.zeros(lead, bool), is_terminal=np.zeros(lead, bool))
+        out["is_first"][:, 0] = True
+        return out
+    batches = [batch(), batch()]
+    keys = [jax.random.key(1), jax.random.key(2)]
+    initial = jax.device_get(agent.init(jax.random.key(0), config, spec, 2))
+
+    plain = sharding.make_learner(agent.train_step, None)
+    state = plain.place_state(jax.device_put(initial))
+    for b, k in zip(batches, keys):
+        state, plain_metrics = plain.train_step(state, b, k)
+    plain_state = jax.device_get(state)
+
+    learner = sharding.make_learner(agent.train_step, {"num_devices": -1})
+    state = learner.place_state(initial)
+    for b, k in zip(batches, keys):
+        state, metrics = learner.train_step(state, b, k)
+    replicated = all(leaf.sharding.is_fully_replicated and len(leaf.sharding.device_set) == 2
+                     for leaf in jax.tree.leaves(state))
+    sharded_batch = learner.shard_batch(batches[0])["camera"]
+    shard_rows = sorted(s.data.shape[0] for s in sharded_batch.addressable_shards)
+    errors = []
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(plain_state),
+                            jax.tree.leaves(jax.device_get(state))):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        bound = 2e-5 + 1e-4 * np.abs(a)
+        errors.append((float(np.max(np.abs(a - b) - bound, initial=-1.0)), jax.tree_util.keystr(path)))
+    metric_error = max(abs(float(plain_metrics[k]) - float(metrics[k]))
+                       - 1e-3 * abs(float(plain_metrics[k])) for k in plain_metrics)
+    try:
+        learner.train_step(state, {k: v[:3] for k, v in batches[0].items()}, keys[0])
+        odd = "no error"
+    except ValueError as error:
+        odd = str(error)
+    print(json.dumps({"replicated": replicated, "shard_rows": shard_rows, "worst": max(errors),
+                      "metric_rel_error": metric_error, "steps": int(state.step), "odd": odd}))
+""")
+
+
+@pytest.fixture(scope="module")
+def two_device_result():
+    environment = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+                       JAX_PLATFORMS="cpu")
+    tests_dir = os.path.dirname(__file__)
+    result = subprocess.run([sys.executable, "-c", SCRIPT, tests_dir], capture_output=True,
+                            text=True, timeout=600, env=environment, cwd=os.path.dirname(tests_dir))
+    assert result.returncode == 0, result.stderr[-3000:]
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def test_sharded_step_equals_unsharded(two_device_result):
+    worst_excess, path = two_device_result["worst"]
+    assert worst_excess <= 0.0, f"{path} differs by {worst_excess} beyond the tolerance"
+    assert two_device_result["metric_rel_error"] < 1e-4        # |a − b| − 1e-3 |a|
+    assert two_device_result["steps"] == 2
+
+
+def test_sharded_state_stays_replicated_and_batch_is_split(two_device_result):
+    assert two_device_result["replicated"]
+    assert two_device_result["shard_rows"] == [2, 2]          # 4 windows over 2 devices
+
+
+def test_indivisible_batch_is_refused(two_device_result):
+    assert "batch size 3 is not divisible by the 2 devices" in two_device_result["odd"]
+
+
+def test_single_device_config_errors():
+    assert isinstance(sharding.make_learner(lambda *a: a, None), sharding.Learner)
+    with pytest.raises(ValueError, match="num_devices=5"):
+        sharding.make_learner(lambda *a: a, {"num_devices": 5})
+    with pytest.raises(ValueError, match="unknown config key 'train.sharding.devices'"):
+        sharding.make_learner(lambda *a: a, {"devices": 2})
+    with pytest.raises(ValueError, match="process_id=2"):
+        sharding.make_learner(lambda *a: a, {"num_devices": -1, "coordinator_address": "h:1",
+                                             "num_processes": 2, "process_id": 2})
+    assert len(jax.devices()) == 1                             # the suite itself keeps one device
