@@ -86,9 +86,9 @@ def policy_snapshot(state: Any) -> Any:
     state is computed; safe to call right before ``train_step`` donates it."""
     def copy(path, leaf):
         if "opt_state" in jax.tree_util.keystr(path):
-            return np.zeros((), np.asarray(leaf).dtype)
-        return np.array(leaf)
-    return jax.tree_util.tree_map_with_path(copy, jax.device_get(state))
+            return np.zeros((), leaf.dtype)
+        return np.array(leaf)    # a copy: a host view of a CPU buffer would see it donated
+    return jax.tree_util.tree_map_with_path(copy, state)
 
 
 class ActorReplay:
@@ -584,7 +584,11 @@ class RayActors(ActorPool):
 
     def __init__(self, *args):
         super().__init__(*args)
-        import ray
+        try:
+            import ray
+        except ImportError:
+            raise ImportError("train.actors.backend='ray' needs Ray: pip install "
+                              "'jax-interp-drive[ray]' (or pip install ray)") from None
         self.ray = ray
         self.started_ray = not ray.is_initialized()
         if self.started_ray:

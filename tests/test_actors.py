@@ -140,6 +140,22 @@ def test_thread_backend_collects_exactly_and_trains(tmp_path):
     assert not trainer.actor_events
 
 
+def test_actor_run_resumes_from_its_checkpoint(tmp_path):
+    first = training.Trainer(actor_config(tmp_path, "thread", total_steps=20))
+    first.run()
+    resumed = training.Trainer(actor_config(tmp_path, "thread", total_steps=30),
+                               run_dir=first.run_dir, resume=True)
+    assert resumed.step == 20 and resumed.updates == first.updates
+    for old, new in zip(first.replay.shards, resumed.replay.shards):
+        np.testing.assert_array_equal(old.state_dict()["data"]["camera"],
+                                      new.state_dict()["data"]["camera"])
+    resumed.run()
+    assert resumed.step == 30 and resumed.updates > first.updates
+    inline = tiny_config(tmp_path, total_steps=30)
+    with pytest.raises(ValueError, match="backend='thread'"):
+        training.Trainer(inline, run_dir=first.run_dir, resume=True)
+
+
 def _kill_and_stop(trainer, events):
     """Kills actor 0 at step 12 and freezes actor 1 (SIGSTOP: a hang) at step 30."""
     def wait_for(step):
