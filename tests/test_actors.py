@@ -2,9 +2,6 @@
 
 import os
 import signal
-import subprocess
-import sys
-import textwrap
 import threading
 import time
 
@@ -194,39 +191,23 @@ def test_process_backend_restarts_dead_and_hung_actors_without_losing_steps(tmp_
 
 
 def test_ctrl_c_stops_every_actor_process(tmp_path):
-    script = textwrap.dedent(f"""
-        import sys, threading, time
-        sys.path.insert(0, {os.path.dirname(__file__)!r})
-        from test_training import tiny_config
-        from jax_interp_drive import training
-        config = tiny_config({str(tmp_path)!r}, total_steps=100_000)
-        config.train.actors.update(dict(backend="process", num_actors=2))
-        trainer = training.Trainer(config)
-        def report():
-            while trainer.step < 3:
-                time.sleep(0.05)
-            print("PIDS", *trainer.pool.pids, flush=True)
-        threading.Thread(target=report, daemon=True).start()
+    trainer = training.Trainer(actor_config(tmp_path, "process", total_steps=100_000))
+    seen = {}
+
+    def press_ctrl_c():
+        while trainer.step < 3:
+            time.sleep(0.02)
+        seen["pids"] = list(trainer.pool.pids)
+        os.kill(os.getpid(), signal.SIGINT)     # what Ctrl-C in the terminal delivers
+
+    threading.Thread(target=press_ctrl_c, daemon=True).start()
+    with pytest.raises(KeyboardInterrupt):
         trainer.run()
-    """)
-    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
-    try:
-        line = ""
-        while not line.startswith("PIDS"):
-            line = child.stdout.readline()
-            assert line or child.poll() is None, child.stderr.read()
-        pids = [int(p) for p in line.split()[1:]]
-        assert len(pids) == 2 and all(psutil.pid_exists(p) for p in pids)
-        child.send_signal(signal.SIGINT)
-        stdout, stderr = child.communicate(timeout=60)
-    finally:
-        child.kill()
-    assert child.returncode != 0 and "interrupted at step" in stdout, stderr[-2000:]
-    deadline = time.monotonic() + 10
-    while any(psutil.pid_exists(p) for p in pids) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not any(psutil.pid_exists(p) for p in pids)
+    assert len(seen["pids"]) == 2 and trainer.pool is None
+    assert trainer.checkpointer.latest_step() == trainer.step >= 3
+    assert not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+                   for pid in seen["pids"])
+    assert actor_processes() == []
 
 
 def test_ray_backend_collects_exactly_and_restarts_a_killed_actor(tmp_path):
