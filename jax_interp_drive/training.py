@@ -275,6 +275,8 @@ class Trainer:
         with self._timed("train"):
             self.key, train_key = jax.random.split(self.key)
             self.state, metrics = self.learner.train_step(self.state, batch, train_key)
+            if self.inline:            # the next act waits for it anyway: time it as training
+                jax.block_until_ready(self.state)
         self.updates += 1
         return metrics
 
@@ -325,9 +327,11 @@ class Trainer:
                     metrics = self.train_iteration()
                     if self.pool is not None and self.updates % self.actors_config.param_sync_every == 0:
                         self._sync_policy()
-                    with self._timed("log"):
-                        if pending is not None:
-                            self._check_and_log(jax.device_get(pending), start_time, start_step)
+                    if pending is not None:
+                        with self._timed("train"):      # waits for that step's computation
+                            pending = jax.device_get(pending)
+                        with self._timed("log"):
+                            self._check_and_log(pending, start_time, start_step)
                     pending = metrics
                 if self.step % self.config.eval.every == 0:
                     with self._timed("evaluate"):
