@@ -257,7 +257,6 @@ class ActorPool:
         self.num_actors = self.actors_config.num_actors
         self.messages: queue.Queue = queue.Queue()
         self.policy = (snapshot, version)
-        self.policy_bytes = pickle.dumps(self.policy, protocol=pickle.HIGHEST_PROTOCOL)
         share = math.ceil(max(0, config.train.random_steps - learner_step) / self.num_actors)
         self.random_share = [share] * self.num_actors
         self.learner_step = learner_step
@@ -290,7 +289,6 @@ class ActorPool:
         """Makes ``snapshot`` (a :func:`policy_snapshot`) the policy every actor acts with next."""
         with self._lock:
             self.policy = (snapshot, version)
-            self.policy_bytes = pickle.dumps(self.policy, protocol=pickle.HIGHEST_PROTOCOL)
         self._send_policy()
 
     def check(self) -> list[str]:
@@ -479,6 +477,7 @@ class ProcessActors(ActorPool):
         self.policy_conns: list = [None] * self.num_actors
         self.eof = [True] * self.num_actors
         self.policy_changed = threading.Condition(self._lock)
+        self.policy_message = (self.policy[1], _pickled(self.policy))   # (version, bytes)
         self.receiver = threading.Thread(target=self._receive, name="actor-receiver", daemon=True)
         self.senders: list[threading.Thread] = []
 
@@ -512,12 +511,12 @@ class ProcessActors(ActorPool):
         try:
             while True:
                 with self._lock:
-                    while (self.policy[1] == sent and not self._closed
+                    while (self.policy_message[0] == sent and not self._closed
                            and self.policy_conns[index] is conn):
                         self.policy_changed.wait(POLL_S * 10)
                     if self._closed or self.policy_conns[index] is not conn:
                         return
-                    payload, sent = self.policy_bytes, self.policy[1]
+                    sent, payload = self.policy_message
                 conn.send_bytes(payload)
         except OSError:
             return                                  # the actor died; its restart gets a new sender
@@ -525,7 +524,10 @@ class ProcessActors(ActorPool):
             conn.close()
 
     def _send_policy(self):
+        snapshot, version = self.policy
+        message = (version, _pickled((snapshot, version)))   # once for all actors
         with self._lock:
+            self.policy_message = message
             self.policy_changed.notify_all()
 
     def _receive(self):
@@ -699,6 +701,10 @@ def make_pool(config: ml_collections.ConfigDict, actors_config: ml_collections.C
     if actors_config.backend == "inline":
         raise ValueError("train.actors.backend='inline' collects in the Trainer: there is no pool")
     return POOLS[actors_config.backend](config, actors_config, snapshot, version, learner_step)
+
+
+def _pickled(value: Any) -> bytes:
+    return pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
 
 
 class _environment:
