@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import sys
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 from experiments.cli import resolve_config_argv
@@ -22,6 +22,8 @@ _RUN_DIR = flags.DEFINE_string("run_dir", None, "run directory for a new run (de
 def main(argv: list[str]) -> None:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    if not flags.FLAGS["verbosity"].present:
+        logging.set_verbosity(logging.WARNING)   # Orbax logs every checkpoint step at INFO
     from jax_interp_drive import training
 
     if _RESUME.value:

@@ -1,1 +1,22 @@
-"""jax-interp-drive: interpretable latent-SAC driving in JAX."""
+"""jax-interp-drive: interpretable latent-SAC urban driving in JAX.
+
+The public API of the latent agent (all pure; none touches global state):
+
+- ``init(key, config, observation_spec, action_dim) -> AgentState``
+- ``train_step(state, batch, key) -> (state, metrics)``: one jitted, donated update
+- ``initial_filter_state(state, batch_shape=())`` and
+  ``act(state, filter_state, observation, prev_action, is_first, key, deterministic=False)``
+- ``decode(state, latent)``: reconstructed camera / lidar / bird-eye mask
+- ``predict(state, latent, actions, key)``: open-loop prior rollout
+- ``elbo(params, config, batch, key) -> (loss, metrics)``: the model loss, usable in your own jit/grad
+
+Importing the package registers the gymnasium id ``jax_interp_drive/Urban-v0``.
+"""
+
+from jax_interp_drive import envs  # noqa: F401  (registers jax_interp_drive/Urban-v0)
+from jax_interp_drive.agent import (AgentState, FilterState, act, decode, default_config,
+                                    init, initial_filter_state, predict, train_step)
+from jax_interp_drive.latent import elbo
+
+__all__ = ["AgentState", "FilterState", "act", "decode", "default_config", "elbo", "init",
+           "initial_filter_state", "predict", "train_step"]

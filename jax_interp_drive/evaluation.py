@@ -17,6 +17,10 @@ from collections.abc import Mapping
 import jax
 import numpy as np
 
+from jax_interp_drive import viz
+
+FIGURE_PANEL_PX = 128   # frames are enlarged to at least this many pixels across in figures
+
 MASK = "birdeye"
 
 
@@ -87,7 +91,7 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
         for frames, images in ((ep.true_frames, obs), (ep.decoded_frames, decoded)):
             for name, image in images.items():
                 kept = frames.setdefault(name, [])
-                kept.append(_to_uint8(image) if image.dtype != np.uint8 else image)
+                kept.append(viz.to_uint8(name, image))
                 if not record and len(kept) > keep_last:
                     kept.pop(0)
         if record and has_decoder:
@@ -104,10 +108,6 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
         prev_action, is_first = action, False
         if terminated or truncated:
             return ep
-
-
-def _to_uint8(image: np.ndarray) -> np.ndarray:
-    return np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
 def summarize(episodes: list[Episode]) -> dict[str, float]:
@@ -167,7 +167,7 @@ def open_loop_prediction(algo, state, episode: Episode, start: int, horizon: int
     actions = np.stack(episode.actions[start:start + horizon])           # (H, A)
     latents = algo.predict(state, episode.latents[start], actions, key)  # (H, z)
     predicted = jax.device_get(algo.decode(state, latents))
-    predicted = {name: _to_uint8(np.asarray(images)) for name, images in predicted.items()}
+    predicted = {name: viz.to_uint8(name, np.asarray(images)) for name, images in predicted.items()}
     actual = {name: np.stack(frames[start + 1:start + 1 + horizon])
               for name, frames in episode.true_frames.items() if name in predicted}
     return actual, predicted
@@ -185,8 +185,6 @@ def write_figures(out_dir, algo, state, episodes: list[Episode], cfg,
     - `collision_<i>.png`: its last `cfg.failure_frames` frames, true above decoded.
     Returns the paths written.
     """
-    from jax_interp_drive import viz  # matplotlib/imageio only where figures are made
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -209,13 +207,19 @@ def write_figures(out_dir, algo, state, episodes: list[Episode], cfg,
         if ep.length > 1:
             start = max(0, min(ep.length // 2, ep.length - 1 - cfg.prediction_horizon))
             actual, predicted = open_loop_prediction(algo, state, ep, start, cfg.prediction_horizon, key)
-            written.append(viz.save_png(out / "prediction.png",
-                                        viz.prediction_strip(actual, predicted)))
+            written.append(viz.save_png(out / "prediction.png", viz.prediction_strip(
+                *_enlarged(actual, predicted))))
     return [str(p) for p in written]
 
 
 def _stacked(ep: Episode) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """The episode's kept frames as arrays: name -> (N, H, W, 3) uint8, true and decoded."""
-    decoded = {n: np.stack(f) for n, f in ep.decoded_frames.items()}
-    true = {n: np.stack(f) for n, f in ep.true_frames.items()}
-    return true, decoded
+    """The episode's kept frames, enlarged for people: name -> (N, H', W', 3) uint8."""
+    return _enlarged({n: np.stack(f) for n, f in ep.true_frames.items()},
+                     {n: np.stack(f) for n, f in ep.decoded_frames.items()})
+
+
+def _enlarged(*groups: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], ...]:
+    """Each group's (N, S, S, 3) frames enlarged to at least FIGURE_PANEL_PX across."""
+    size = next(iter(groups[0].values())).shape[-2]
+    factor = max(1, FIGURE_PANEL_PX // size)
+    return tuple({n: viz.upscale(f, factor) for n, f in group.items()} for group in groups)

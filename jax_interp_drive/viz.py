@@ -198,6 +198,13 @@ def plot_learning_curves(
     return figure
 
 
+def upscale(frames: np.ndarray, factor: int) -> np.ndarray:
+    """Nearest-neighbour enlargement of (..., H, W, C) frames to (..., factor·H, factor·W, C)."""
+    if factor < 1:
+        raise ValueError(f"upscale factor must be >= 1, got {factor}")
+    return np.repeat(np.repeat(frames, factor, axis=-3), factor, axis=-2)
+
+
 def to_uint8(name: str, frames: np.ndarray) -> np.ndarray:
     """uint8 frames unchanged; float frames in [0, 1] clipped and rounded to uint8."""
     frames = np.asarray(frames)

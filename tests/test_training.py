@@ -61,11 +61,11 @@ def test_run_directory_has_every_output(finished_run):
     length = int(summary["episode_length"])
     grid = iio.imread(figures / "frames.png")
     assert grid.dtype == np.uint8 and grid.ndim == 3 and grid.shape[2] == 3
-    assert grid.shape[0] >= 2 * 16 and grid.shape[1] >= 3 * 16
+    assert grid.shape[0] >= 2 * 128 and grid.shape[1] >= 3 * 128     # panels enlarged to 128 px
     import imageio
     with imageio.get_reader(figures / "episode.mp4") as video:
         assert video.count_frames() == length
-    assert iio.imread(figures / "prediction.png").shape[1] >= 4 * 16
+    assert iio.imread(figures / "prediction.png").shape[1] >= 4 * 128
     assert json.loads((figures / "summary.json").read_text())["return"] == pytest.approx(
         summary["return"])
 
