@@ -49,6 +49,45 @@ def _dense(features: int, dtype: Any, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, dtype=dtype, dot_general=_f32_dot, name=name)
 
 
+def encoder_conv(x: jax.Array, kernel: jax.Array, dtype: Any) -> jax.Array:
+    """SAME stride-2 convolution (N, H, W, C_in) x (k, k, C_in, C_out) -> (N, H/2, W/2, C_out) float32."""
+    return _f32_conv(x.astype(dtype), kernel.astype(dtype), window_strides=(2, 2), padding="SAME",
+                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+class StrideConv(nn.Module):
+    """``nn.Conv(features, (k, k), strides=2, padding="SAME")`` (same params) via :func:`encoder_conv`."""
+
+    features: int
+    kernel_size: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:  # (N, H, W, C_in) -> (N, H/2, W/2, features)
+        k = self.kernel_size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return encoder_conv(x, kernel, self.dtype) + bias
+
+
+class VectorConv(nn.Module):
+    """``nn.Conv(features, (H, W), padding="VALID")`` on an (N, H, W, C) input (same params), whose
+    (N, 1, 1, features) output is returned as (N, features): one (N, H·W·C) × (H·W·C, features) matmul
+    (XLA:CPU runs this conv ~5× slower than the matmul)."""
+
+    features: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:  # (N, H, W, C) -> (N, features)
+        n, h, w, c = x.shape
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (h, w, c, self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        flat = x.reshape(n, h * w * c).astype(self.dtype)  # (N, H·W·C), (h, w, c) row-major as the kernel
+        return jnp.dot(flat, kernel.reshape(h * w * c, self.features).astype(self.dtype),
+                       preferred_element_type=jnp.float32) + bias
+
+
 class Encoder64(nn.Module):
     """uint8 image (..., S, S, C) -> feature (..., feature_dim); paper conv stack, leaky_relu."""
 
@@ -62,12 +101,11 @@ class Encoder64(nn.Module):
             raise ValueError(f"Encoder64 expects (..., {self.image_size}, {self.image_size}, C), got {image.shape}")
         lead = image.shape[:-3]
         x = image.reshape((-1,) + image.shape[-3:]).astype(self.dtype) / 255.0  # (N, S, S, C)
-        for kernel, channels in ENCODER_LAYERS[: num_stride_layers(self.image_size)]:
-            x = nn.Conv(channels, (kernel, kernel), strides=2, padding="SAME", dtype=self.dtype,
-                        conv_general_dilated=_f32_conv)(x)
+        layers = ENCODER_LAYERS[: num_stride_layers(self.image_size)]
+        for index, (kernel, channels) in enumerate(layers):  # names as nn.Conv's: checkpoints unchanged
+            x = StrideConv(channels, kernel, self.dtype, name=f"Conv_{index}")(x)
             x = nn.leaky_relu(x).astype(self.dtype)
-        x = nn.Conv(self.feature_dim, (BASE_SIZE, BASE_SIZE), padding="VALID", dtype=self.dtype,
-                    conv_general_dilated=_f32_conv)(x)  # (N, 1, 1, F)
+        x = VectorConv(self.feature_dim, self.dtype, name=f"Conv_{len(layers)}")(x)  # (N, F)
         x = nn.leaky_relu(x)
         return x.reshape(lead + (self.feature_dim,)).astype(jnp.float32)
 
@@ -106,6 +144,15 @@ def depth_to_space(x: jax.Array, stride: int = 2) -> jax.Array:
     return x.reshape(n, h * stride, w * stride, c_out)
 
 
+def conv_transpose_2x(x: jax.Array, kernel: jax.Array, dtype: Any) -> jax.Array:
+    """SAME stride-2 conv-transpose (N, H, W, C_in) x (k, k, C_in, C_out) -> (N, 2H, 2W, C_out) float32,
+    as one ordinary convolution with the :func:`subpixel_kernel` followed by depth-to-space."""
+    combined, (low, high) = subpixel_kernel(kernel)
+    y = _f32_conv(x.astype(dtype), combined.astype(dtype), window_strides=(1, 1),
+                  padding=((low, high), (low, high)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return depth_to_space(y)
+
+
 class SubPixelConvTranspose(nn.Module):
     """Exactly ``nn.ConvTranspose(features, (k, k), strides=2, padding="SAME")`` (same params),
     computed as one ordinary convolution followed by depth-to-space (fast on XLA:CPU)."""
@@ -119,10 +166,7 @@ class SubPixelConvTranspose(nn.Module):
         k = self.kernel_size
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        combined, (low, high) = subpixel_kernel(kernel)
-        y = _f32_conv(x.astype(self.dtype), combined.astype(self.dtype), window_strides=(1, 1),
-                      padding=((low, high), (low, high)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        return depth_to_space(y) + bias  # float32
+        return conv_transpose_2x(x, kernel, self.dtype) + bias  # float32
 
 
 class VectorConvTranspose(nn.Module):

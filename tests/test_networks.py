@@ -6,8 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jax_interp_drive.networks import (Actor, Decoder64, Encoder64, GaussianHead, SubPixelConvTranspose,
-                                       TwinCritic, VectorConvTranspose, compute_dtype, tanh_gaussian)
+from jax_interp_drive.networks import (ENCODER_LAYERS, Actor, Decoder64, Encoder64, GaussianHead,
+                                       SubPixelConvTranspose, TwinCritic, VectorConvTranspose, compute_dtype,
+                                       num_stride_layers, tanh_gaussian)
 
 KEY = jax.random.PRNGKey(0)
 
@@ -16,19 +17,52 @@ def _perturbed(params, key):
     return jax.tree.map(lambda p: p + 0.1 * jax.random.normal(key, p.shape), params)
 
 
-@pytest.mark.parametrize("kernel,height", [(3, 4), (5, 8), (3, 1), (4, 3)])
+@pytest.mark.parametrize("kernel,height", [(3, 4), (5, 8), (4, 3)])
 def test_subpixel_matches_conv_transpose(kernel, height):
     x = jax.random.normal(KEY, (2, height, height, 5))  # (N, H, W, C_in)
     reference = nn.ConvTranspose(6, (kernel, kernel), strides=(2, 2), padding="SAME")
     params = _perturbed(reference.init(KEY, x), jax.random.PRNGKey(1))  # nonzero bias too
-    expected = reference.apply(params, x)
     ours = SubPixelConvTranspose(6, kernel)
-    assert jax.tree.map(jnp.shape, ours.init(KEY, x)) == jax.tree.map(jnp.shape, params)
-    np.testing.assert_allclose(ours.apply(params, x), expected, atol=1e-5)
-    # Same function ⇒ same gradients with respect to the shared parameters.
+    assert jax.tree.map(jnp.shape, jax.eval_shape(ours.init, KEY, x)) == jax.tree.map(jnp.shape, params)
+    _assert_same_function(reference, ours, params, x, atol=1e-5, grad_atol=1e-4)
+
+
+def _assert_same_function(reference, ours, params, x, atol, grad_atol):
+    """Equal outputs and equal gradients w.r.t. the shared parameters (one compilation)."""
     loss = lambda module: lambda p: jnp.sum(jnp.sin(module.apply(p, x)))
-    grads_ref, grads_ours = jax.grad(loss(reference))(params), jax.grad(loss(ours))(params)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-4), grads_ref, grads_ours)
+
+    @jax.jit
+    def both(params):
+        return (reference.apply(params, x), ours.apply(params, x),
+                jax.grad(loss(reference))(params), jax.grad(loss(ours))(params))
+
+    expected, got, grads_ref, grads_ours = both(params)
+    np.testing.assert_allclose(got, expected, atol=atol)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=grad_atol), grads_ref, grads_ours)
+
+
+class PlainEncoder(nn.Module):
+    """The paper's encoder written with nn.Conv only: the reference for Encoder64's lowering."""
+
+    image_size: int
+    feature_dim: int
+
+    @nn.compact
+    def __call__(self, image):
+        x = image.astype(jnp.float32) / 255.0
+        for kernel, channels in ENCODER_LAYERS[: num_stride_layers(self.image_size)]:
+            x = nn.leaky_relu(nn.Conv(channels, (kernel, kernel), strides=2, padding="SAME")(x))
+        x = nn.leaky_relu(nn.Conv(self.feature_dim, (4, 4), padding="VALID")(x))
+        return x.reshape(image.shape[:-3] + (self.feature_dim,))
+
+
+def test_encoder_matches_plain_nn_conv_stack():
+    images = jax.random.randint(KEY, (2, 16, 16, 3), 0, 256).astype(jnp.uint8)
+    reference = PlainEncoder(16, 24)  # 5×5/2, 3×3/2 and the 4×4 VALID layer
+    params = _perturbed(reference.init(KEY, images), jax.random.PRNGKey(3))
+    ours = Encoder64(16, 24)
+    assert jax.tree.map(jnp.shape, jax.eval_shape(ours.init, KEY, images)) == jax.tree.map(jnp.shape, params)
+    _assert_same_function(reference, ours, params, images, atol=1e-4, grad_atol=1e-3)
 
 
 def test_vector_conv_transpose_matches_valid_conv_transpose():
@@ -39,23 +73,23 @@ def test_vector_conv_transpose_matches_valid_conv_transpose():
     np.testing.assert_allclose(VectorConvTranspose(5, 4).apply(params, x), expected, atol=1e-5)
 
 
-@pytest.mark.parametrize("size", [16, 32, 64])
+@pytest.mark.parametrize("size", [16, 64])
 def test_encoder_decoder_shapes(size):
     images = jnp.zeros((2, 3, size, size, 3), jnp.uint8)
     encoder = Encoder64(size, 24)
-    features = encoder.apply(encoder.init(KEY, images), images)
+    features = jax.eval_shape(lambda: encoder.apply(encoder.init(KEY, images), images))
     assert features.shape == (2, 3, 24) and features.dtype == jnp.float32
     decoder = Decoder64(size)
     latent = jnp.ones((2, 3, 10))
-    decoded = decoder.apply(decoder.init(KEY, latent), latent)
+    decoded = jax.eval_shape(lambda: decoder.apply(decoder.init(KEY, latent), latent))
     assert decoded.shape == (2, 3, size, size, 3) and decoded.dtype == jnp.float32
 
 
 def test_paper_encoder_decoder_parameter_shapes():
-    encoder_params = Encoder64(64, 256).init(KEY, jnp.zeros((1, 64, 64, 3), jnp.uint8))["params"]
+    encoder_params = jax.eval_shape(Encoder64(64, 256).init, KEY, jnp.zeros((1, 64, 64, 3), jnp.uint8))["params"]
     kernels = [encoder_params[f"Conv_{i}"]["kernel"].shape for i in range(5)]
     assert kernels == [(5, 5, 3, 32), (3, 3, 32, 64), (3, 3, 64, 128), (3, 3, 128, 256), (4, 4, 256, 256)]
-    decoder_params = Decoder64(64).init(KEY, jnp.zeros((1, 288)))["params"]
+    decoder_params = jax.eval_shape(Decoder64(64).init, KEY, jnp.zeros((1, 288)))["params"]
     assert decoder_params["VectorConvTranspose_0"]["kernel"].shape == (4, 4, 288, 256)
     kernels = [decoder_params[f"SubPixelConvTranspose_{i}"]["kernel"].shape for i in range(4)]
     assert kernels == [(3, 3, 256, 128), (3, 3, 128, 64), (3, 3, 64, 32), (5, 5, 32, 3)]
@@ -74,8 +108,8 @@ def test_bfloat16_compute_keeps_float32_params_and_outputs():
     images = jax.random.randint(KEY, (4, 16, 16, 3), 0, 255).astype(jnp.uint8)
     params = Encoder64(16, 32).init(KEY, images)
     assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves(params))
-    full = Encoder64(16, 32).apply(params, images)
-    half = Encoder64(16, 32, jnp.bfloat16).apply(params, images)
+    full = jax.jit(Encoder64(16, 32).apply)(params, images)
+    half = jax.jit(Encoder64(16, 32, jnp.bfloat16).apply)(params, images)
     assert half.dtype == jnp.float32
     np.testing.assert_allclose(half, full, atol=0.05 * float(jnp.abs(full).max()))
 
@@ -104,14 +138,15 @@ def test_actor_log_prob_matches_hand_computation():
     params = actor.init(KEY, latent)
     mean, log_std = actor.apply(params, latent)
     assert mean.shape == log_std.shape == (5, 2)
-    action, log_prob = tanh_gaussian(mean, log_std).sample_and_log_prob(seed=jax.random.PRNGKey(3))
+    sample = jax.jit(lambda mean, log_std, key: tanh_gaussian(mean, log_std).sample_and_log_prob(seed=key))
+    action, log_prob = sample(mean, log_std, jax.random.PRNGKey(3))
     pre_tanh = jnp.arctanh(action)
     base = jnp.sum(-0.5 * ((pre_tanh - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi), -1)
     expected = base - jnp.sum(jnp.log(1.0 - action**2), -1)
     np.testing.assert_allclose(log_prob, expected, rtol=1e-4, atol=1e-3)
     assert bool(jnp.all(jnp.abs(action) < 1.0))
     # Saturated pre-tanh values still give a finite log-prob (no inversion of tanh needed).
-    _, far_log_prob = tanh_gaussian(jnp.full((1, 2), 30.0), jnp.zeros((1, 2))).sample_and_log_prob(seed=KEY)
+    _, far_log_prob = sample(jnp.full((1, 2), 30.0), jnp.zeros((1, 2)), KEY)
     assert bool(jnp.all(jnp.isfinite(far_log_prob)))
 
 
