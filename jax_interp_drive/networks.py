@@ -4,6 +4,12 @@ Every module takes ``dtype``: the compute dtype (``jnp.float32`` or ``jnp.bfloat
 are always float32; matmuls and convolutions accumulate in float32
 (``preferred_element_type``); distribution parameters are returned in float32.
 
+Lowering for XLA:CPU (same parameters and function as the plain ``nn.Conv``/``nn.ConvTranspose``
+stack; ``benchmarks/profile_train_step.py`` times each layer both ways): the 4×4 VALID encoder layer
+is one matmul (:class:`VectorConv`), each stride-2 transposed conv one ordinary conv plus
+depth-to-space (:func:`conv_transpose_2x`); the stride-2 encoder convs stay XLA's conv, which beat
+the im2col and space-to-depth forms that were measured.
+
 Image sizes: ``Encoder64``/``Decoder64`` work for ``image_size = 4 · 2**k`` with ``1 <= k <= 4``
 (8, 16, 32, 64). At 64 they are the paper's networks; smaller sizes use the first ``k`` stride-2
 encoder layers and the last ``k`` stride-2 decoder layers of the paper's stacks.
