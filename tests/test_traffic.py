@@ -1,5 +1,8 @@
 """The fast highway-env subclasses against the stock classes, and the traffic's upkeep."""
 
+import threading
+import time
+
 import numpy as np
 import pytest
 from highway_env.road.road import RoadNetwork
@@ -57,6 +60,31 @@ def test_closest_lane_index_matches_stock_everywhere():
     fast = town.network.closest_lane_indices(positions, headings)
     for p, h, index in zip(positions, headings, fast, strict=True):
         assert index == stock.get_closest_lane_index(p, h)
+
+
+def test_first_lane_queries_from_two_threads_see_a_complete_index(monkeypatch):
+    # Thread actors share the cached town; the first query builds the lane index. A second
+    # thread arriving mid-build must wait for it, not read a half-built index.
+    network = town_lib.build_town.__wrapped__(2, 150.0, False, traffic_lib.FastRoadNetwork).network  # uncached
+    slow_build = network._build_grid
+    monkeypatch.setattr(network, "_build_grid", lambda a: (time.sleep(0.3), slow_build(a)))
+    position, heading = network.lanes_list()[0].position(5.0, 0.0), 0.0
+    results, errors = [], []
+
+    def query():
+        try:
+            results.append(network.get_closest_lane_index(position, heading))
+        except Exception as e:  # noqa: BLE001 - the assertion below reports it
+            errors.append(repr(e))
+
+    threads = [threading.Thread(target=query) for _ in range(2)]
+    for t in threads:
+        t.start()
+        time.sleep(0.05)
+    for t in threads:
+        t.join()
+    assert not errors
+    assert len(results) == 2 and results[0] == results[1]
 
 
 @pytest.mark.parametrize("connected", [False, True])

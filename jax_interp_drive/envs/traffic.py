@@ -33,6 +33,7 @@ reverses, and :class:`EgoVehicle` (a :class:`FastVehicle`) never reverses.
 from __future__ import annotations
 
 import collections
+import threading
 
 import numpy as np
 from highway_env import utils
@@ -48,6 +49,7 @@ from jax_interp_drive.envs import town as town_lib
 
 _TOL = 1e-6  # [m] slack of every vectorised pre-filter over the stock threshold
 _CELL = 10.0  # [m] side of a lane-index cell
+_BUILD_LOCK = threading.Lock()  # serialises the first build of a shared network's lane arrays
 
 
 def _clip(x, lo, hi):
@@ -215,13 +217,20 @@ class FastRoadNetwork(RoadNetwork):
 
     @property
     def arrays(self) -> _LaneArrays:
+        """The lane arrays, built on first use; the grid is complete before they are published.
+
+        Environments in threads of one process share the cached town, so the first use is
+        serialised (a module-level lock: the network must stay picklable).
+        """
         if self._arrays is None:
-            self._arrays = _LaneArrays(self)
-            self._build_grid()
+            with _BUILD_LOCK:
+                if self._arrays is None:
+                    arrays = _LaneArrays(self)
+                    self._build_grid(arrays)
+                    self._arrays = arrays
         return self._arrays
 
-    def _build_grid(self) -> None:
-        a = self._arrays
+    def _build_grid(self, a: _LaneArrays) -> None:
         lo = a.box_lo.min(axis=0) - 2 * _CELL
         shape = np.ceil((a.box_hi.max(axis=0) + 2 * _CELL - lo) / _CELL).astype(int)
         cell_lo = lo + np.stack(np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij"), -1).reshape(-1, 2) * _CELL
