@@ -36,6 +36,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.train.checkpoint_every = 5000
     config.train.log_dir = "runs"
     config.train.name = "urban"
+    # jax.transfer_guard level while acting and training: "disallow" makes any host<->device copy
+    # other than the batch, the policy's inputs and its action an error ("log" lists them).
+    config.train.transfer_guard = "disallow"
     # Collection backend (inline | thread | process | ray), actors, policy pushes: actors.py.
     config.train.actors = actors.default_config()
     # Data-parallel learner over a device mesh, multi-host via jax.distributed: sharding.py.

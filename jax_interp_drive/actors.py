@@ -47,7 +47,37 @@ BACKENDS = ("inline", "thread", "process", "ray")
 SIDE_FIELDS = {"policy_version": np.int32, "actor": np.int16}
 POLL_S = 0.05                      # how often waiting threads look at their stop flags
 
+TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_explicit")
+
 log = logging.getLogger(__name__)
+
+
+@jax.jit
+def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(carried key, key to use now), split on the device: no host scalar crosses to it."""
+    carried, now = jax.random.split(key)
+    return carried, now
+
+
+def policy_action(algo, state: Any, filter_state: Any, inputs: tuple[str, ...],
+                  obs: Mapping[str, np.ndarray], prev_action: np.ndarray, is_first: bool,
+                  key: jax.Array) -> tuple[np.ndarray, Any]:
+    """One jitted ``algo.act`` from host values: the policy's input images, the previous action
+    and ``is_first`` go to the device in one explicit ``device_put``, the action comes back in
+    one ``device_get``; nothing else crosses (safe under ``jax.transfer_guard("disallow")``).
+    Returns (action float32 (A,), new filter state)."""
+    device_obs, device_prev, device_first = jax.device_put(
+        ({name: obs[name] for name in inputs}, prev_action, np.bool_(is_first)))
+    action, filter_state = algo.act(state, filter_state, device_obs, device_prev, device_first, key)
+    return np.asarray(jax.device_get(action), np.float32), filter_state
+
+
+def episode_summary(episode_return: float, episode_length: int, info: Mapping[str, Any]) -> dict[str, float]:
+    """The statistics logged for a finished episode."""
+    return {"return": episode_return, "length": float(episode_length),
+            "collision": float(info.get("collision", False)),
+            "route_completed": float(info.get("route_completed", False)),
+            "route_progress": float(info.get("route_progress", 0.0))}
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -164,6 +194,7 @@ class EnvActor:
     def __init__(self, algo, config: ml_collections.ConfigDict, index: int, seed_words: tuple,
                  random_steps: int):
         self.algo, self.index = algo, index
+        self.inputs = tuple(config[config.agent].inputs)
         self.env = envs.make_env(config.env, action_repeat=config.train.action_repeat)
         self.action_dim = int(self.env.action_space.shape[0])
         self.rng = np.random.default_rng([config.seed, 3, index, *seed_words])
@@ -190,9 +221,8 @@ class EnvActor:
         """Compiles ``act`` before the first step, so that the hang clock never counts compiling."""
         blank = {name: np.zeros(space.shape, space.dtype)
                  for name, space in self.env.observation_space.spaces.items()}
-        action, _ = self.algo.act(self.state, self.filter_state, blank,
-                                  np.zeros(self.action_dim, np.float32), True, jax.random.key(0))
-        np.asarray(action)
+        policy_action(self.algo, self.state, self.filter_state, self.inputs, blank,
+                      np.zeros(self.action_dim, np.float32), True, jax.random.key(0))
 
     def step(self) -> tuple[dict, dict | None, dict[str, float]]:
         """(replay record, episode stats when one ended, {"env": s, "act": s})."""
@@ -206,10 +236,10 @@ class EnvActor:
             self.episode_return, self.episode_length = 0.0, 0
             record = self._record(self.obs, self.prev_action, 0.0, True, False, False)
             return record, None, {"env": time.perf_counter() - start, "act": 0.0}
-        self.key, act_key = jax.random.split(self.key)
-        action, self.filter_state = self.algo.act(self.state, self.filter_state, self.obs,
-                                                  self.prev_action, self.episode_length == 0, act_key)
-        action = np.asarray(action, np.float32)
+        self.key, act_key = split_key(self.key)
+        action, self.filter_state = policy_action(self.algo, self.state, self.filter_state, self.inputs,
+                                                  self.obs, self.prev_action, self.episode_length == 0,
+                                                  act_key)
         if self.random_steps > 0:
             self.random_steps -= 1
             random_action = getattr(self.algo, "random_action", None)   # e.g. DQN's table rows
@@ -224,10 +254,7 @@ class EnvActor:
         episode = None
         if terminated or truncated:
             self.obs = None
-            episode = {"return": self.episode_return, "length": float(self.episode_length),
-                       "collision": float(info.get("collision", False)),
-                       "route_completed": float(info.get("route_completed", False)),
-                       "route_progress": float(info.get("route_progress", 0.0))}
+            episode = episode_summary(self.episode_return, self.episode_length, info)
         return record, episode, {"env": time.perf_counter() - acted, "act": acted - start}
 
     def _record(self, obs, action, reward, is_first, is_terminal, is_truncated) -> dict:

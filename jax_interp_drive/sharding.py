@@ -53,7 +53,8 @@ class Learner:
         return batch_size
 
     def train_step(self, state: Any, batch: Mapping[str, np.ndarray], key: jax.Array):
-        return self._train_step(state, batch, key)
+        """One update; the host batch goes to the device in one explicit transfer."""
+        return self._train_step(state, jax.device_put(dict(batch)), key)
 
 
 class DataParallelLearner(Learner):

@@ -85,6 +85,11 @@ class Trainer:
                                           "train.actors")
         actors.validate_config(self.actors_config)
         self.inline = self.actors_config.backend == "inline"
+        self.inputs = tuple(self.agent_config.inputs)     # the images the policy reads
+        guard = config.train.get("transfer_guard", "disallow")
+        if guard not in actors.TRANSFER_GUARD_LEVELS:
+            raise ValueError(f"train.transfer_guard must be one of {actors.TRANSFER_GUARD_LEVELS}, "
+                             f"got '{guard}'")
         # First, before any computation: it may join a multi-host job (jax.distributed).
         self.learner = sharding.make_learner(self.algo.train_step, config.train.get("sharding"))
         self.run_dir = Path(run_dir) if run_dir else make_run_dir(config.train.log_dir,
@@ -210,15 +215,15 @@ class Trainer:
         if self.obs is None:
             with self._timed("env"):
                 self._reset_episode()
-        with self._timed("act"):
-            self.key, act_key = jax.random.split(self.key)
-            action, self.filter_state = self.algo.act(self.state, self.filter_state, self.obs,
-                                                      self.prev_action, self.is_first, act_key)
+        with self._timed("act"), self._transfer_guard():
+            self.key, act_key = actors.split_key(self.key)
+            action, self.filter_state = actors.policy_action(
+                self.algo, self.state, self.filter_state, self.inputs, self.obs, self.prev_action,
+                self.is_first, act_key)
             if self.step < self.config.train.random_steps:
                 random_action = getattr(self.algo, "random_action", None)   # e.g. DQN's table rows
                 action = (random_action(self.rng) if random_action else
                           self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
-            action = np.asarray(action, np.float32)
         with self._timed("env"):
             obs, reward, terminated, truncated, info = self.env.step(action)
         with self._timed("replay_add"):
@@ -233,10 +238,7 @@ class Trainer:
             return None
         self.episodes += 1
         self.obs = None
-        return {"return": self.episode_return, "length": float(self.episode_length),
-                "collision": float(info.get("collision", False)),
-                "route_completed": float(info.get("route_completed", False)),
-                "route_progress": float(info.get("route_progress", 0.0))}
+        return actors.episode_summary(self.episode_return, self.episode_length, info)
 
     def _receive_step(self) -> dict[str, float] | None:
         """Actor mode: stores actor messages until one environment step arrived (restarting dead
@@ -272,8 +274,8 @@ class Trainer:
             batch = self.replay.sample(self.learner.local_batch_size(batch_size))
             for name in actors.SIDE_FIELDS:              # bookkeeping, not a training input
                 batch.pop(name, None)
-        with self._timed("train"):
-            self.key, train_key = jax.random.split(self.key)
+        with self._timed("train"), self._transfer_guard():   # the batch is the one transfer
+            self.key, train_key = actors.split_key(self.key)
             self.state, metrics = self.learner.train_step(self.state, batch, train_key)
             if self.inline:            # the next act waits for it anyway: time it as training
                 jax.block_until_ready(self.state)
@@ -363,6 +365,12 @@ class Trainer:
         if self.pool is not None:
             self.pool.close()
             self.pool = None
+
+    def _transfer_guard(self):
+        """``jax.transfer_guard`` at ``train.transfer_guard`` for acting and training: with
+        "disallow", any host<->device copy besides the explicit batch, policy inputs and action is
+        an error."""
+        return jax.transfer_guard(self.config.train.get("transfer_guard", "disallow"))
 
     @contextlib.contextmanager
     def _timed(self, phase: str):

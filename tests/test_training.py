@@ -123,3 +123,27 @@ def test_unknown_agent_is_refused(tmp_path):
     config.agent = "ppo"
     with pytest.raises(ValueError, match="unknown agent 'ppo'"):
         training.Trainer(config)
+
+
+@pytest.mark.parametrize("agent", ["latent_sac", "dqn", "ddpg", "td3", "sac"])
+def test_acting_and_training_make_no_implicit_device_transfers(tmp_path, agent):
+    # train.transfer_guard="disallow" (the default): collect_step and train_iteration would raise
+    # on any host<->device copy besides the explicit batch, policy inputs and action.
+    config = tiny_config(tmp_path)
+    config.agent = agent
+    if agent != "latent_sac":
+        config[agent].update(dict(batch_size=4, seq_len=4))
+    config.train.random_steps = 2          # the policy acts from the third step on
+    trainer = training.Trainer(config)
+    assert config.train.transfer_guard == "disallow"
+    for _ in range(12):
+        trainer.collect_step()
+    for _ in range(2):
+        metrics = jax.device_get(trainer.train_iteration())
+    assert all(np.isfinite(v) for v in metrics.values())
+    # The guard is live: an act handed a host value (here a Python bool) is refused.
+    act = trainer.algo.act
+    trainer.algo = type("Leaky", (), {"act": staticmethod(
+        lambda state, fs, obs, prev, first, key: act(state, fs, obs, prev, True, key))})
+    with pytest.raises(Exception, match="Disallowed host-to-device transfer"):
+        trainer.collect_step()
