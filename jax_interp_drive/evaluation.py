@@ -188,10 +188,12 @@ def write_figures(out_dir, algo, state, episodes: list[Episode], cfg,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
+    # The images the model reconstructs (e.g. no mask for the sensors-only variant), in panel order.
+    names = [name for name in viz.SENSOR_NAMES if any(name in ep.decoded_frames for ep in episodes)]
     for i, ep in enumerate(episodes):
         if ep.collision and ep.decoded_frames:
             true_seq, decoded_seq = _stacked(ep)
-            strip = viz.failure_strip(true_seq, decoded_seq, last_k=cfg.failure_frames)
+            strip = viz.failure_strip(true_seq, decoded_seq, cfg.failure_frames, names)
             written.append(viz.save_png(out / f"collision_{i}.png", strip))
     recorded = [ep for ep in episodes if ep.latents]
     if recorded:
@@ -201,14 +203,14 @@ def write_figures(out_dir, algo, state, episodes: list[Episode], cfg,
             ep.length, size=min(cfg.grid_frames, ep.length), replace=False))
         written.append(viz.save_png(out / "frames.png", viz.frame_grid(
             {n: f[picks] for n, f in true_seq.items()},
-            {n: f[picks] for n, f in decoded_seq.items()})))
-        written.append(viz.write_mp4(out / "episode.mp4", viz.side_by_side(true_seq, decoded_seq),
+            {n: f[picks] for n, f in decoded_seq.items()}, names)))
+        written.append(viz.write_mp4(out / "episode.mp4", viz.side_by_side(true_seq, decoded_seq, names),
                                      fps=cfg.video_fps))
         if ep.length > 1:
             start = max(0, min(ep.length // 2, ep.length - 1 - cfg.prediction_horizon))
             actual, predicted = open_loop_prediction(algo, state, ep, start, cfg.prediction_horizon, key)
             written.append(viz.save_png(out / "prediction.png", viz.prediction_strip(
-                *_enlarged(actual, predicted))))
+                *_enlarged(actual, predicted), names)))
     return [str(p) for p in written]
 
 

@@ -8,7 +8,8 @@ Lowering for XLA:CPU (same parameters and function as the plain ``nn.Conv``/``nn
 stack; ``benchmarks/profile_train_step.py`` times each layer both ways): the 4×4 VALID encoder layer
 is one matmul (:class:`VectorConv`), each stride-2 transposed conv one ordinary conv plus
 depth-to-space (:func:`conv_transpose_2x`); the stride-2 encoder convs stay XLA's conv, which beat
-the im2col and space-to-depth forms that were measured.
+the im2col and space-to-depth forms that were measured, with the 3-channel first layer's input
+zero-padded to 4 channels (:func:`encoder_conv`).
 
 Image sizes: ``Encoder64``/``Decoder64`` work for ``image_size = 4 · 2**k`` with ``1 <= k <= 4``
 (8, 16, 32, 64). At 64 they are the paper's networks; smaller sizes use the first ``k`` stride-2
@@ -30,6 +31,7 @@ import numpy as np
 ENCODER_LAYERS = ((5, 32), (3, 64), (3, 128), (3, 256))
 DECODER_LAYERS = ((3, 128), (3, 64), (3, 32), (5, 3))
 BASE_SIZE = 4  # spatial size of the 4×4 VALID layer at the bottom of both stacks
+MIN_CONV_CHANNELS = 4  # encoder convs on fewer input channels are zero-padded up to this
 
 _f32_dot = functools.partial(jax.lax.dot_general, preferred_element_type=jnp.float32)
 _f32_conv = functools.partial(jax.lax.conv_general_dilated, preferred_element_type=jnp.float32)
@@ -56,7 +58,16 @@ def _dense(features: int, dtype: Any, name: str | None = None) -> nn.Dense:
 
 
 def encoder_conv(x: jax.Array, kernel: jax.Array, dtype: Any) -> jax.Array:
-    """SAME stride-2 convolution (N, H, W, C_in) x (k, k, C_in, C_out) -> (N, H/2, W/2, C_out) float32."""
+    """SAME stride-2 convolution (N, H, W, C_in) x (k, k, C_in, C_out) -> (N, H/2, W/2, C_out) float32.
+
+    Fewer than ``MIN_CONV_CHANNELS`` input channels (the RGB images) are zero-padded up to it, in
+    the input and the kernel: the same result (and gradient), but XLA:CPU's convolution runs about
+    twice as fast on 4 input channels as on 3 (``benchmarks/profile_train_step.py``, enc1 rows).
+    """
+    missing = MIN_CONV_CHANNELS - x.shape[-1]
+    if missing > 0:
+        x = jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, missing)))
+        kernel = jnp.pad(kernel, ((0, 0), (0, 0), (0, missing), (0, 0)))
     return _f32_conv(x.astype(dtype), kernel.astype(dtype), window_strides=(2, 2), padding="SAME",
                      dimension_numbers=("NHWC", "HWIO", "NHWC"))
 

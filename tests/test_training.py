@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from experiments import urban_cpu
-from jax_interp_drive import training
+from jax_interp_drive import evaluation, training
 from jax_interp_drive.logger import read_metrics
 
 
@@ -147,3 +147,24 @@ def test_acting_and_training_make_no_implicit_device_transfers(tmp_path, agent):
         lambda state, fs, obs, prev, first, key: act(state, fs, obs, prev, True, key))})
     with pytest.raises(Exception, match="Disallowed host-to-device transfer"):
         trainer.collect_step()
+
+
+@pytest.mark.parametrize("inputs, reconstruct", [
+    (("camera", "lidar"), ("camera", "lidar")),     # sensors only: no mask decoded, no e
+    (("birdeye",), ("birdeye",)),                   # mask only
+])
+def test_evaluation_figures_of_the_papers_variants(tmp_path, inputs, reconstruct):
+    config = tiny_config(tmp_path)
+    config.latent_sac.update(dict(inputs=inputs, reconstruct=reconstruct))
+    config.eval.update(dict(grid_frames=2, video_fps=10))
+    trainer = training.Trainer(config)
+    summary = trainer.evaluate()
+    out = trainer.run_dir / "eval" / f"{trainer.step:08d}"
+    for name in ("frames.png", "episode.mp4", "prediction.png", "summary.json"):
+        assert (out / name).exists(), name
+    grid = iio.imread(out / "frames.png")
+    size = config.env.sensors.image_size * max(1, evaluation.FIGURE_PANEL_PX // config.env.sensors.image_size)
+    # Two frames side by side, each len(reconstruct) panels wide with 2-pixel gaps, a 6-pixel gap between.
+    panels = len(reconstruct)
+    assert grid.shape[1] == 2 * (panels * size + (panels - 1) * 2) + 6
+    assert ("mask_error_e" in summary) == ("birdeye" in reconstruct)
