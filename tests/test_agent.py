@@ -10,6 +10,7 @@ import pytest
 from jax_interp_drive import agent, latent, sac
 
 import toy_task
+from synthetic import random_batch as synthetic_batch
 
 SIZE, B, M, T1, A = 16, 6, 3, 4, 2
 TINY = dict(image_size=SIZE, z1_dim=4, z2_dim=8, feature_dim=16, hidden_dim=32, sac_batch=B, model_batch=M,
@@ -18,12 +19,7 @@ SPEC = {name: (SIZE, SIZE, 3) for name in latent.SENSORS}
 
 
 def make_batch(seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    batch = {name: rng.integers(0, 256, (B, T1, SIZE, SIZE, 3), dtype=np.uint8) for name in latent.SENSORS}
-    batch.update(action=rng.uniform(-1, 1, (B, T1, A)).astype(np.float32),
-                 reward=rng.normal(size=(B, T1)).astype(np.float32),
-                 is_first=np.zeros((B, T1), bool), is_terminal=np.zeros((B, T1), bool),
-                 is_truncated=np.zeros((B, T1), bool))
+    batch = synthetic_batch(SPEC, (B, T1), seed, A)
     batch["is_first"][1, 2] = True
     batch["is_first"][2, -1] = True  # no valid last transition in window 2
     batch["is_terminal"][3, -1] = True
@@ -168,5 +164,5 @@ def test_agent_beats_random_policy_on_point_mass():
     rng = np.random.default_rng(1)
     random_return = toy_task.evaluate(toy_task.PointMassEnv(16, seed=123), lambda *_: rng.uniform(-1, 1, 2), 10)
     agent_return = toy_task.evaluate(toy_task.PointMassEnv(16, seed=123),
-                                     toy_task.agent_policy(state, jax.random.PRNGKey(5)), 10)
+                                     toy_task.policy(agent, state, jax.random.PRNGKey(5)), 10)
     assert agent_return > random_return + 5.0, (agent_return, random_return)

@@ -11,7 +11,8 @@ import pytest
 from jax_interp_drive import baselines
 from jax_interp_drive.baselines import ddpg, dqn, recurrent, sac_rnn, td3
 from jax_interp_drive.envs import DiscreteActions
-from tests import toy_task
+import toy_task
+from synthetic import random_batch as synthetic_batch
 
 SIZE, B, T1 = 16, 16, 4
 TINY = {"inputs": ("camera",), "image_size": SIZE, "feature_dim": 32, "lstm_size": 16, "output_dim": 32,
@@ -23,18 +24,16 @@ DQN_TINY = {**TINY, "gamma": 0.9, "tau": 0.02}
 
 def random_batch(seed: int, action_sampler=None) -> dict[str, np.ndarray]:
     """A (B, T1) batch with an episode start inside some windows and a terminal at the end of others."""
-    rng = np.random.default_rng(seed)
-    is_first = np.zeros((B, T1), bool)
-    is_first[::3, 1] = True
-    is_first[1::4, -1] = True
-    is_terminal = np.zeros((B, T1), bool)
-    is_terminal[2::5, -1] = True
-    action = (action_sampler(rng, (B, T1)) if action_sampler else rng.uniform(-1, 1, (B, T1, 2))).astype(np.float32)
-    action[is_first] = 0.0
-    reward = rng.normal(size=(B, T1)).astype(np.float32) * ~is_first
-    return {"camera": rng.integers(0, 256, (B, T1, SIZE, SIZE, 3), dtype=np.uint8), "action": action,
-            "reward": reward, "is_first": is_first, "is_terminal": is_terminal,
-            "is_truncated": np.zeros((B, T1), bool)}
+    batch = synthetic_batch(SPEC, (B, T1), seed)
+    batch["is_first"][:, 0] = False
+    batch["is_first"][::3, 1] = True
+    batch["is_first"][1::4, -1] = True
+    batch["is_terminal"][2::5, -1] = True
+    if action_sampler:
+        batch["action"] = action_sampler(np.random.default_rng(seed), (B, T1)).astype(np.float32)
+    batch["action"][batch["is_first"]] = 0.0
+    batch["reward"] *= ~batch["is_first"]
+    return batch
 
 
 def discrete_sampler(rng, shape):
@@ -236,17 +235,6 @@ def test_ddpg_ou_noise_follows_its_recursion_and_resets(runs):
     np.testing.assert_allclose(filter_state.noise, sigma * first, rtol=1e-5)  # reset at the episode start
 
 
-def dqn_policy(state, key):
-    """ε-greedy acting with the recurrent filter (the exploring policy, as the paper evaluates)."""
-    filter_state, keys = [dqn.initial_filter_state(state)], iter(jax.random.split(key, 10_000))
-
-    def policy(observation, prev_action, is_first):
-        action, filter_state[0] = dqn.act(state, filter_state[0], observation, prev_action, is_first, next(keys))
-        return np.asarray(action)
-
-    return policy
-
-
 def test_dqn_learns_the_toy_task():
     """DQN on the point-mass task beats uniformly random discrete actions by a wide margin."""
     env, rng = toy_task.PointMassEnv(SIZE, seed=0), np.random.default_rng(0)
@@ -269,6 +257,6 @@ def test_dqn_learns_the_toy_task():
         if step >= random_steps:
             state, _ = dqn.train_step(state, store.sample(rng, B, T1), train_key)
     eval_env = toy_task.PointMassEnv(SIZE, seed=123)
-    learned = toy_task.evaluate(eval_env, dqn_policy(state, jax.random.key(5)), episodes=20)
+    learned = toy_task.evaluate(eval_env, toy_task.policy(dqn, state, jax.random.key(5)), episodes=20)
     random_return = toy_task.evaluate(eval_env, lambda *_: discrete_sampler(rng, ()), episodes=20)
     assert learned > random_return + 6.0, (learned, random_return)

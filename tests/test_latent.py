@@ -10,6 +10,8 @@ import pytest
 from jax_interp_drive import latent
 from jax_interp_drive.config import merge_config
 
+from synthetic import random_batch as synthetic_batch
+
 SIZE, B, T, A = 16, 3, 5, 2
 TINY = dict(image_size=SIZE, z1_dim=4, z2_dim=6, feature_dim=8, hidden_dim=16)
 SPEC = {name: (SIZE, SIZE, 3) for name in latent.SENSORS}
@@ -20,11 +22,7 @@ def tiny_config(**overrides) -> ml_collections.ConfigDict:
 
 
 def random_batch(seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    batch = {name: rng.integers(0, 256, (B, T, SIZE, SIZE, 3), dtype=np.uint8) for name in latent.SENSORS}
-    batch["action"] = rng.uniform(-1, 1, (B, T, A)).astype(np.float32)
-    batch["is_first"] = np.zeros((B, T), bool)
-    return batch
+    return synthetic_batch(SPEC, (B, T), seed, A)
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,7 @@ import numpy as np
 import optax
 
 import jax_interp_drive as jid
+from synthetic import random_batch as synthetic_batch
 
 SPEC = {"camera": (16, 16, 3), "lidar": (16, 16, 3), "birdeye": (16, 16, 3)}
 
@@ -18,14 +19,7 @@ def tiny_config():
 
 
 def random_batch(config, seed=0):
-    rng = np.random.default_rng(seed)
-    lead = (config.sac_batch, config.seq_len)
-    batch = {n: rng.integers(0, 256, lead + s, dtype=np.uint8) for n, s in SPEC.items()}
-    batch.update(action=rng.uniform(-1, 1, lead + (2,)).astype(np.float32),
-                 reward=rng.normal(size=lead).astype(np.float32),
-                 is_first=np.zeros(lead, bool), is_terminal=np.zeros(lead, bool))
-    batch["is_first"][:, 0] = True
-    return batch
+    return synthetic_batch(SPEC, (config.sac_batch, config.seq_len), seed)
 
 
 def test_vmap_init_over_seeds_gives_distinct_independent_agents():

@@ -22,21 +22,14 @@ SCRIPT = textwrap.dedent("""
     import jax, numpy as np
     sys.path.insert(0, sys.argv[1])
     from test_training import tiny_config
+    from synthetic import random_batch
     from jax_interp_drive import agent, sharding
 
     assert len(jax.devices()) == 2, jax.devices()
     config = tiny_config("unused").latent_sac
     spec = {name: (16, 16, 3) for name in ("camera", "lidar", "birdeye")}
-    rng = np.random.default_rng(0)
     lead = (config.sac_batch, config.seq_len)                        # (4, 4)
-    def batch():
-        out = {name: rng.integers(0, 256, lead + shape, dtype=np.uint8) for name, shape in spec.items()}
-        out.update(action=rng.uniform(-1, 1, lead + (2,)).astype(np.float32),
-                   reward=rng.normal(size=lead).astype(np.float32),
-                   is_first=np.zeros(lead, bool), is_terminal=np.zeros(lead, bool))
-        out["is_first"][:, 0] = True
-        return out
-    batches = [batch(), batch()]
+    batches = [random_batch(spec, lead, seed) for seed in (0, 1)]
     keys = [jax.random.key(1), jax.random.key(2)]
     initial = jax.device_get(agent.init(jax.random.key(0), config, spec, 2))
 

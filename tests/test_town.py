@@ -39,7 +39,6 @@ def test_every_curve_is_drivable_at_the_ego_steering_limit(town):
 
 
 def test_roads_are_two_way_and_every_node_is_reachable(town):
-    net = town.network
     for from_, to, _ in town.road_lanes:
         if from_.endswith(tuple(f"src{m}" for m in range(4))) or to in town.sinks:
             continue

@@ -79,15 +79,16 @@ def evaluate(env: PointMassEnv, policy, episodes: int) -> float:
     return float(np.mean(returns))
 
 
-def agent_policy(state, key):
-    """A stateful closure acting with the agent's filter (stochastic, as in the paper)."""
-    filter_state, keys = [agent.initial_filter_state(state)], iter(jax.random.split(key, 100_000))
+def policy(algo, state, key):
+    """A stateful closure acting with ``algo``'s filter (stochastic, as in the paper), where
+    ``algo`` is a module with the agent API (``agent`` or a baseline)."""
+    filter_state, keys = [algo.initial_filter_state(state)], iter(jax.random.split(key, 100_000))
 
-    def policy(observation, prev_action, is_first):
-        action, filter_state[0] = agent.act(state, filter_state[0], observation, prev_action, is_first, next(keys))
+    def act(observation, prev_action, is_first):
+        action, filter_state[0] = algo.act(state, filter_state[0], observation, prev_action, is_first, next(keys))
         return np.asarray(action)
 
-    return policy
+    return act
 
 
 def train(config: dict, env_steps: int, random_steps: int, seed: int = 0):
