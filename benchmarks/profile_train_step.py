@@ -73,11 +73,16 @@ def plain_conv_transpose(x, kernel, dtype):
                                   dimension_numbers=("NHWC", "HWIO", "NHWC"), preferred_element_type=jnp.float32)
 
 
-def layer_rows(frames: int, sac_frames: int, dtype, repeats: int, compare: bool) -> list[dict]:
+def layer_rows(frames: int, sac_frames: int, dtype, repeats: int, compare: bool,
+               layers: tuple[str, ...] = ()) -> list[dict]:
+    """Times every layer (only those whose name starts with one of ``layers``, if given)."""
     key = jax.random.PRNGKey(0)
     rows = []
+    wanted = lambda name: not layers or name.startswith(layers)
 
     def add(name, variant, apply, x, kernel, macs, input_grad=True):
+        if not wanted(name):
+            return
         loss = lambda k, x: jnp.sum(apply(x, k) ** 2)
         argnums = (0, 1) if input_grad else 0
         train = jax.jit(jax.grad(loss, argnums=argnums))
@@ -90,6 +95,8 @@ def layer_rows(frames: int, sac_frames: int, dtype, repeats: int, compare: bool)
               f"{row['gflops']:6.1f} GFLOP/s", flush=True)
 
     def add_forward(name, variant, apply, x, kernel, macs):
+        if not wanted(name):
+            return
         seconds = timed(jax.jit(apply), x, kernel, repeats=repeats)
         rows.append(dict(layer=name, variant=variant, frames=x.shape[0], pass_="fwd", seconds=seconds,
                          gflops=2 * macs * x.shape[0] / seconds / 1e9))
@@ -143,10 +150,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--compare", action="store_true",
                         help="also time XLA's plain lowering of each layer and the lowerings tried")
+    parser.add_argument("--layers", default="", help="comma list of layer-name prefixes, e.g. enc1,dec4")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     dtype = networks.compute_dtype(args.dtype)
-    rows = layer_rows(args.frames, args.sac_frames, dtype, args.repeats, args.compare)
+    layers = tuple(name for name in args.layers.split(",") if name)
+    rows = layer_rows(args.frames, args.sac_frames, dtype, args.repeats, args.compare, layers)
     for variant in sorted({row["variant"] for row in rows}):
         print(f"sum of {variant} rows: {sum(r['seconds'] for r in rows if r['variant'] == variant):.2f} s")
     if args.json:
