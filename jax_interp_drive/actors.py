@@ -47,8 +47,6 @@ BACKENDS = ("inline", "thread", "process", "ray")
 SIDE_FIELDS = {"policy_version": np.int32, "actor": np.int16}
 POLL_S = 0.05                      # how often waiting threads look at their stop flags
 
-TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_explicit")
-
 log = logging.getLogger(__name__)
 
 

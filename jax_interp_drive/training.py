@@ -36,6 +36,7 @@ from jax_interp_drive.replay import SequenceReplay
 
 CONFIG_FILE = "config.json"
 WAIT_S = 0.2                  # actor mode: longest wait for a message between fault checks
+TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_explicit")
 
 
 def algorithm(name: str):
@@ -86,10 +87,10 @@ class Trainer:
         actors.validate_config(self.actors_config)
         self.inline = self.actors_config.backend == "inline"
         self.inputs = tuple(self.agent_config.inputs)     # the images the policy reads
-        guard = config.train.get("transfer_guard", "disallow")
-        if guard not in actors.TRANSFER_GUARD_LEVELS:
-            raise ValueError(f"train.transfer_guard must be one of {actors.TRANSFER_GUARD_LEVELS}, "
-                             f"got '{guard}'")
+        self.transfer_guard = config.train.get("transfer_guard", "disallow")  # absent in old runs
+        if self.transfer_guard not in TRANSFER_GUARD_LEVELS:
+            raise ValueError(f"train.transfer_guard must be one of {TRANSFER_GUARD_LEVELS}, "
+                             f"got '{self.transfer_guard}'")
         # First, before any computation: it may join a multi-host job (jax.distributed).
         self.learner = sharding.make_learner(self.algo.train_step, config.train.get("sharding"))
         self.run_dir = Path(run_dir) if run_dir else make_run_dir(config.train.log_dir,
@@ -370,7 +371,7 @@ class Trainer:
         """``jax.transfer_guard`` at ``train.transfer_guard`` for acting and training: with
         "disallow", any host<->device copy besides the explicit batch, policy inputs and action is
         an error."""
-        return jax.transfer_guard(self.config.train.get("transfer_guard", "disallow"))
+        return jax.transfer_guard(self.transfer_guard)
 
     @contextlib.contextmanager
     def _timed(self, phase: str):

@@ -168,3 +168,10 @@ def test_evaluation_figures_of_the_papers_variants(tmp_path, inputs, reconstruct
     panels = len(reconstruct)
     assert grid.shape[1] == 2 * (panels * size + (panels - 1) * 2) + 6
     assert ("mask_error_e" in summary) == ("birdeye" in reconstruct)
+
+
+def test_bad_transfer_guard_level_is_refused(tmp_path):
+    config = tiny_config(tmp_path)
+    config.train.transfer_guard = "forbid"
+    with pytest.raises(ValueError, match="train.transfer_guard must be one of"):
+        training.Trainer(config)

@@ -89,15 +89,15 @@ def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, 
     return State(params, jax.tree.map(jnp.copy, params), opt_state, jnp.zeros((), jnp.int32), config, action_dim)
 
 
+_last_action = jax.jit(lambda action: action[:, -1])   # (B, T, A) -> (B, A) on the device
+
+
 def train_step(state: State, batch: Mapping[str, Any], key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
     """Maps ``batch["action"][:, -1]`` to table indices on the host (ValueError on an action not in
     the table), then runs the jitted TD update."""
     last_action = jax.device_get(_last_action(batch["action"]))   # (B, A), one explicit copy
     action_index = action_to_index(last_action, state.config.action_tolerance)  # (B,)
     return _update(state, batch, jax.device_put(action_index), key)
-
-
-_last_action = jax.jit(lambda action: action[:, -1])   # (B, T, A) -> (B, A) on the device
 
 
 @partial(jax.jit, donate_argnums=0)
