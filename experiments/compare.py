@@ -29,6 +29,14 @@ METHODS = {
     "ddpg": ("ddpg", []),
     "td3": ("td3", []),
     "sac": ("sac", []),
+    # The privileged-state oracle: how much of the gap is perception.
+    "sac_state": ("sac_state", []),
+    # Ablations of the CPU preset's levers (docs/learning.md), one switched off each, and all.
+    "latent_sac_1transition": ("latent_sac", ["latent_sac.sac_transitions=1"]),
+    "latent_sac_1step": ("latent_sac", ["latent_sac.n_step=1"]),
+    "latent_sac_no_pretrain": ("latent_sac", ["latent_sac.model_pretrain_steps=0"]),
+    "latent_sac_no_levers": ("latent_sac", ["latent_sac.sac_transitions=1", "latent_sac.n_step=1",
+                                            "latent_sac.model_pretrain_steps=0", "train.train_every=2"]),
 }
 
 

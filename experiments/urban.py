@@ -8,16 +8,19 @@ Paper-scale training is meant for an accelerator (one train step is ~380 GFLOP);
 
 import ml_collections
 
-from jax_interp_drive import actors, agent, baselines, envs, replay, sharding
+from jax_interp_drive import actors, agent, baselines, envs, replay, sac_state, sharding
 
 
 def get_config() -> ml_collections.ConfigDict:
     config = ml_collections.ConfigDict()
     config.seed = 0
-    # Which algorithm trains: latent_sac (the paper's method) or a baseline (dqn, ddpg, td3, sac).
+    # Which algorithm trains: latent_sac (the paper's method), a baseline (dqn, ddpg, td3, sac) or
+    # the privileged-state oracle sac_state.
     config.agent = "latent_sac"
     config.env = envs.default_config()
     config.latent_sac = agent.default_config()
+    # The privileged-state oracle (not in the paper): SAC on env.observe_state's vector.
+    config.sac_state = sac_state.default_config()
     for name, module in baselines.ALGORITHMS.items():   # dqn, ddpg, td3, sac
         config[name] = module.default_config()
     # One source for the image size: every agent's field follows env.sensors.image_size

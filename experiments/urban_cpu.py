@@ -1,8 +1,9 @@
 """A preset that trains on 2 CPU cores within hours (see README, "CPU preset").
 
 Trade-offs against `urban.py`: 32x32 images (1 m per pixel instead of 0.5 m), 30 vehicles, batch
-32 (SAC) / 8 (model) windows of 8 steps, one train iteration every 2 environment steps, a 2e4-step
-replay, and shorter evaluations. The README's main command runs it for a bounded budget.
+32 (SAC) / 8 (model) windows of 8 steps, a 2e4-step replay; plus the levers measured in
+docs/learning.md and an evaluation consistent with training. The README's main command runs it
+for a bounded budget.
 """
 
 import ml_collections
@@ -21,13 +22,23 @@ def get_config() -> ml_collections.ConfigDict:
     for name in ("dqn", "ddpg", "td3", "sac"):
         config[name].batch_size = 32
         config[name].seq_len = 8
+    # Levers that made latent SAC learn here (docs/learning.md measures each): SAC on the last 4
+    # transitions of every window with 3-step returns, the model pre-trained on the random phase
+    # before SAC starts, one train iteration per environment step.
+    config.latent_sac.sac_transitions = 4
+    config.latent_sac.n_step = 3
+    config.latent_sac.model_pretrain_steps = 500
     config.replay.capacity = 20_000
     config.train.total_steps = 3000
-    config.train.random_steps = 500
-    config.train.learning_starts = 500
-    config.train.train_every = 2
+    config.train.random_steps = 1000
+    config.train.learning_starts = 1000
+    config.train.train_every = 1
     config.train.log_every = 250
     config.train.checkpoint_every = 1000
-    config.eval.every = 1500
-    config.eval.episodes = 3
+    # Evaluation consistent with training (action repeat 4, as the latent model was trained) and
+    # deterministic (tanh of the mean); urban.py keeps the paper's repeat 1, stochastic.
+    config.eval.action_repeat = 4
+    config.eval.deterministic = True
+    config.eval.every = 1000
+    config.eval.episodes = 10
     return config

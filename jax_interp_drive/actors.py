@@ -75,7 +75,9 @@ def episode_summary(episode_return: float, episode_length: int, info: Mapping[st
     return {"return": episode_return, "length": float(episode_length),
             "collision": float(info.get("collision", False)),
             "route_completed": float(info.get("route_completed", False)),
-            "route_progress": float(info.get("route_progress", 0.0))}
+            "route_progress": float(info.get("route_progress", 0.0)),
+            "out_of_lane": float(info.get("out_of_lane", False)),
+            "final_lateral_offset": float(info.get("lateral_offset", 0.0))}
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -129,7 +131,7 @@ class ActorReplay:
 
     def __init__(self, num_actors: int, capacity: int, seq_len: int,
                  observation_spec: Mapping[str, tuple[int, ...]], action_dim: int,
-                 seed: np.random.Generator):
+                 seed: np.random.Generator, observation_dtypes: Mapping[str, Any] | None = None):
         if capacity // num_actors < seq_len:
             raise ValueError(f"replay.capacity={capacity} split over {num_actors} actors leaves "
                              f"{capacity // num_actors} steps per shard, fewer than seq_len={seq_len}")
@@ -137,7 +139,8 @@ class ActorReplay:
         self._rng = seed
         self.shards = [SequenceReplay(capacity // num_actors, seq_len, observation_spec, action_dim,
                                       seed=np.random.default_rng(seed.integers(2**63)),
-                                      side_fields=SIDE_FIELDS) for _ in range(num_actors)]
+                                      side_fields=SIDE_FIELDS, observation_dtypes=observation_dtypes)
+                       for _ in range(num_actors)]
 
     def __len__(self) -> int:
         return sum(len(shard) for shard in self.shards)

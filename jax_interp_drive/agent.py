@@ -37,6 +37,13 @@ def default_config() -> ml_collections.ConfigDict:
         target_entropy=None,  # None: −action_dim
         log_std_min=-20.0, log_std_max=2.0,
         sac_batch=256, model_batch=32, seq_len=11,
+        # SAC transitions per window and return horizon. The paper: 1 and 1 (the last transition
+        # of each window, one-step TD). k > 1 also trains SAC on the k − 1 transitions before it
+        # (their posterior latents are computed anyway); n > 1 uses n-step returns.
+        sac_transitions=1, n_step=1,
+        # Latent-model-only updates on the random-phase data before the first SAC update (SLAC's
+        # initial_learning_steps; the paper's gin file sets 0). Run by the training loop.
+        model_pretrain_steps=0,
     ))
     return config
 
@@ -66,8 +73,12 @@ class FilterState(flax.struct.PyTreeNode):
 
 
 def _optimizers(config) -> dict[str, optax.GradientTransformation]:
-    return {"model": optax.adam(config.model_lr), "actor": optax.adam(config.actor_lr),
-            "critic": optax.adam(config.critic_lr), "alpha": optax.adam(config.alpha_lr)}
+    """Adam per trained part: actor, critic, α, and the latent model where the config has one."""
+    optimizers = {"actor": optax.adam(config.actor_lr), "critic": optax.adam(config.critic_lr),
+                  "alpha": optax.adam(config.alpha_lr)}
+    if "model_lr" in config:
+        optimizers["model"] = optax.adam(config.model_lr)
+    return optimizers
 
 
 def _sac_networks(config, action_dim: int) -> sac.Networks:
@@ -98,6 +109,10 @@ def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
         raise ValueError(f"need 1 <= model_batch <= sac_batch, got {config.model_batch}, {config.sac_batch}")
     if config.seq_len < 2:
         raise ValueError(f"seq_len must be >= 2 (a window needs one transition), got {config.seq_len}")
+    if config.sac_transitions < 1 or config.n_step < 1 or (
+            config.sac_transitions + config.n_step > config.seq_len):
+        raise ValueError(f"need sac_transitions >= 1, n_step >= 1 and sac_transitions + n_step <= "
+                         f"seq_len; got {config.sac_transitions}, {config.n_step}, {config.seq_len}")
     if int(action_dim) < 1:
         raise ValueError(f"action_dim must be >= 1, got {action_dim}")
     spec = _spec_dict(observation_spec)
@@ -111,18 +126,26 @@ def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
             raise ValueError(f"observation '{name}' must be ({size}, {size}, 3), got {shape}")
     spec = {name: spec[name] for name in sorted(set(config.inputs) | set(config.reconstruct))}
 
-    key_model, key_actor, key_critic = jax.random.split(key, 3)
-    networks = _sac_networks(config, action_dim)
-    latent_zeros = jnp.zeros((1, latent_model.latent_dim(config)))
+    key_model, key_sac = jax.random.split(key)
     model_params = latent_model.init_params(key_model, config, spec, action_dim)
-    actor_params = networks.actor.init(key_actor, latent_zeros)
-    critic_params = networks.critic.init(key_critic, latent_zeros, jnp.zeros((1, action_dim)))
+    return new_agent_state(key_sac, config, spec, action_dim, latent_model.latent_dim(config), model_params)
+
+
+def new_agent_state(key: jax.Array, config: ml_collections.ConfigDict, spec: Mapping[str, tuple],
+                    action_dim: int, input_dim: int, model_params: dict) -> AgentState:
+    """Fresh actor, twin critic (and its target copy), α and optimizer states for SAC on
+    ``input_dim``-vectors, beside ``model_params`` (``{}`` for an agent without a latent model)."""
+    key_actor, key_critic = jax.random.split(key)
+    networks = _sac_networks(config, action_dim)
+    inputs = jnp.zeros((1, input_dim))
+    actor_params = networks.actor.init(key_actor, inputs)
+    critic_params = networks.critic.init(key_critic, inputs, jnp.zeros((1, action_dim)))
     log_alpha = jnp.asarray(config.init_log_alpha, jnp.float32)
     optimizers = _optimizers(config)
     return AgentState(
         model_params=model_params, actor_params=actor_params, critic_params=critic_params,
         target_critic_params=jax.tree.map(jnp.copy, critic_params), log_alpha=log_alpha,
-        model_opt_state=optimizers["model"].init(model_params),
+        model_opt_state=optimizers["model"].init(model_params) if "model" in optimizers else (),
         actor_opt_state=optimizers["actor"].init(actor_params),
         critic_opt_state=optimizers["critic"].init(critic_params),
         alpha_opt_state=optimizers["alpha"].init(log_alpha),
@@ -131,14 +154,42 @@ def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
         observation_spec=tuple(spec.items()), action_dim=int(action_dim))
 
 
-def sac_transition(latents: jax.Array, batch: Mapping[str, jax.Array], gamma: float) -> sac.Transition:
-    """The last transition of each window from posterior latents (B, T+1, z), stop-gradient."""
+def sac_transition(latents: jax.Array, batch: Mapping[str, jax.Array], gamma: float,
+                   num_transitions: int = 1, n_step: int = 1) -> sac.Transition:
+    """SAC transitions from posterior latents (B, L, z) of windows of L steps, stop-gradient.
+
+    Transition j (the last ``num_transitions`` starts that leave room for ``n_step`` steps,
+    j = L − n_step − num_transitions + 1 … L − n_step) is ``(z[j−1], action[j], R_j, z[j+m−1])``
+    with the m-step return ``R_j = Σ_{i<m} γ^i reward[j+i]`` and discount
+    ``γ^m·(1 − is_terminal[j+m−1])``, where m ≤ n_step stops early at an episode end (a terminal
+    step, or the next step being ``is_first``: a time-limit truncation, bootstrapped). Weight 0
+    where ``is_first[j]`` (no transition into step j). With 1 and 1 this is the paper's
+    ``(z[T−1], action[T], reward[T], z[T])``. Fields are flattened to (B·num_transitions, ...).
+    """
     latents = jax.lax.stop_gradient(latents)
+    steps = latents.shape[1]
+    starts = jnp.arange(steps - n_step - num_transitions + 1, steps - n_step + 1)  # (K,)
+    reward = batch["reward"]  # (B, L)
+    is_first = batch["is_first"].astype(jnp.float32)
+    is_terminal = batch["is_terminal"].astype(jnp.float32)
+    alive = jnp.ones((latents.shape[0], num_transitions), jnp.float32)  # (B, K) step j+i included
+    ret = jnp.zeros_like(alive)
+    last = jnp.broadcast_to(starts, alive.shape)  # (B, K) index of the bootstrap latent
+    horizon = jnp.zeros_like(alive)  # (B, K) steps included, m
+    for i in range(n_step):
+        index = starts + i
+        if i > 0:
+            alive = alive * (1.0 - is_first[:, index]) * (1.0 - is_terminal[:, index - 1])
+        ret = ret + alive * gamma**i * reward[:, index]
+        last = jnp.where(alive > 0, index, last)
+        horizon = horizon + alive
+    take = lambda x, index: jnp.take_along_axis(x, index.reshape(index.shape + (1,) * (x.ndim - 2)), axis=1)
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])  # (B, K, ...) -> (B·K, ...)
     return sac.Transition(
-        latent=latents[:, -2], action=batch["action"][:, -1], reward=batch["reward"][:, -1],
-        next_latent=latents[:, -1],
-        discount=gamma * (1.0 - batch["is_terminal"][:, -1].astype(jnp.float32)),
-        weight=1.0 - batch["is_first"][:, -1].astype(jnp.float32))
+        latent=flat(latents[:, starts - 1]), action=flat(batch["action"][:, starts]),
+        reward=flat(ret), next_latent=flat(take(latents, last)),
+        discount=flat(gamma**horizon * (1.0 - take(is_terminal, last))),
+        weight=flat(1.0 - is_first[:, starts]))
 
 
 def _apply_updates(optimizer, grads, opt_state, params):
@@ -146,28 +197,39 @@ def _apply_updates(optimizer, grads, opt_state, params):
     return optax.apply_updates(params, updates), opt_state
 
 
-def _train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) -> tuple[AgentState, dict]:
+def _model_update(state: AgentState, batch: dict[str, jax.Array], key: jax.Array):
+    """An Adam step of the latent model on the ELBO of the first ``model_batch`` windows.
+
+    Returns (model params, model optimizer state, metrics, posterior latents (M, L, z) under the
+    old params, model gradients' global norm)."""
     config = state.config
-    optimizers = _optimizers(config)
-    networks = _sac_networks(config, state.action_dim)
-    key_model, key_rest, key_critic, key_actor = jax.random.split(key, 4)
     model_batch = jax.tree.map(lambda x: x[: config.model_batch], batch)
 
     def model_loss(params):
-        loss, metrics, latents = latent_model.elbo_terms(params, config, model_batch, key_model)
+        loss, metrics, latents = latent_model.elbo_terms(params, config, model_batch, key)
         return loss, (metrics, latents)
 
     (_, (metrics, latents)), model_grads = jax.value_and_grad(model_loss, has_aux=True)(state.model_params)
-    if config.sac_batch > config.model_batch:  # posterior of the other windows, forward only
-        rest = jax.tree.map(lambda x: x[config.model_batch:], batch)
-        features = latent_model.encode(state.model_params, config, rest)  # (B − M, T+1, F)
-        rest_latents, _ = latent_model.posterior(
-            state.model_params, config, features, rest["action"], rest["is_first"], key_rest)
-        latents = jnp.concatenate([latents, rest_latents], axis=0)  # (B, T+1, z)
     model_params, model_opt_state = _apply_updates(
-        optimizers["model"], model_grads, state.model_opt_state, state.model_params)
+        _optimizers(config)["model"], model_grads, state.model_opt_state, state.model_params)
+    return model_params, model_opt_state, metrics, latents
 
-    transition = sac_transition(latents, batch, config.gamma)
+
+def _model_train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) -> tuple[AgentState, dict]:
+    """The latent model's part of the train step alone (model pre-training before SAC starts)."""
+    model_params, model_opt_state, metrics, _ = _model_update(state, batch, key)
+    metrics["loss/finite"] = finite_flag(metrics, ("model/loss",))
+    new_state = state.replace(model_params=model_params, model_opt_state=model_opt_state)
+    return new_state, {name: value.astype(jnp.float32) for name, value in metrics.items()}
+
+
+def sac_update(state: AgentState, transition: sac.Transition, key: jax.Array) -> tuple[AgentState, dict]:
+    """Critic, actor and α Adam steps on ``transition`` and the Polyak update of the target
+    critic; ``state.step`` + 1. Shared by latent SAC and the state-based oracle (``sac_state``)."""
+    config = state.config
+    optimizers = _optimizers(config)
+    networks = _sac_networks(config, state.action_dim)
+    key_critic, key_actor = jax.random.split(key)
     (_, critic_metrics), critic_grads = jax.value_and_grad(sac.critic_loss, has_aux=True)(
         state.critic_params, state.target_critic_params, state.actor_params, state.log_alpha, networks,
         transition, key_critic)
@@ -184,22 +246,46 @@ def _train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) 
         state.log_alpha, log_prob, _target_entropy(config, state.action_dim), transition.weight)
     log_alpha, alpha_opt_state = _apply_updates(optimizers["alpha"], alpha_grad, state.alpha_opt_state,
                                                 state.log_alpha)
-
-    metrics = {**metrics, **critic_metrics, **actor_metrics, **alpha_metrics}
+    metrics = {**critic_metrics, **actor_metrics, **alpha_metrics}
     metrics["sac/reward"] = sac.weighted_mean(transition.reward, transition.weight)
     metrics["sac/valid_fraction"] = jnp.mean(transition.weight)
-    losses = jnp.stack([metrics["model/loss"], metrics["sac/critic_loss"], metrics["sac/actor_loss"],
-                        metrics["sac/alpha_loss"]])
-    metrics["loss/finite"] = jnp.all(jnp.isfinite(losses)).astype(jnp.float32)
     new_state = state.replace(
-        model_params=model_params, actor_params=actor_params, critic_params=critic_params,
+        actor_params=actor_params, critic_params=critic_params,
         target_critic_params=sac.polyak_update(state.target_critic_params, critic_params, config.tau),
-        log_alpha=log_alpha, model_opt_state=model_opt_state, actor_opt_state=actor_opt_state,
-        critic_opt_state=critic_opt_state, alpha_opt_state=alpha_opt_state, step=state.step + 1)
+        log_alpha=log_alpha, actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,
+        alpha_opt_state=alpha_opt_state, step=state.step + 1)
+    return new_state, metrics
+
+
+def finite_flag(metrics: Mapping[str, jax.Array], names: tuple[str, ...]) -> jax.Array:
+    """1.0 when every named loss is finite, else 0.0 (the ``loss/finite`` metric)."""
+    return jnp.all(jnp.isfinite(jnp.stack([metrics[name] for name in names]))).astype(jnp.float32)
+
+
+SAC_LOSSES = ("sac/critic_loss", "sac/actor_loss", "sac/alpha_loss")
+
+
+def _train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) -> tuple[AgentState, dict]:
+    config = state.config
+    key_model, key_rest, key_sac = jax.random.split(key, 3)
+    model_params, model_opt_state, metrics, latents = _model_update(state, batch, key_model)
+    if config.sac_batch > config.model_batch:  # posterior of the other windows, forward only
+        rest = jax.tree.map(lambda x: x[config.model_batch:], batch)
+        features = latent_model.encode(state.model_params, config, rest)  # (B − M, T+1, F)
+        rest_latents, _ = latent_model.posterior(
+            state.model_params, config, features, rest["action"], rest["is_first"], key_rest)
+        latents = jnp.concatenate([latents, rest_latents], axis=0)  # (B, T+1, z)
+
+    transition = sac_transition(latents, batch, config.gamma, config.sac_transitions, config.n_step)
+    new_state, sac_metrics = sac_update(state, transition, key_sac)
+    metrics = {**metrics, **sac_metrics}
+    metrics["loss/finite"] = finite_flag(metrics, ("model/loss", *SAC_LOSSES))
+    new_state = new_state.replace(model_params=model_params, model_opt_state=model_opt_state)
     return new_state, {name: value.astype(jnp.float32) for name, value in metrics.items()}
 
 
 _train_step_jit = jax.jit(_train_step, donate_argnums=0)
+_model_train_step_jit = jax.jit(_model_train_step, donate_argnums=0)
 
 
 def _check_array(name: str, value: Any, shape: tuple, dtypes: tuple) -> None:
@@ -235,6 +321,13 @@ def train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array) -> t
     Returns the new state and f32 scalar metrics (``loss/finite`` is 0 when a loss is not finite).
     """
     return _train_step_jit(state, validate_batch(state, batch), key)
+
+
+def model_train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array) -> tuple[AgentState, dict]:
+    """One jitted update of the latent model alone (``state`` donated); same batch as
+    :func:`train_step`. Used to pre-train the model on random-phase data before SAC starts
+    (``model_pretrain_steps``, SLAC's ``initial_learning_steps``)."""
+    return _model_train_step_jit(state, validate_batch(state, batch), key)
 
 
 def initial_filter_state(state: AgentState, batch_shape: tuple[int, ...] = ()) -> FilterState:
@@ -295,3 +388,10 @@ def decode(state: AgentState, latent: jax.Array) -> dict[str, jax.Array]:
 def predict(state: AgentState, latent: jax.Array, actions: jax.Array, key: jax.Array) -> jax.Array:
     """Open-loop prior rollout: latent (..., z), actions (..., H, A) -> latents (..., H, z)."""
     return latent_model.prior_rollout(state.model_params, state.config, latent, actions, key)
+
+
+@jax.jit
+def q_value(state: AgentState, filter_state: FilterState, action: jax.Array) -> jax.Array:
+    """min_i Q_i(z, a) at the filter state's latent z (the one the last ``act`` acted on): (…,)."""
+    networks = _sac_networks(state.config, state.action_dim)
+    return jnp.min(networks.critic.apply(state.critic_params, filter_state.latent, action), axis=0)

@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 from jax_interp_drive import viz
+from jax_interp_drive.envs.wrappers import REWARD_TERMS
 
 FIGURE_PANEL_PX = 128   # frames are enlarged to at least this many pixels across in figures
 
@@ -60,6 +61,25 @@ class Episode:
     decoded_frames: dict[str, list[np.ndarray]]    # name -> [(H, W, 3) uint8], aligned with them
     latents: list[np.ndarray]                      # [(z,)] filtered latents (recorded episodes)
     actions: list[np.ndarray]                      # [(A,)] action taken after each latent
+    # Diagnostics, one entry per step: the critic's Q(z_t, a_t) (agents with ``q_value``), the
+    # reward, steering and acceleration actions, speed [m/s] and lateral offset [m] after it.
+    q_values: list[float] = dataclasses.field(default_factory=list)
+    rewards: list[float] = dataclasses.field(default_factory=list)
+    steering: list[float] = dataclasses.field(default_factory=list)
+    acceleration: list[float] = dataclasses.field(default_factory=list)
+    speeds: list[float] = dataclasses.field(default_factory=list)
+    lateral_offsets: list[float] = dataclasses.field(default_factory=list)
+    reward_terms: dict[str, float] = dataclasses.field(default_factory=dict)  # episode sums
+    out_of_lane: bool = False
+    ticks: int = 0
+
+    def returns_to_go(self, gamma: float) -> np.ndarray:
+        """(length,) discounted return from each step to the episode's end, G_t = r_t + γ G_{t+1}."""
+        returns, running = np.zeros(len(self.rewards)), 0.0
+        for t in range(len(self.rewards) - 1, -1, -1):
+            running = self.rewards[t] + gamma * running
+            returns[t] = running
+        return returns
 
 
 def run_episode(algo, state, env, key: jax.Array, seed: int, *,
@@ -73,6 +93,7 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
     obs, _ = env.reset(seed=seed)
     filter_state = algo.initial_filter_state(state)
     has_decoder = hasattr(algo, "decode")
+    q_value = getattr(algo, "q_value", None)
     prev_action = np.zeros(env.action_space.shape, np.float32)
     is_first = True
     ep = Episode(0.0, 0.0, 0, False, False, 0.0, [], {}, {}, [], [])
@@ -97,7 +118,18 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
         if record and has_decoder:
             ep.latents.append(np.asarray(filter_state.latent))
             ep.actions.append(action)
+        if q_value is not None:
+            ep.q_values.append(float(q_value(state, filter_state, action)))
         obs, reward, terminated, truncated, info = env.step(action)
+        ep.rewards.append(float(reward))
+        ep.acceleration.append(float(action[0]))
+        ep.steering.append(float(action[-1]))
+        ep.speeds.append(float(info.get("speed", 0.0)))
+        ep.lateral_offsets.append(float(info.get("lateral_offset", 0.0)))
+        ep.ticks += int(info.get("ticks", 1))
+        for name in REWARD_TERMS:    # summed over the step's ticks by ActionRepeat
+            ep.reward_terms[name] = ep.reward_terms.get(name, 0.0) + float(info.get(name, 0.0))
+        ep.out_of_lane |= bool(info.get("out_of_lane", False))
         ep.ret += float(reward)
         ep.discounted_return += discount * float(reward)
         discount *= gamma
@@ -110,8 +142,10 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
             return ep
 
 
-def summarize(episodes: list[Episode]) -> dict[str, float]:
-    """Average return, episode length, completion and collision rates, and e over all frames."""
+def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
+    """Average return, episode length, completion and collision rates, e over all frames, and
+    diagnostics: termination by leaving the lane, final |lateral offset|, steering, reward terms,
+    and the critic's Q against the discounted return-to-go (γ per agent step)."""
     errors = [e for ep in episodes for e in ep.mask_errors]
     summary = {
         "return": float(np.mean([ep.ret for ep in episodes])),
@@ -126,6 +160,27 @@ def summarize(episodes: list[Episode]) -> dict[str, float]:
     if errors:
         summary["mask_error_e"] = float(np.mean(errors))
         summary["mask_error_frames"] = float(len(errors))
+    if not all(ep.steering for ep in episodes):       # no per-step diagnostics recorded
+        return summary
+    summary.update({   # diagnostics: how episodes end, how the policy steers
+        "out_of_lane_rate": float(np.mean([ep.out_of_lane for ep in episodes])),
+        "final_lateral_offset_abs": float(np.mean([abs(ep.lateral_offsets[-1]) for ep in episodes])),
+        "length_ticks": float(np.mean([ep.ticks for ep in episodes])),
+        "steer_abs_mean": float(np.mean(np.abs(np.concatenate([ep.steering for ep in episodes])))),
+        "steer_change_abs_mean": float(np.mean(np.concatenate(
+            [np.abs(np.diff(ep.steering, prepend=0.0)) for ep in episodes]))),
+        "speed_mean": float(np.mean(np.concatenate([ep.speeds for ep in episodes]))),
+    })
+    for name in REWARD_TERMS:
+        summary[f"reward/{name}"] = float(np.mean([ep.reward_terms.get(name, 0.0) for ep in episodes]))
+    if all(ep.q_values for ep in episodes):   # critic's estimate vs what the policy then got
+        q = np.concatenate([ep.q_values for ep in episodes])
+        returns = np.concatenate([ep.returns_to_go(gamma) for ep in episodes])
+        summary["q_mean"] = float(np.mean(q))
+        summary["return_to_go_mean"] = float(np.mean(returns))
+        summary["q_bias"] = float(np.mean(q - returns))
+        summary["q_first"] = float(np.mean([ep.q_values[0] for ep in episodes]))
+        summary["return_to_go_first"] = float(np.mean([ep.returns_to_go(gamma)[0] for ep in episodes]))
     return summary
 
 
@@ -150,7 +205,7 @@ def evaluate(algo, state, env, key: jax.Array, *, episodes: int,
                                    gamma=gamma, record=index < record_episodes,
                                    keep_last=keep_last))
         index += 1
-    return summarize(results), results
+    return summarize(results, gamma), results
 
 
 def open_loop_prediction(algo, state, episode: Episode, start: int, horizon: int,

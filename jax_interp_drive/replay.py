@@ -60,17 +60,21 @@ class SequenceReplay:
         action_dim: int,
         seed: int | np.random.Generator,
         side_fields: Mapping[str, Any] | None = None,
+        observation_dtypes: Mapping[str, Any] | None = None,
     ):
         """Allocates the storage after checking that it fits in available memory.
 
         Args:
           capacity: number of steps stored; the oldest are overwritten beyond it.
           seq_len: window length T+1 returned by ``sample``.
-          observation_spec: observation name -> uint8 image shape, e.g. ``{"camera": (64, 64, 3)}``.
+          observation_spec: observation name -> shape, e.g. ``{"camera": (64, 64, 3)}`` (uint8
+            images unless ``observation_dtypes`` says otherwise).
           action_dim: size A of the float32 action vector.
           seed: an int seed or a numpy ``Generator`` (used directly, not copied).
           side_fields: extra per-step scalar fields, name -> numeric numpy dtype (e.g. the
             policy version that produced the step); ``add`` then requires them.
+          observation_dtypes: observation name -> numpy dtype where it is not uint8 (e.g. the
+            float32 privileged ``state`` vector).
 
         Raises:
           ValueError: a non-positive size, ``capacity < seq_len``, or a bad observation name/shape.
@@ -89,8 +93,12 @@ class SequenceReplay:
         self.action_dim = int(action_dim)
         self.observation_spec = {name: _image_shape(name, shape) for name, shape in observation_spec.items()}
         # field name -> (per-step shape, dtype)
+        dtypes = dict(observation_dtypes or {})
+        unknown = sorted(set(dtypes) - set(self.observation_spec))
+        if unknown:
+            raise ValueError(f"observation_dtypes names {unknown}, not in observation_spec {sorted(self.observation_spec)}")
         self._fields: dict[str, tuple[tuple[int, ...], np.dtype]] = {
-            name: (shape, np.dtype(np.uint8)) for name, shape in self.observation_spec.items()
+            name: (shape, np.dtype(dtypes.get(name, np.uint8))) for name, shape in self.observation_spec.items()
         }
         self._fields["action"] = ((self.action_dim,), np.dtype(np.float32))
         self._fields["reward"] = ((), np.dtype(np.float32))

@@ -28,7 +28,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from jax_interp_drive import actors, agent, baselines, envs, evaluation, sharding
+from jax_interp_drive import actors, agent, baselines, envs, evaluation, sac_state, sharding
 from jax_interp_drive.checkpoint import Checkpointer
 from jax_interp_drive.config import merge_config
 from jax_interp_drive.logger import MetricsLogger, Progress, make_run_dir
@@ -45,8 +45,11 @@ def algorithm(name: str):
     hyperparameters live in the config group of the same name."""
     if name == "latent_sac":
         return agent
+    if name == "sac_state":
+        return sac_state
     if name not in baselines.ALGORITHMS:
-        raise ValueError(f"unknown agent '{name}' (known: latent_sac, {', '.join(baselines.ALGORITHMS)})")
+        raise ValueError(f"unknown agent '{name}' (known: latent_sac, sac_state, "
+                         f"{', '.join(baselines.ALGORITHMS)})")
     return baselines.ALGORITHMS[name]
 
 
@@ -86,7 +89,9 @@ class Trainer:
                                           "train.actors")
         actors.validate_config(self.actors_config)
         self.inline = self.actors_config.backend == "inline"
-        self.inputs = tuple(self.agent_config.inputs)     # the images the policy reads
+        self.inputs = tuple(self.agent_config.inputs)     # the observations the policy reads
+        if "state" in self.inputs:      # an oracle (sac_state): the env adds its privileged vector
+            config.env.observe_state = True
         self.transfer_guard = config.train.get("transfer_guard", "disallow")  # absent in old runs
         if self.transfer_guard not in TRANSFER_GUARD_LEVELS:
             raise ValueError(f"train.transfer_guard must be one of {TRANSFER_GUARD_LEVELS}, "
@@ -102,7 +107,9 @@ class Trainer:
         self.env = (envs.make_env(config.env, action_repeat=config.train.action_repeat)
                     if self.inline else None)
         self.eval_env = envs.make_env(config.env, action_repeat=config.eval.action_repeat)
-        spec = {name: space.shape for name, space in self.eval_env.observation_space.spaces.items()}
+        spaces = self.eval_env.observation_space.spaces
+        spec = {name: space.shape for name, space in spaces.items()}
+        dtypes = {name: space.dtype for name, space in spaces.items() if space.dtype != np.uint8}
         self.action_dim = int(self.eval_env.action_space.shape[0])
 
         root = jax.random.key(config.seed)
@@ -114,14 +121,16 @@ class Trainer:
         if self.inline:
             self.replay = SequenceReplay(config.replay.capacity, self.agent_config.seq_len, spec,
                                          self.action_dim, seed=replay_rng,
-                                         side_fields={"policy_version": np.int32})
+                                         side_fields={"policy_version": np.int32},
+                                         observation_dtypes=dtypes)
         else:
             self.replay = actors.ActorReplay(self.actors_config.num_actors, config.replay.capacity,
                                              self.agent_config.seq_len, spec, self.action_dim,
-                                             seed=replay_rng)
+                                             seed=replay_rng, observation_dtypes=dtypes)
         self.rng = np.random.default_rng([config.seed, 2])   # random-phase actions
         self.step = 0                                           # environment steps stored
         self.updates = 0                                        # train steps done
+        self.pretrain_updates = 0                               # model-only steps done
         self.episodes = 0
         self.obs: dict[str, np.ndarray] | None = None          # None: the next step resets
         self.prev_action = np.zeros(self.action_dim, np.float32)
@@ -146,6 +155,7 @@ class Trainer:
 
     def _host_state(self) -> dict:
         counters = {"step": self.step, "updates": self.updates, "episodes": self.episodes,
+                    "pretrain_updates": self.pretrain_updates,
                     "is_first": self.is_first, "episode_return": self.episode_return,
                     "episode_length": self.episode_length, "rng": self.rng.bit_generator.state,
                     "latest": self.latest, "backend": self.actors_config.backend}
@@ -189,6 +199,7 @@ class Trainer:
         self.prev_action = np.asarray(host["prev_action"], np.float32)
         self.step, self.episodes = counters["step"], counters["episodes"]
         self.updates = counters["updates"]
+        self.pretrain_updates = counters.get("pretrain_updates", 0)   # absent in older runs
         self.is_first = counters["is_first"]
         self.episode_return = counters["episode_return"]
         self.episode_length = counters["episode_length"]
@@ -283,6 +294,36 @@ class Trainer:
         self.updates += 1
         return metrics
 
+    def pretrain_model(self) -> None:
+        """``model_pretrain_steps`` (agent config) latent-model-only updates on the data stored so far (the
+        random phase), before the first SAC update: SLAC's ``initial_learning_steps`` (the paper's
+        code sets 0). Metrics go to ``pretrain/*`` against the pre-training step."""
+        total = int(self.agent_config.get("model_pretrain_steps", 0))
+        if self.pretrain_updates >= total:
+            return
+        model_train_step = getattr(self.algo, "model_train_step", None)
+        if model_train_step is None:
+            raise ValueError(f"{self.config.agent}.model_pretrain_steps={total} needs an agent "
+                             f"with a latent model; '{self.config.agent}' has none")
+        batch_size = self.agent_config.sac_batch
+        log_every = max(1, total // 20)
+        while self.pretrain_updates < total:
+            with self._timed("sample"):
+                batch = self.replay.sample(batch_size)
+            with self._timed("pretrain"), self._transfer_guard():
+                self.key, train_key = actors.split_key(self.key)
+                self.state, metrics = model_train_step(self.state, jax.device_put(
+                    {k: v for k, v in batch.items() if k not in actors.SIDE_FIELDS}), train_key)
+            self.pretrain_updates += 1
+            if self.pretrain_updates % log_every == 0 or self.pretrain_updates == total:
+                metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                if not metrics["loss/finite"]:
+                    raise FloatingPointError(f"non-finite model loss at pre-training step "
+                                             f"{self.pretrain_updates}: {metrics}")
+                self.logger.write(self.pretrain_updates, metrics, prefix="pretrain/")
+                print(f"model pre-training {self.pretrain_updates}/{total}: "
+                      f"elbo={metrics['model/elbo']:.1f}", flush=True)
+
     def evaluate(self) -> dict[str, float]:
         """Evaluation episodes (no action repeat) with the figures written under eval/<step>/."""
         cfg = self.config.eval
@@ -327,6 +368,7 @@ class Trainer:
                         self.latest["train_return"] = round(episode["return"], 2)
                 if (self.step >= cfg.learning_starts and self.step % cfg.train_every == 0
                         and self.replay.can_sample()):
+                    self.pretrain_model()
                     metrics = self.train_iteration()
                     if self.pool is not None and self.updates % self.actors_config.param_sync_every == 0:
                         self._sync_policy()

@@ -166,3 +166,51 @@ def test_agent_beats_random_policy_on_point_mass():
     agent_return = toy_task.evaluate(toy_task.PointMassEnv(16, seed=123),
                                      toy_task.policy(agent, state, jax.random.PRNGKey(5)), 10)
     assert agent_return > random_return + 5.0, (agent_return, random_return)
+
+
+def test_n_step_returns_over_several_transitions_hand_computed():
+    # One window of L = 6 steps; latents and actions hold their step index. Starts j = 2, 3, 4
+    # (3 transitions, 2-step returns, γ = 0.5).
+    latents = jnp.arange(6, dtype=jnp.float32)[None, :, None]
+    batch = {"reward": jnp.array([[0.0, 1, 2, 3, 4, 5]]), "action": latents,
+             "is_first": jnp.array([[1, 0, 0, 1, 0, 0]], bool),
+             "is_terminal": jnp.zeros((1, 6), bool)}
+    t = jax.tree.map(np.asarray, agent.sac_transition(latents, batch, 0.5, num_transitions=3, n_step=2))
+    np.testing.assert_array_equal(t.latent.ravel(), [1, 2, 3])
+    np.testing.assert_array_equal(t.action.ravel(), [2, 3, 4])
+    # j=2 stops at the episode start at 3 (a truncation: bootstrap from z[2]); j=3 is a first
+    # step (weight 0); j=4 is a full 2-step return 4 + 0.5·5 bootstrapped from z[5].
+    np.testing.assert_allclose(t.reward[[0, 2]], [2.0, 6.5])
+    np.testing.assert_array_equal(t.next_latent.ravel()[[0, 2]], [2, 5])
+    np.testing.assert_allclose(t.discount[[0, 2]], [0.5, 0.25])
+    np.testing.assert_array_equal(t.weight, [1, 0, 1])
+    # A terminal at step 4: no bootstrap from it, and nothing after it counts.
+    batch.update(is_first=jnp.array([[1, 0, 0, 0, 0, 1]], bool),
+                 is_terminal=jnp.array([[0, 0, 0, 0, 1, 0]], bool))
+    t = agent.sac_transition(latents, batch, 0.5, num_transitions=3, n_step=2)
+    np.testing.assert_allclose(t.reward, [2 + 0.5 * 3, 3 + 0.5 * 4, 4])
+    np.testing.assert_array_equal(t.next_latent.ravel(), [3, 4, 4])
+    np.testing.assert_allclose(t.discount, [0.25, 0.0, 0.0])
+
+
+def test_sac_transitions_and_n_step_must_fit_the_window():
+    with pytest.raises(ValueError, match="sac_transitions \\+ n_step <= seq_len"):
+        agent.init(jax.random.PRNGKey(0), dict(TINY, sac_transitions=3, n_step=2), SPEC, A)
+    state = agent.init(jax.random.PRNGKey(0), dict(TINY, sac_transitions=2, n_step=2), SPEC, A)
+    state, metrics = agent.train_step(state, make_batch(), jax.random.PRNGKey(1))
+    assert float(metrics["loss/finite"]) == 1.0
+
+
+def test_model_train_step_changes_only_the_model_and_raises_the_elbo():
+    state = new_state()
+    actor, critic = jax.tree.map(np.asarray, (state.actor_params, state.critic_params))  # donated
+    batch = make_batch()
+    elbos = []
+    for step in range(15):
+        state, metrics = agent.model_train_step(state, batch, jax.random.PRNGKey(step))
+        elbos.append(float(metrics["model/elbo"]))
+    assert int(state.step) == 0                       # SAC updates counted apart
+    jax.tree.map(np.testing.assert_array_equal, state.actor_params, actor)
+    jax.tree.map(np.testing.assert_array_equal, state.critic_params, critic)
+    assert np.mean(elbos[-3:]) > np.mean(elbos[:3]), elbos
+    assert not any(name.startswith("sac/") for name in metrics)

@@ -41,3 +41,27 @@ def test_summarize_rates_and_e():
     assert summary["route_completion_rate"] == 0.5
     np.testing.assert_allclose(summary["mask_error_e"], 0.2)   # mean over the 3 frames
     assert summary["mask_error_frames"] == 3
+
+
+def test_returns_to_go_and_diagnostics_hand_computed():
+    def episode(rewards, q, steering, lateral, out_of_lane):
+        ep = evaluation.Episode(sum(rewards), 0.0, len(rewards), False, False, 0.5, [], {}, {}, [], [])
+        ep.rewards, ep.q_values, ep.steering = list(rewards), list(q), list(steering)
+        ep.lateral_offsets, ep.speeds, ep.out_of_lane = list(lateral), [1.0] * len(rewards), out_of_lane
+        ep.ticks = 4 * len(rewards)
+        ep.reward_terms = {"v_lon": 2.0 * len(rewards)}
+        return ep
+
+    a = episode([1.0, 2.0, 4.0], [3.0, 4.0, 4.0], [0.5, -0.5, 0.0], [0.1, 0.5, -2.5], True)
+    b = episode([2.0], [1.0], [0.2], [0.3], False)
+    np.testing.assert_allclose(a.returns_to_go(0.5), [1 + 0.5 * 2 + 0.25 * 4, 2 + 0.5 * 4, 4])
+    summary = evaluation.summarize([a, b], gamma=0.5)
+    assert summary["out_of_lane_rate"] == 0.5
+    np.testing.assert_allclose(summary["final_lateral_offset_abs"], (2.5 + 0.3) / 2)
+    np.testing.assert_allclose(summary["steer_abs_mean"], (0.5 + 0.5 + 0 + 0.2) / 4)
+    np.testing.assert_allclose(summary["steer_change_abs_mean"], (0.5 + 1.0 + 0.5 + 0.2) / 4)
+    np.testing.assert_allclose(summary["q_mean"], (3 + 4 + 4 + 1) / 4)
+    np.testing.assert_allclose(summary["return_to_go_mean"], (3 + 4 + 4 + 2) / 4)
+    np.testing.assert_allclose(summary["q_bias"], (0 + 0 + 0 - 1) / 4)
+    np.testing.assert_allclose(summary["reward/v_lon"], (6 + 2) / 2)
+    assert summary["length_ticks"] == 8.0

@@ -243,3 +243,19 @@ def test_sample_into_out_matches_fresh_sample_and_validates():
         replays[1].sample(4, out=out)
     with pytest.raises(ValueError, match="out= has fields"):
         replays[1].sample(6, out={"camera": out["camera"]})
+
+
+def test_float_observations_keep_their_dtype():
+    replay = SequenceReplay(10, 2, {"state": (3,)}, action_dim=2, seed=0,
+                            observation_dtypes={"state": np.float32})
+    step = {"action": np.zeros(2, np.float32), "reward": 0.0, "is_first": True,
+            "is_terminal": False, "is_truncated": False}
+    replay.add({**step, "state": np.array([0.5, -1.25, 3.0], np.float32)})
+    replay.add({**step, "state": np.array([1.5, 2.0, -0.5], np.float32), "is_first": False})
+    batch = replay.sample(2)
+    assert batch["state"].dtype == np.float32
+    np.testing.assert_array_equal(batch["state"][0], [[0.5, -1.25, 3.0], [1.5, 2.0, -0.5]])
+    with pytest.raises(ValueError, match="'state' is float64"):
+        replay.add({**step, "state": np.zeros(3), "is_first": False})
+    with pytest.raises(ValueError, match=r"observation_dtypes names \['radar'\]"):
+        SequenceReplay(10, 2, {"state": (3,)}, 2, 0, observation_dtypes={"radar": np.float32})

@@ -20,7 +20,9 @@ def tiny_config(log_dir, total_steps=40):
     config.env.max_ticks = 30
     config.env.sensors.image_size = 16
     config.latent_sac.update(dict(sac_batch=4, model_batch=2, seq_len=4, z1_dim=4,
-                                  z2_dim=8, feature_dim=16, hidden_dim=16))
+                                  z2_dim=8, feature_dim=16, hidden_dim=16, sac_transitions=2,
+                                  n_step=2, model_pretrain_steps=3))
+    config.sac_state.update(dict(sac_batch=4, hidden_dim=16))
     config.replay.capacity = 500
     config.train.update(dict(total_steps=total_steps, random_steps=10, learning_starts=10,
                              train_every=2, log_every=10, checkpoint_every=20,
@@ -125,13 +127,13 @@ def test_unknown_agent_is_refused(tmp_path):
         training.Trainer(config)
 
 
-@pytest.mark.parametrize("agent", ["latent_sac", "dqn", "ddpg", "td3", "sac"])
+@pytest.mark.parametrize("agent", ["latent_sac", "sac_state", "dqn", "ddpg", "td3", "sac"])
 def test_acting_and_training_make_no_implicit_device_transfers(tmp_path, agent):
     # train.transfer_guard="disallow" (the default): collect_step and train_iteration would raise
     # on any host<->device copy besides the explicit batch, policy inputs and action.
     config = tiny_config(tmp_path)
     config.agent = agent
-    if agent != "latent_sac":
+    if agent not in ("latent_sac", "sac_state"):
         config[agent].update(dict(batch_size=4, seq_len=4))
     config.train.random_steps = 2          # the policy acts from the third step on
     trainer = training.Trainer(config)
@@ -141,10 +143,10 @@ def test_acting_and_training_make_no_implicit_device_transfers(tmp_path, agent):
     for _ in range(2):
         metrics = jax.device_get(trainer.train_iteration())
     assert all(np.isfinite(v) for v in metrics.values())
-    # The guard is live: an act handed a host value (here a Python bool) is refused.
+    # The guard is live: an act handed host values (here the observation) is refused.
     act = trainer.algo.act
     trainer.algo = type("Leaky", (), {"act": staticmethod(
-        lambda state, fs, obs, prev, first, key: act(state, fs, obs, prev, True, key))})
+        lambda state, fs, obs, prev, first, key: act(state, fs, jax.device_get(obs), prev, first, key))})
     with pytest.raises(Exception, match="Disallowed host-to-device transfer"):
         trainer.collect_step()
 
@@ -175,3 +177,27 @@ def test_bad_transfer_guard_level_is_refused(tmp_path):
     config.train.transfer_guard = "forbid"
     with pytest.raises(ValueError, match="train.transfer_guard must be one of"):
         training.Trainer(config)
+
+
+def test_model_pretraining_runs_once_before_sac_and_is_logged(finished_run):
+    run_dir, _ = finished_run
+    records = read_metrics(run_dir / "metrics.jsonl")
+    pretrain = [r for r in records if "pretrain/model/elbo" in r]
+    assert [r["step"] for r in pretrain] == [1, 2, 3]      # 3 model-only steps, logged each
+    trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
+    assert trainer.pretrain_updates == 3
+    config = tiny_config(run_dir.parent / "dqn")
+    config.agent = "dqn"
+    config.dqn.update(dict(batch_size=4, seq_len=4, model_pretrain_steps=3))
+    with pytest.raises(ValueError, match="unknown.*model_pretrain_steps"):
+        training.Trainer(config)
+
+
+def test_state_oracle_trains_through_the_same_loop(tmp_path):
+    config = tiny_config(tmp_path, total_steps=20)
+    config.agent = "sac_state"
+    trainer = training.Trainer(config)
+    summary = trainer.run()
+    assert training.load_config(trainer.run_dir).env.observe_state      # saved as run
+    assert trainer.replay.sample(2)["state"].dtype == np.float32
+    assert int(trainer.state.step) > 0 and "q_bias" in summary and "mask_error_e" not in summary

@@ -29,7 +29,7 @@ class _Counter(gym.Env):
         self.actions.append(np.array(action))
         done = self.tick >= self.end_tick
         info = {"collision": self.tick == self.collision_tick, "ran_red_light": self.tick == self.red_tick,
-                "out_of_lane": False, "tick": self.tick}
+                "out_of_lane": False, "tick": self.tick, "v_lon": 0.5 * self.tick, "r_steer": -1.0}
         return np.zeros(1, np.float32), float(self.tick), done and not self.truncate, done and self.truncate, info
 
 
@@ -85,3 +85,13 @@ def test_discrete_actions_refuse_bad_indices(index):
 def test_discrete_actions_use_the_env_action_scale():
     env = envs.DiscreteActions(envs.UrbanEnv({"grid": 2, "num_vehicles": 0, "max_acc": 6.0}))
     np.testing.assert_allclose(env.action_to_continuous(8), [0.5, 0.2 / 0.3], rtol=1e-6)
+
+
+def test_action_repeat_sums_the_reward_terms():
+    env = envs.ActionRepeat(_Counter(end_tick=6), 4)
+    env.reset()
+    _, _, _, _, info = env.step(np.zeros(2, np.float32))
+    assert info["v_lon"] == 0.5 * (1 + 2 + 3 + 4) and info["r_steer"] == -4.0 and info["tick"] == 4
+    _, _, _, _, info = env.step(np.zeros(2, np.float32))        # stops early at tick 6
+    assert info["v_lon"] == 0.5 * (5 + 6) and info["r_steer"] == -2.0 and info["ticks"] == 2
+    assert "r_lat" not in info                                 # only the terms the env reports

@@ -30,6 +30,25 @@ from jax_interp_drive.envs import traffic as traffic_lib
 ROUTE_END_M = 2.0  # [m] the route is completed this close to its end
 ROUTE_AHEAD_M = 48.0  # [m] route polyline handed to the sensors
 
+# The privileged "state" observation (``observe_state=True``), float32, ego frame (x forward,
+# y left), each group scaled to roughly [-1, 1]:
+STATE_ROUTE_POINTS = 6  # route points ahead, 5 m apart
+STATE_ROUTE_SPACING_M = 5.0
+STATE_VEHICLES = 6  # nearest other vehicles within STATE_VEHICLE_RANGE_M
+STATE_VEHICLE_RANGE_M = 40.0
+STATE_SIGNAL_RANGE_M = 50.0
+STATE_FIELDS = (
+    ("speed", 1),            # ego speed / desired_speed
+    ("lateral_offset", 1),   # signed offset from the route / out_lane_threshold (+ = right)
+    ("heading_error", 1),    # ego heading − route heading [rad], wrapped to (−π, π]
+    ("route_points", 2 * STATE_ROUTE_POINTS),    # (x, y) / 20 m of the points 5, 10, … m ahead
+    ("vehicles", 5 * STATE_VEHICLES),            # per vehicle, nearest first: x, y / 20 m,
+                                                 # relative vx, vy / 10 m/s, 1 (0: no vehicle)
+    ("signal", 2),           # next stop line on the route: distance / 50 m (1 if none within
+                             # 50 m), its state 0 green, 0.5 yellow, 1 red (0 if none)
+)
+STATE_DIM = sum(size for _, size in STATE_FIELDS)
+
 
 def default_config() -> ml_collections.ConfigDict:
     """The paper's (gym-carla's) settings in the highway-env town."""
@@ -50,6 +69,7 @@ def default_config() -> ml_collections.ConfigDict:
         max_acc=3.0,  # [m/s²] at |a[0]| = 1
         max_steer=0.3,  # [rad] at |a[1]| = 1
         images=True,  # False: observations are black (simulation-only benchmarks)
+        observe_state=False,  # True: also a privileged "state" vector (STATE_FIELDS), for oracles
         fast=True,  # False: stock highway-env road and vehicle classes (no signals; benchmarks)
         sensors=sensors.default_config(),
     ))
@@ -82,6 +102,8 @@ class Route:
         self.seg_dir = seg / self.seg_len[:, None]
         self.cum = np.concatenate(([0.0], np.cumsum(self.seg_len)))  # (K,) arc length
         self.length = float(self.cum[-1])
+        ends = np.cumsum([len(town.polylines[lanes[0]])] + [len(town.polylines[i]) - 1 for i in lanes[1:]])
+        self.lane_end_arc = self.cum[ends - 1]  # (len(lanes),) arc length where each lane ends
 
     def project(self, position: np.ndarray, hint: int, back: int = 10, ahead: int = 60):
         """Closest point of the route near segment ``hint``.
@@ -130,8 +152,11 @@ class UrbanEnv(gym.Env):
             self.town, c.num_vehicles, c.dt, traffic_lights=c.traffic_lights and c.fast, fast=c.fast)
         self.rig = sensors.SensorRig(self.town.network, c.sensors)
         size = c.sensors.image_size
-        self.observation_space = spaces.Dict({
-            name: spaces.Box(0, 255, (size, size, 3), np.uint8) for name in ("camera", "lidar", "birdeye")})
+        observation_spaces = {
+            name: spaces.Box(0, 255, (size, size, 3), np.uint8) for name in ("camera", "lidar", "birdeye")}
+        if c.observe_state:
+            observation_spaces["state"] = spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
+        self.observation_space = spaces.Dict(observation_spaces)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self._ego_cls = traffic_lib.EgoVehicle if c.fast else Vehicle
         self._road_ends = frozenset(i[1] for i in self.town.road_lanes)
@@ -254,8 +279,48 @@ class UrbanEnv(gym.Env):
     def _observe(self) -> dict[str, np.ndarray]:
         if not self.config.images:
             size = self.config.sensors.image_size
-            return {name: np.zeros((size, size, 3), np.uint8) for name in self.observation_space.spaces}
-        return self._render_sensors()
+            observation = {name: np.zeros((size, size, 3), np.uint8) for name in ("camera", "lidar", "birdeye")}
+        else:
+            observation = self._render_sensors()
+        if self.config.observe_state:
+            observation["state"] = self._state_vector()
+        return observation
+
+    def _state_vector(self) -> np.ndarray:
+        """The privileged state of ``STATE_FIELDS``: (STATE_DIM,) float32."""
+        c, ego, route = self.config, self.ego, self.route
+        _, _, lateral, route_heading = route.project(ego.position, self._segment)
+        heading_error = float(np.angle(np.exp(1j * (ego.heading - route_heading))))
+        cos, sin = np.cos(ego.heading), np.sin(ego.heading)
+        to_ego = np.array([[cos, sin], [-sin, cos]])  # world -> ego frame (x forward, y left)
+        ahead = route.ahead(self._segment, self._arc, STATE_ROUTE_POINTS * STATE_ROUTE_SPACING_M + 1.0)
+        arc = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(ahead, axis=0), axis=1))))
+        wanted = STATE_ROUTE_SPACING_M * np.arange(1, STATE_ROUTE_POINTS + 1)
+        points = np.stack([np.interp(wanted, arc, ahead[:, k]) for k in range(2)], -1)  # (P, 2)
+        route_points = (points - ego.position) @ to_ego.T / 20.0
+        vehicles = np.zeros((STATE_VEHICLES, 5))
+        others = [v for v in self.traffic.road.vehicles if v is not ego]
+        if others:
+            position = np.array([v.position for v in others]) - ego.position
+            distance = np.hypot(*position.T)
+            near = np.argsort(distance)[:STATE_VEHICLES]
+            near = near[distance[near] < STATE_VEHICLE_RANGE_M]
+            velocity = np.array([others[k].velocity for k in near]).reshape(-1, 2) - ego.velocity
+            vehicles[:len(near), :2] = position[near] @ to_ego.T / 20.0
+            vehicles[:len(near), 2:4] = velocity @ to_ego.T / 10.0
+            vehicles[:len(near), 4] = 1.0
+        signal = np.array([1.0, 0.0])
+        states, ids = self.traffic.stop_states, self.town.stop_lane_ids
+        if states is not None:
+            for lane, end in zip(route.lanes, route.lane_end_arc):
+                if end > self._arc and lane in ids:
+                    distance = end - self._arc
+                    if distance < STATE_SIGNAL_RANGE_M:
+                        signal = np.array([distance / STATE_SIGNAL_RANGE_M, states[ids[lane]] / 2.0])
+                    break
+        return np.concatenate([
+            [ego.speed / c.desired_speed, lateral / c.out_lane_threshold, heading_error],
+            route_points.ravel(), vehicles.ravel(), signal]).astype(np.float32)
 
     def _render_sensors(self) -> dict[str, np.ndarray]:
         ego = self.ego

@@ -8,12 +8,15 @@ from gymnasium import spaces
 
 # Flags that hold if they held on any tick of a repeat.
 _OR_FLAGS = ("collision", "ran_red_light", "out_of_lane")
+# The reward terms (UrbanEnv's info), summed over the ticks of a repeat.
+REWARD_TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat")
 
 
 class ActionRepeat(gym.Wrapper):
     """Repeats each action ``repeat`` ticks, summing the rewards; stops early when the episode
     ends. The info is the last tick's, with ``collision``, ``ran_red_light`` and ``out_of_lane``
-    OR-ed over the ticks run and ``ticks`` the number of ticks run."""
+    OR-ed over the ticks run, the reward terms (``REWARD_TERMS``) summed over them, and
+    ``ticks`` the number of ticks run."""
 
     def __init__(self, env: gym.Env, repeat: int):
         if not isinstance(repeat, int | np.integer) or isinstance(repeat, bool) or repeat < 1:
@@ -24,14 +27,18 @@ class ActionRepeat(gym.Wrapper):
     def step(self, action):
         total = 0.0
         flags = dict.fromkeys(_OR_FLAGS, False)
+        terms = {}
         for tick in range(1, self.repeat + 1):
             obs, reward, terminated, truncated, info = self.env.step(action)
             total += float(reward)
             for key in _OR_FLAGS:
                 flags[key] |= bool(info.get(key, False))
+            for key in REWARD_TERMS:
+                if key in info:
+                    terms[key] = terms.get(key, 0.0) + float(info[key])
             if terminated or truncated:
                 break
-        return obs, total, terminated, truncated, {**info, **flags, "ticks": tick}
+        return obs, total, terminated, truncated, {**info, **flags, **terms, "ticks": tick}
 
 
 class DiscreteActions(gym.ActionWrapper):

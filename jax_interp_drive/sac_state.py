@@ -1,0 +1,114 @@
+"""The privileged-state oracle: SAC with MLPs on the environment's ``state`` vector.
+
+Not a method of the paper: it reads the simulator's ground truth (``env.observe_state``, see
+``envs.urban.STATE_FIELDS``: speed, lateral offset, heading error, route points ahead, nearest
+vehicles, the next signal) instead of images, so the gap between it and the pixel learners is
+what perception costs. It reuses latent SAC's state, losses and update (``agent.sac_update``)
+with the state vector in place of the latent, and trains on the same replay windows: SAC on the
+last ``sac_transitions`` transitions of each window with ``n_step`` returns.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from jax_interp_drive import agent, sac
+from jax_interp_drive.agent import AgentState, FilterState
+from jax_interp_drive.config import merge_config
+
+STATE = "state"
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """SAC settings as latent SAC's (γ, τ, learning rates, α, actor std bounds), MLP 256-256."""
+    return ml_collections.ConfigDict(dict(
+        inputs=(STATE,), hidden_dim=256, compute_dtype="float32",
+        actor_lr=3e-4, critic_lr=3e-4, alpha_lr=3e-4, gamma=0.99, tau=0.005, init_log_alpha=0.0,
+        target_entropy=None, log_std_min=-20.0, log_std_max=2.0,
+        sac_batch=256, seq_len=2, sac_transitions=1, n_step=1,
+    ))
+
+
+def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
+         observation_spec: Mapping[str, tuple[int, ...]], action_dim: int) -> AgentState:
+    """A fresh oracle; ``observation_spec`` must hold ``state: (D,)``."""
+    config = merge_config(default_config(), config, "sac_state")
+    if tuple(config.inputs) != (STATE,):
+        raise ValueError(f"sac_state reads only the '{STATE}' observation, got inputs={tuple(config.inputs)}")
+    if config.sac_transitions < 1 or config.n_step < 1 or config.sac_transitions + config.n_step > config.seq_len:
+        raise ValueError(f"need sac_transitions >= 1, n_step >= 1 and sac_transitions + n_step <= "
+                         f"seq_len; got {config.sac_transitions}, {config.n_step}, {config.seq_len}")
+    spec = agent._spec_dict(observation_spec)
+    if STATE not in spec or len(spec[STATE]) != 1:
+        raise ValueError(f"sac_state needs a '{STATE}' observation of shape (D,) (env.observe_state"
+                         f"=True); observation_spec has {spec}")
+    return agent.new_agent_state(key, config, {STATE: spec[STATE]}, action_dim, spec[STATE][0], {})
+
+
+def _train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) -> tuple[AgentState, dict]:
+    config = state.config
+    transition = agent.sac_transition(batch[STATE], batch, config.gamma, config.sac_transitions,
+                                      config.n_step)
+    new_state, metrics = agent.sac_update(state, transition, key)
+    metrics["loss/finite"] = agent.finite_flag(metrics, agent.SAC_LOSSES)
+    return new_state, {name: value.astype(jnp.float32) for name, value in metrics.items()}
+
+
+_train_step_jit = jax.jit(_train_step, donate_argnums=0)
+
+
+def train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array) -> tuple[AgentState, dict]:
+    """One jitted critic, actor and α update (``state`` donated) on windows of (B, L) steps:
+    ``state`` float32 (B, L, D), ``action`` (B, L, A), ``reward``, ``is_first``, ``is_terminal``."""
+    config = state.config
+    lead = (config.sac_batch, config.seq_len)
+    dim = dict(state.observation_spec)[STATE]
+    expected = {STATE: (lead + tuple(dim), jnp.float32), "action": (lead + (state.action_dim,), jnp.float32),
+                "reward": (lead, jnp.float32), "is_first": (lead, jnp.bool_), "is_terminal": (lead, jnp.bool_)}
+    for name, (shape, dtype) in expected.items():
+        if name not in batch:
+            raise ValueError(f"batch is missing '{name}' (needs {sorted(expected)})")
+        if tuple(batch[name].shape) != shape or jnp.dtype(batch[name].dtype) != jnp.dtype(dtype):
+            raise ValueError(f"batch['{name}'] must be {jnp.dtype(dtype)} {shape}, got "
+                             f"{batch[name].dtype} {tuple(batch[name].shape)}")
+    return _train_step_jit(state, {name: batch[name] for name in expected}, key)
+
+
+def initial_filter_state(state: AgentState, batch_shape: tuple[int, ...] = ()) -> FilterState:
+    """The oracle keeps no memory: a (…, D) zero vector, unused by ``act``."""
+    return FilterState(latent=jnp.zeros(tuple(batch_shape) + tuple(dict(state.observation_spec)[STATE]),
+                                        jnp.float32))
+
+
+def _act(state, observation, key, deterministic):
+    latent = observation[STATE]
+    networks = agent._sac_networks(state.config, state.action_dim)
+    if deterministic:
+        mean, _ = networks.actor.apply(state.actor_params, latent)
+        return jnp.tanh(mean), FilterState(latent=latent)
+    action, _ = sac.sample_action(networks, state.actor_params, latent, key)
+    return action, FilterState(latent=latent)
+
+
+_act_jit = jax.jit(_act, static_argnames="deterministic")
+
+
+def act(state: AgentState, filter_state: FilterState, observation: Mapping[str, Any], prev_action: Any,
+        is_first: Any, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
+    """π(·|state) (tanh of the mean if deterministic); ``prev_action``/``is_first`` unused."""
+    lead = filter_state.latent.shape[:-1]
+    expected = lead + tuple(dict(state.observation_spec)[STATE])
+    if STATE not in observation or tuple(observation[STATE].shape) != expected:
+        raise ValueError(f"observation['{STATE}'] must have shape {expected}, got "
+                         f"{getattr(observation.get(STATE), 'shape', None)}")
+    if observation[STATE].dtype != jnp.float32:
+        raise ValueError(f"observation['{STATE}'] must be float32, got {observation[STATE].dtype}")
+    return _act_jit(state, {STATE: observation[STATE]}, key, deterministic=bool(deterministic))
+
+
+q_value = agent.q_value   # min of the twin critics at (state vector, action)
