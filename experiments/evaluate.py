@@ -19,23 +19,31 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes (at least)")
     parser.add_argument("--frames", type=int, default=0,
                         help="keep evaluating until e covers this many frames (paper: 10000)")
-    parser.add_argument("--deterministic", action="store_true", help="act with the mean action")
+    parser.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=None,
+                        help="act with the mean action (default: the config's eval.deterministic)")
+    parser.add_argument("--action_repeat", type=int, default=None,
+                        help="ticks per action (default: the config's eval.action_repeat)")
     parser.add_argument("--seed", type=int, default=None,
                         help="first episode seed (default: the config's eval.seed)")
     args = parser.parse_args(argv)
     from jax_interp_drive import evaluation, training
 
     config = training.load_config(args.run)
+    if args.action_repeat is not None:
+        config.eval.action_repeat = args.action_repeat
+    if args.deterministic is not None:
+        config.eval.deterministic = args.deterministic
     trainer = training.Trainer(config, run_dir=args.run, resume=True)
     cfg = config.eval
     key_eval, key_figures = jax.random.split(jax.random.key(config.seed + 17))
     summary, episodes = evaluation.evaluate(
         trainer.algo, trainer.state, trainer.eval_env, key_eval, episodes=args.episodes,
         seed=cfg.seed if args.seed is None else args.seed,
-        deterministic=args.deterministic, gamma=trainer.agent_config.gamma,
+        deterministic=cfg.deterministic, gamma=trainer.agent_config.gamma,
         record_episodes=cfg.record_episodes, keep_last=cfg.failure_frames,
         min_mask_frames=args.frames)
-    out = trainer.run_dir / "evaluate" / f"{trainer.step:08d}"
+    protocol = f"repeat{cfg.action_repeat}_{'deterministic' if cfg.deterministic else 'stochastic'}"
+    out = trainer.run_dir / "evaluate" / f"{trainer.step:08d}_{protocol}"
     evaluation.write_figures(out, trainer.algo, trainer.state, episodes, cfg, key_figures)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))

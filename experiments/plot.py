@@ -1,6 +1,7 @@
 """The paper's comparison figure and table from a (possibly unfinished) grid.
 
     python -m experiments.plot --grid runs/compare [--out docs/compare]
+    python -m experiments.plot --grid runs/learning --learning --out docs/learning
 
 Reads OUT/<method>/seed<k>/metrics.jsonl, draws average evaluation return against environment
 steps (mean over seeds, shaded standard deviation, one line per method) as PNG and SVG, and writes
@@ -89,16 +90,91 @@ def write_tables(rows: list[dict], prefix: Path) -> list[Path]:
     return [csv_path, md_path]
 
 
+# The learning-curve CSV (--learning): one row per evaluation of every run.
+LEARNING_COLUMNS = ("method", "seed", "env_steps", "wall_s", "route_progress", "route_completion",
+                    "collision_rate", "return", "mask_error_e")
+LEARNING_KEYS = {"route_progress": "eval/route_progress", "route_completion": "eval/route_completion_rate",
+                 "collision_rate": "eval/collision_rate", "return": "eval/return",
+                 "mask_error_e": "eval/mask_error_e"}
+
+
+def learning_rows(grid: Path) -> list[dict]:
+    """Every evaluation of every run under GRID/<method>/seed<k>: its steps, wall seconds since the
+    run started (the mtime of its config.json) and the LEARNING_KEYS metrics (NaN if absent)."""
+    from jax_interp_drive.logger import read_metrics
+
+    rows = []
+    for run in sorted(grid.glob("*/seed*")):
+        if not (run / "metrics.jsonl").exists():
+            continue
+        start = (run / "config.json").stat().st_mtime
+        by_step = {r["step"]: r for r in read_metrics(run / "metrics.jsonl") if "eval/return" in r}
+        for step in sorted(by_step):
+            record = by_step[step]
+            rows.append({"method": run.parent.name, "seed": int(run.name.removeprefix("seed")),
+                         "env_steps": int(step), "wall_s": round(record["wall_time"] - start, 1),
+                         **{name: _number(record.get(key)) for name, key in LEARNING_KEYS.items()}})
+    return rows
+
+
+def plot_learning(rows: list[dict], prefix: Path) -> list[Path]:
+    """PREFIX.png/.svg: each LEARNING_KEYS metric (rows) against environment steps and wall
+    minutes (columns); one line per run, one colour per method; and PREFIX.csv."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(prefix.with_suffix(".csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=LEARNING_COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    methods = sorted({r["method"] for r in rows})
+    colours = {m: plt.cm.tab10(i % 10) for i, m in enumerate(methods)}
+    fig, axes = plt.subplots(len(LEARNING_KEYS), 2, figsize=(11, 2.6 * len(LEARNING_KEYS)), squeeze=False)
+    for (method, seed) in sorted({(r["method"], r["seed"]) for r in rows}):
+        run = [r for r in rows if r["method"] == method and r["seed"] == seed]
+        for i, name in enumerate(LEARNING_KEYS):
+            values = [r[name] for r in run]
+            for j, (x, unit) in enumerate(((lambda r: r["env_steps"], "environment steps"),
+                                           (lambda r: r["wall_s"] / 60, "wall minutes"))):
+                axes[i, j].plot([x(r) for r in run], values, marker="o", ms=3, color=colours[method],
+                                label=method if seed == min(r["seed"] for r in rows if r["method"] == method) else None)
+                axes[i, j].set_xlabel(unit)
+                axes[i, j].set_ylabel(name.replace("_", " "))
+                axes[i, j].grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("evaluation after each 1000 steps (one line per seed)")
+    fig.tight_layout()
+    written = []
+    for suffix in (".png", ".svg"):
+        fig.savefig(prefix.with_suffix(suffix), dpi=90)
+        written.append(prefix.with_suffix(suffix))
+    plt.close(fig)
+    return written + [prefix.with_suffix(".csv")]
+
+
 def main(argv: list[str] | None = None) -> list[Path]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--grid", default="runs/compare", help="grid directory of experiments.compare")
     parser.add_argument("--out", default=None, help="output prefix (default: GRID/comparison)")
+    parser.add_argument("--learning", action="store_true",
+                        help="learning curves of every run against steps and wall time, and their "
+                             f"CSV ({', '.join(LEARNING_COLUMNS)})")
     args = parser.parse_args(argv)
     from jax_interp_drive import viz
 
     grid = Path(args.grid)
     if not grid.is_dir():
         sys.exit(f"grid directory {grid} does not exist")
+    if args.learning:
+        rows = learning_rows(grid)
+        if not rows:
+            sys.exit(f"no evaluations found under {grid}/<method>/seed*/metrics.jsonl")
+        prefix = Path(args.out) if args.out else grid / "learning"
+        prefix.parent.mkdir(parents=True, exist_ok=True)
+        written = plot_learning(rows, prefix)
+        print("\n".join(str(p) for p in written))
+        return written
     results = collect(grid)
     if not results:
         sys.exit(f"no evaluations found under {grid}/<method>/seed*/metrics.jsonl")

@@ -201,3 +201,15 @@ def test_state_oracle_trains_through_the_same_loop(tmp_path):
     assert training.load_config(trainer.run_dir).env.observe_state      # saved as run
     assert trainer.replay.sample(2)["state"].dtype == np.float32
     assert int(trainer.state.step) > 0 and "q_bias" in summary and "mask_error_e" not in summary
+
+
+def test_evaluate_entry_point_under_another_protocol(finished_run):
+    from experiments import evaluate
+
+    run_dir, _ = finished_run
+    summary = evaluate.main(["--run", str(run_dir), "--episodes", "1", "--action_repeat", "1",
+                             "--no-deterministic"])
+    out = run_dir / "evaluate" / "00000040_repeat1_stochastic"
+    assert json.loads((out / "summary.json").read_text()) == summary
+    assert summary["length_ticks"] == summary["episode_length"]    # one tick per action
+    assert training.load_config(run_dir).eval.action_repeat == 4   # the run's config untouched
