@@ -35,9 +35,8 @@ METHODS = {
     "latent_sac_1transition": ("latent_sac", ["latent_sac.sac_transitions=1"]),
     "latent_sac_1step": ("latent_sac", ["latent_sac.n_step=1"]),
     "latent_sac_no_pretrain": ("latent_sac", ["latent_sac.model_pretrain_steps=0"]),
-    # Diagnosis lever: the same 32-pixel images over 16 m (0.5 m per pixel, the paper's
-    # resolution), ego 4 m above the bottom edge (12 m ahead).
-    "latent_sac_zoom": ("latent_sac", ["env.sensors.view_m=16.0", "env.sensors.ego_offset_m=4.0"]),
+    # The diagnosis lever: 32-pixel images over 32 m (1 m per pixel) instead of the preset's 16 m.
+    "latent_sac_1mpx": ("latent_sac", ["env.sensors.view_m=32.0", "env.sensors.ego_offset_m=12.0"]),
     "latent_sac_no_levers": ("latent_sac", ["latent_sac.sac_transitions=1", "latent_sac.n_step=1",
                                             "latent_sac.model_pretrain_steps=0", "train.train_every=2"]),
 }

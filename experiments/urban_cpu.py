@@ -1,6 +1,7 @@
 """A preset that trains on 2 CPU cores within hours (see README, "CPU preset").
 
-Trade-offs against `urban.py`: 32x32 images (1 m per pixel instead of 0.5 m), 30 vehicles, batch
+Trade-offs against `urban.py`: 32x32 images over 16 m instead of 64x64 over 32 m (the same 0.5 m
+per pixel, 12 m ahead instead of 20 m), 30 vehicles, batch
 32 (SAC) / 8 (model) windows of 8 steps, a 2e4-step replay; plus the levers measured in
 docs/learning.md and an evaluation consistent with training. The README's main command runs it
 for a bounded budget.
@@ -16,6 +17,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.train.name = "urban_cpu"
     config.env.num_vehicles = 30
     config.env.sensors.image_size = 32      # every agent's image_size follows this field
+    # 0.5 m per pixel as in the paper (over 16 m instead of 32 m, 12 m ahead): at 1 m per pixel
+    # the lane margin is 2 pixels and the latent agent learned to stand still (docs/learning.md).
+    config.env.sensors.view_m = 16.0
+    config.env.sensors.ego_offset_m = 4.0
     config.latent_sac.sac_batch = 32
     config.latent_sac.model_batch = 8
     config.latent_sac.seq_len = 8
