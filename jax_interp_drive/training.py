@@ -297,7 +297,9 @@ class Trainer:
     def pretrain_model(self) -> None:
         """``model_pretrain_steps`` (agent config) latent-model-only updates on the data stored so far (the
         random phase), before the first SAC update: SLAC's ``initial_learning_steps`` (the paper's
-        code sets 0). Metrics go to ``pretrain/*`` against the pre-training step."""
+        code sets 0). Progress is printed; the last step's metrics go to ``pretrain/*`` at the
+        current environment step (so a resume drops them with the other lines after its
+        checkpoint)."""
         total = int(self.agent_config.get("model_pretrain_steps", 0))
         if self.pretrain_updates >= total:
             return
@@ -320,7 +322,8 @@ class Trainer:
                 if not metrics["loss/finite"]:
                     raise FloatingPointError(f"non-finite model loss at pre-training step "
                                              f"{self.pretrain_updates}: {metrics}")
-                self.logger.write(self.pretrain_updates, metrics, prefix="pretrain/")
+                if self.pretrain_updates == total:
+                    self.logger.write(self.step, {**metrics, "updates": float(total)}, prefix="pretrain/")
                 print(f"model pre-training {self.pretrain_updates}/{total}: "
                       f"elbo={metrics['model/elbo']:.1f}", flush=True)
 
@@ -434,6 +437,8 @@ class Trainer:
         if force or self.step % self.config.train.log_every < self.config.train.train_every:
             elapsed = time.perf_counter() - start_time
             metrics["steps_per_second"] = (self.step - start_step) / max(elapsed, 1e-9)
+            metrics["updates"] = float(self.updates)                   # gradient steps done
+            metrics["pretrain_updates"] = float(self.pretrain_updates)  # model-only ones
             if self.pool is not None:
                 metrics["actor_restarts"] = float(self.pool.restarts)
                 metrics["actor_policy_lag"] = float(self.policy_lag)   # train steps behind

@@ -47,6 +47,9 @@ def test_run_directory_has_every_output(finished_run):
     records = read_metrics(run_dir / "metrics.jsonl")
     train = [r for r in records if "train/steps_per_second" in r]
     assert train, "no train metrics logged"
+    # Train iterations from step 10 every 2 steps (the first at 10 is logged from step 12 on).
+    assert [r["train/updates"] for r in train][-1] == (40 - 10) // 2 + 1
+    assert train[-1]["train/pretrain_updates"] == 3
     for record in train:
         values = [v for k, v in record.items() if k.startswith("train/")]
         assert all(np.isfinite(values))
@@ -183,7 +186,7 @@ def test_model_pretraining_runs_once_before_sac_and_is_logged(finished_run):
     run_dir, _ = finished_run
     records = read_metrics(run_dir / "metrics.jsonl")
     pretrain = [r for r in records if "pretrain/model/elbo" in r]
-    assert [r["step"] for r in pretrain] == [1, 2, 3]      # 3 model-only steps, logged each
+    assert [(r["step"], r["pretrain/updates"]) for r in pretrain] == [(10, 3)]   # at learning_starts
     trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
     assert trainer.pretrain_updates == 3
     config = tiny_config(run_dir.parent / "dqn")
