@@ -1,7 +1,10 @@
 """Train an agent: `python -m experiments.run --config urban.py [--config.train.total_steps=N]`.
 
-`--resume RUN_DIR` continues an interrupted run from its latest checkpoint (with the run's saved
-config, or with `--config` if given, which must describe the same model).
+`--resume RUN_DIR` continues a stopped run from its newest valid checkpoint, with the run's saved
+config (or `--config` if given); `--config.<field>=value` overrides apply to either, and fields that
+cannot change on resume are refused by name (`training.RESUMABLE`). A run stopped before its first
+checkpoint restarts from step 0; a finished one says so. SIGINT / SIGTERM checkpoint and exit with
+128 + the signal; every bad input stops with one line naming it.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ import sys
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from experiments.cli import resolve_config_argv
+from experiments.cli import override_error, resolve_config_argv
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "experiment config file (under experiments/ or a path)")
 _RESUME = flags.DEFINE_string("resume", None, "run directory to resume from its latest checkpoint")
@@ -19,25 +22,50 @@ _RUN_DIR = flags.DEFINE_string("run_dir", None, "run directory for a new run (de
                                "under config.train.log_dir)")
 
 
+def parse_flags(argv: list[str]) -> list[str]:
+    """absl's flag parsing, every failure as one line (a config override's names its field)."""
+    try:
+        return flags.FLAGS(argv)
+    except flags.Error as error:
+        sys.exit(f"error: {error}")
+    except (AttributeError, KeyError) as error:      # ml_collections: an unknown override field
+        sys.exit(f"error: {override_error(argv, error)}")
+    except Exception as error:                          # e.g. --resume of a directory without a run
+        sys.exit(f"error: {error}")
+
+
 def main(argv: list[str]) -> None:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     if not flags.FLAGS["verbosity"].present:
         logging.set_verbosity(logging.WARNING)   # Orbax logs every checkpoint step at INFO
+    if _CONFIG.value is None:
+        raise app.UsageError("--config is required (e.g. --config urban.py)")
     from jax_interp_drive import training
 
-    if _RESUME.value:
-        config = _CONFIG.value if _CONFIG.value is not None else training.load_config(_RESUME.value)
-        trainer = training.Trainer(config, run_dir=_RESUME.value, resume=True)
-    elif _CONFIG.value is None:
-        raise app.UsageError("--config is required (e.g. --config urban.py)")
-    else:
-        trainer = training.Trainer(_CONFIG.value, run_dir=_RUN_DIR.value)
-    print(f"run directory: {trainer.run_dir}")
-    summary = trainer.run()
+    try:
+        if _RESUME.value and not training.has_checkpoint(_RESUME.value):
+            print(f"no checkpoint in {_RESUME.value} yet (stopped before its first one): "
+                  f"restarting it from step 0", flush=True)
+            trainer = training.Trainer(_CONFIG.value, run_dir=_RESUME.value)
+        elif _RESUME.value:
+            trainer = training.Trainer(_CONFIG.value, run_dir=_RESUME.value, resume=True)
+        else:
+            trainer = training.Trainer(_CONFIG.value, run_dir=_RUN_DIR.value)
+    except (ValueError, FileNotFoundError) as error:    # a bad config, run dir or checkpoint
+        sys.exit(f"error: {error}")
+    print(f"run directory: {trainer.run_dir}", flush=True)
+    try:
+        summary = trainer.run()
+    except training.Interrupted as stop:                  # checkpointed; the resume line printed
+        sys.exit(stop.exit_code)
+    except FloatingPointError as error:                   # diverged; the latest checkpoint is finite
+        sys.exit(f"error: {error}")
+    finally:
+        trainer.close()
     print("final evaluation: " + ", ".join(f"{k}={v:.4g}" for k, v in summary.items()))
 
 
 if __name__ == "__main__":
     sys.argv = resolve_config_argv(sys.argv)
-    app.run(main)
+    app.run(main, flags_parser=parse_flags)

@@ -70,9 +70,9 @@ def policy_action(algo, state: Any, filter_state: Any, inputs: tuple[str, ...],
     return np.asarray(jax.device_get(action), np.float32), filter_state
 
 
-def episode_summary(episode_return: float, episode_length: int, info: Mapping[str, Any]) -> dict[str, float]:
-    """The statistics logged for a finished episode."""
-    return {"return": episode_return, "length": float(episode_length),
+def episode_summary(episode_return: float, ticks: int, info: Mapping[str, Any]) -> dict[str, float]:
+    """The statistics logged for a finished episode (its length in simulator ticks)."""
+    return {"return": episode_return, "length_ticks": float(ticks),
             "collision": float(info.get("collision", False)),
             "route_completed": float(info.get("route_completed", False)),
             "route_progress": float(info.get("route_progress", 0.0)),
@@ -255,7 +255,7 @@ class EnvActor:
         episode = None
         if terminated or truncated:
             self.obs = None
-            episode = episode_summary(self.episode_return, self.episode_length, info)
+            episode = episode_summary(self.episode_return, self.env.unwrapped.ticks, info)
         return record, episode, {"env": time.perf_counter() - acted, "act": acted - start}
 
     def _record(self, obs, action, reward, is_first, is_terminal, is_truncated) -> dict:

@@ -12,11 +12,17 @@ to ``<step>`` only once everything is written; older checkpoints beyond ``max_to
 only after that rename, and leftover tmp directories of interrupted saves are removed when a
 ``Checkpointer`` opens the directory. Restore compares the stored manifest with the caller's
 template and the data with its checksums, and raises :class:`CheckpointError` naming the first
-mismatching leaf path; it never falls back to another checkpoint.
+mismatching leaf path. Restoring the latest checkpoint falls back to the newest valid one when newer
+ones are corrupt or truncated (:class:`CorruptCheckpointError`): each skipped one is named in a
+one-line warning on stderr and moved to ``<directory>_corrupt/<step>`` (once a valid one is found),
+so later saves can reuse its step; a template mismatch is never skipped (every checkpoint of a run
+has the same tree).
 """
 
 from __future__ import annotations
 
+import shutil
+import sys
 import zlib
 from collections.abc import Mapping
 from pathlib import Path
@@ -33,6 +39,10 @@ _JSON_SCALARS = (bool, int, float, str, type(None))
 
 class CheckpointError(ValueError):
     """A checkpoint is missing, corrupt, truncated, or does not match the restore template."""
+
+
+class CorruptCheckpointError(CheckpointError):
+    """A checkpoint's files are damaged: unreadable, truncated, or failing a checksum."""
 
 
 class Checkpointer:
@@ -101,38 +111,63 @@ class Checkpointer:
         self._manager.wait_until_finished()
 
     def restore(self, agent_template: Any, step: int | None = None) -> tuple[int, Any, dict[str, Any]]:
-        """Loads checkpoint ``step`` (default: the latest) into the structure of ``agent_template``.
+        """Loads checkpoint ``step`` (default: the newest valid one) into ``agent_template``'s structure.
 
         Args:
           agent_template: a pytree with the expected structure, shapes and dtypes (e.g. a freshly
             initialised agent state); its leaf types decide the restored types (jax.Array leaves
             come back as jax arrays on the default device, numpy leaves as numpy).
+          step: a given step is restored or raises; ``None`` tries the newest first and skips
+            (warning, moving it aside) each corrupt one.
 
         Returns:
           ``(step, agent_state, host_state)``.
 
         Raises:
-          CheckpointError: no checkpoint, a corrupt or truncated one, or a tree structure, shape or
-            dtype that differs from the template (the message names the leaf path).
+          CheckpointError: no (valid) checkpoint, a corrupt or truncated ``step``, or a tree
+            structure, shape or dtype that differs from the template (the message names the leaf).
         """
         steps = self.all_steps()
-        if step is None:
-            if not steps:
-                raise CheckpointError(f"no checkpoint found in {self.directory}")
-            step = steps[-1]
-        elif step not in steps:
-            raise CheckpointError(f"no checkpoint for step {step} in {self.directory} (have {steps})")
+        if step is not None:
+            if step not in steps:
+                raise CheckpointError(f"no checkpoint for step {step} in {self.directory} (have {steps})")
+            return self._restore_step(agent_template, step)
+        if not steps:
+            raise CheckpointError(f"no checkpoint found in {self.directory}")
+        skipped: list[tuple[int, CorruptCheckpointError]] = []
+        for candidate in reversed(steps):
+            try:
+                restored = self._restore_step(agent_template, candidate)
+            except CorruptCheckpointError as error:
+                skipped.append((candidate, error))
+                continue
+            for bad, error in skipped:   # moved aside only once a valid one is found
+                aside = self.directory.with_name(self.directory.name + "_corrupt") / str(bad)
+                aside.parent.mkdir(exist_ok=True)
+                shutil.rmtree(aside, ignore_errors=True)
+                shutil.move(self.directory / str(bad), aside)
+                print(f"warning: skipped corrupt checkpoint step {bad} ({_first_line(error)}); "
+                      f"restored step {candidate} instead; moved step {bad} to {aside}",
+                      file=sys.stderr, flush=True)
+            if skipped:
+                self._manager.reload()
+            return restored
+        newest, error = skipped[0]
+        raise CorruptCheckpointError(f"no valid checkpoint in {self.directory} (steps {steps} are all "
+                                     f"corrupt); the newest: {error}") from error
+
+    def _restore_step(self, agent_template: Any, step: int) -> tuple[int, Any, dict[str, Any]]:
         where = f"checkpoint step {step} in {self.directory}"
         try:
             manifest = self._manager.restore(step, args=ocp.args.Composite(manifest=ocp.args.JsonRestore()))[
                 "manifest"
             ]
         except Exception as error:  # orbax/tensorstore raise many types for damaged files
-            raise CheckpointError(
+            raise CorruptCheckpointError(
                 f"{where} is corrupt or truncated: cannot read its manifest ({error})"
             ) from error
         if not isinstance(manifest, Mapping) or manifest.get("format") != FORMAT_VERSION:
-            raise CheckpointError(f"{where} has no valid manifest (format {FORMAT_VERSION} expected)")
+            raise CorruptCheckpointError(f"{where} has no valid manifest (format {FORMAT_VERSION} expected)")
         template_leaves, treedef = jax.tree_util.tree_flatten_with_path(agent_template)
         _check_template(manifest["agent"], template_leaves, where)
         restore_args = {}
@@ -145,7 +180,7 @@ class Checkpointer:
             if restore_args:
                 restored = self._manager.restore(step, args=ocp.args.Composite(**restore_args))
         except Exception as error:
-            raise CheckpointError(f"{where} is corrupt or truncated: {error}") from error
+            raise CorruptCheckpointError(f"{where} is corrupt or truncated: {error}") from error
         agent_arrays = restored.get("agent") or {}
         host_arrays = restored.get("host") or {}
         agent_leaves = []
@@ -231,14 +266,14 @@ def _verified_array(entry: Mapping[str, Any], arrays: Mapping[str, np.ndarray], 
     if not _size(entry):
         return np.zeros(shape, dtype)
     if entry["key"] not in arrays:
-        raise CheckpointError(f"{what} is missing from the stored arrays (truncated checkpoint)")
+        raise CorruptCheckpointError(f"{what} is missing from the stored arrays (truncated checkpoint)")
     array = np.asarray(arrays[entry["key"]])
     if array.shape != shape or array.dtype != dtype:
-        raise CheckpointError(
+        raise CorruptCheckpointError(
             f"{what} is stored as {array.dtype}{list(array.shape)}, manifest says {dtype}{list(shape)}"
         )
     if _array_entry(array)["crc32"] != entry["crc32"]:
-        raise CheckpointError(f"{what} fails its checksum: the checkpoint is corrupt")
+        raise CorruptCheckpointError(f"{what} fails its checksum: the checkpoint is corrupt")
     return array
 
 
@@ -261,6 +296,11 @@ def _check_template(entries: list[Mapping[str, Any]], template_leaves: list, whe
                 f"{where}: leaf {jax.tree_util.keystr(path)} is {entry['dtype']}{entry['shape']} "
                 f"in the checkpoint but {dtype}{list(shape)} in the template (another config?)"
             )
+
+
+def _first_line(error: Exception) -> str:
+    """An error's message cut to its first line (orbax/tensorstore errors span many)."""
+    return str(error).strip().splitlines()[0][:300] if str(error).strip() else type(error).__name__
 
 
 def _dtype(name: Any) -> np.dtype:

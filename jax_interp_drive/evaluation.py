@@ -52,7 +52,7 @@ class Episode:
 
     ret: float
     discounted_return: float
-    length: int
+    length: int                                    # policy steps (frames recorded)
     collision: bool
     route_completed: bool
     route_progress: float
@@ -151,7 +151,7 @@ def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
         "return": float(np.mean([ep.ret for ep in episodes])),
         "return_std": float(np.std([ep.ret for ep in episodes])),
         "discounted_return": float(np.mean([ep.discounted_return for ep in episodes])),
-        "episode_length": float(np.mean([ep.length for ep in episodes])),
+        "length_ticks": float(np.mean([ep.ticks for ep in episodes])),
         "route_completion_rate": float(np.mean([ep.route_completed for ep in episodes])),
         "route_progress": float(np.mean([ep.route_progress for ep in episodes])),
         "collision_rate": float(np.mean([ep.collision for ep in episodes])),
@@ -165,7 +165,6 @@ def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
     summary.update({   # diagnostics: how episodes end, how the policy steers
         "out_of_lane_rate": float(np.mean([ep.out_of_lane for ep in episodes])),
         "final_lateral_offset_abs": float(np.mean([abs(ep.lateral_offsets[-1]) for ep in episodes])),
-        "length_ticks": float(np.mean([ep.ticks for ep in episodes])),
         "steer_abs_mean": float(np.mean(np.abs(np.concatenate([ep.steering for ep in episodes])))),
         "steer_change_abs_mean": float(np.mean(np.concatenate(
             [np.abs(np.diff(ep.steering, prepend=0.0)) for ep in episodes]))),
@@ -229,8 +228,10 @@ def open_loop_prediction(algo, state, episode: Episode, start: int, horizon: int
 
 
 def write_figures(out_dir, algo, state, episodes: list[Episode], cfg,
-                  key: jax.Array) -> list[str]:
-    """Writes the figures of an evaluation for people to look at.
+                  key: jax.Array, step: int | None = None, dt: float = 0.1) -> list[str]:
+    """Writes the figures of an evaluation for people to look at, labelled (rows true / decoded,
+    columns camera / lidar / mask or ticks, the training `step` and each frame's tick and time,
+    `dt` seconds per tick).
 
     From the first recorded episode (kept only for algorithms with a decoder):
     - `frames.png`: sampled frames, true row above decoded row (camera | lidar | mask);
@@ -243,12 +244,22 @@ def write_figures(out_dir, algo, state, episodes: list[Episode], cfg,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
+    title = "evaluation" if step is None else f"step {step}"
+    repeat = cfg.get("action_repeat", 1)
+
+    def times(frames):                  # labels of frames (policy steps) by tick and time
+        return [f"tick {i * repeat} ({i * repeat * dt:.1f} s)" for i in frames]
+
     # The images the model reconstructs (e.g. no mask for the sensors-only variant), in panel order.
     names = [name for name in viz.SENSOR_NAMES if any(name in ep.decoded_frames for ep in episodes)]
     for i, ep in enumerate(episodes):
         if ep.collision and ep.decoded_frames:
             true_seq, decoded_seq = _stacked(ep)
-            strip = viz.failure_strip(true_seq, decoded_seq, cfg.failure_frames, names)
+            kept = len(next(iter(true_seq.values())))          # the episode's last frames
+            strip = viz.failure_strip(
+                true_seq, decoded_seq, cfg.failure_frames, names,
+                title=f"{title}: last frames before the collision of episode {i}",
+                times=times(range(ep.length - kept, ep.length)))
             written.append(viz.save_png(out / f"collision_{i}.png", strip))
     recorded = [ep for ep in episodes if ep.latents]
     if recorded:
@@ -258,14 +269,19 @@ def write_figures(out_dir, algo, state, episodes: list[Episode], cfg,
             ep.length, size=min(cfg.grid_frames, ep.length), replace=False))
         written.append(viz.save_png(out / "frames.png", viz.frame_grid(
             {n: f[picks] for n, f in true_seq.items()},
-            {n: f[picks] for n, f in decoded_seq.items()}, names)))
-        written.append(viz.write_mp4(out / "episode.mp4", viz.side_by_side(true_seq, decoded_seq, names),
-                                     fps=cfg.video_fps))
+            {n: f[picks] for n, f in decoded_seq.items()}, names,
+            title=f"{title}: evaluation frames, true above decoded", times=times(picks))))
+        written.append(viz.write_mp4(out / "episode.mp4", viz.side_by_side(
+            true_seq, decoded_seq, names, title=title, times=times(range(ep.length))),
+            fps=cfg.video_fps))
         if ep.length > 1:
             start = max(0, min(ep.length // 2, ep.length - 1 - cfg.prediction_horizon))
             actual, predicted = open_loop_prediction(algo, state, ep, start, cfg.prediction_horizon, key)
+            horizon = len(next(iter(actual.values())))
             written.append(viz.save_png(out / "prediction.png", viz.prediction_strip(
-                *_enlarged(actual, predicted), names)))
+                *_enlarged(actual, predicted), names,
+                title=f"{title}: open-loop prior prediction from {times([start])[0]}",
+                times=times(range(start + 1, start + 1 + horizon)))))
     return [str(p) for p in written]
 
 

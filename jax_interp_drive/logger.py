@@ -5,6 +5,11 @@
 integers, other numbers are floats; non-finite values are written as the strings ``"nan"``,
 ``"inf"`` and ``"-inf"`` (standard JSON has no NaN; a null would hide which one it was) and
 :func:`read_metrics` turns them back into floats. TensorBoard receives the same scalars.
+
+A resumed run opens the logger with ``resume_step``, the step of the checkpoint it continues from:
+lines of later steps (written after that checkpoint by the interrupted process) and a torn last
+line are dropped from ``metrics.jsonl``, and TensorBoard is told to purge its events from
+``resume_step + 1`` on, so the steps written again appear once.
 """
 
 from __future__ import annotations
@@ -65,11 +70,15 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
 class MetricsLogger:
     """Appends scalar metrics to ``run_dir/metrics.jsonl`` and TensorBoard event files in ``run_dir``."""
 
-    def __init__(self, run_dir: str | Path):
+    def __init__(self, run_dir: str | Path, resume_step: int | None = None):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self._file = (self.run_dir / METRICS_FILE).open("a")
-        self._writer = SummaryWriter(logdir=str(self.run_dir))
+        path = self.run_dir / METRICS_FILE
+        if resume_step is not None and path.exists():
+            _truncate_after(path, resume_step)
+        self._file = path.open("a")
+        self._writer = SummaryWriter(logdir=str(self.run_dir),
+                                     purge_step=None if resume_step is None else resume_step + 1)
         self._closed = False
 
     def write(self, step: int, metrics: Mapping[str, Any], prefix: str = "") -> None:
@@ -110,6 +119,21 @@ class MetricsLogger:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
+
+
+def _truncate_after(path: Path, step: int) -> None:
+    """Keeps the lines of ``path`` with a step <= ``step`` (and drops unparsable ones), atomically."""
+    kept = []
+    for line in path.read_text().splitlines(keepends=True):
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:      # torn by a kill mid-write
+            continue
+        if isinstance(record, dict) and record.get("step", step + 1) <= step and line.endswith("\n"):
+            kept.append(line)
+    partial = path.with_name(path.name + ".tmp")
+    partial.write_text("".join(kept))
+    partial.replace(path)
 
 
 class Progress:

@@ -13,6 +13,14 @@ over a device mesh, `train.sharding`). Collection follows `train.actors.backend`
            pushing a policy copy to the actors every `param_sync_every` train steps. Resume
            restores agent, replay and counters; actors restart with new episodes (not exact).
 Each stored step records `policy_version`: the number of train steps done by the acting policy.
+
+Stopping: SIGINT and SIGTERM request a stop that `run` honours at its next safe point (between
+loop iterations, never while a donated train step is in flight): it checkpoints, prints the resume
+command and raises `Interrupted` (exit code 128 + signal). A second signal exits at once.
+Every train step's metrics and the new state are checked for non-finite values before that state
+acts, is pushed to actors, evaluated or checkpointed; a diverged state is never saved.
+Resuming honours the config fields in `RESUMABLE` (e.g. a larger `train.total_steps` extends a
+run) and refuses any other change by name.
 """
 
 from __future__ import annotations
@@ -20,11 +28,15 @@ from __future__ import annotations
 import contextlib
 import json
 import pickle
+import signal
+import sys
+import threading
 import time
 from collections import defaultdict
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
@@ -37,6 +49,27 @@ from jax_interp_drive.replay import SequenceReplay
 CONFIG_FILE = "config.json"
 WAIT_S = 0.2                  # actor mode: longest wait for a message between fault checks
 TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_explicit")
+# Config fields (and groups) a resumed run may change; any other change is refused by name: the
+# environment (restored mid-episode), agent, replay, seed and action repeat shape the saved state.
+RESUMABLE = ("train.total_steps", "train.log_every", "train.checkpoint_every", "train.log_dir",
+             "train.name", "train.transfer_guard", "train.random_steps", "train.learning_starts",
+             "train.train_every", "train.actors", "train.sharding", "eval")
+NOT_RESUMABLE = ("train.actors.num_actors", "train.sharding.num_processes",
+                 "train.sharding.process_id")          # one replay shard per actor / per host
+POSITIVE_INTS = ("train.total_steps", "train.action_repeat", "train.train_every", "train.log_every",
+                 "train.checkpoint_every", "eval.every", "eval.episodes", "eval.action_repeat")
+
+
+class Interrupted(KeyboardInterrupt):
+    """`Trainer.run` stopped on a signal after writing a checkpoint; `exit_code` = 128 + signal."""
+
+    def __init__(self, signum: int, message: str):
+        super().__init__(message)
+        self.signum, self.exit_code = signum, 128 + signum
+
+
+class _StopRequested(Exception):
+    """Raised at a safe point of the loop once a stop signal arrived."""
 
 
 def algorithm(name: str):
@@ -51,6 +84,65 @@ def algorithm(name: str):
         raise ValueError(f"unknown agent '{name}' (known: latent_sac, sac_state, "
                          f"{', '.join(baselines.ALGORITHMS)})")
     return baselines.ALGORITHMS[name]
+
+
+def validate_config(config: ml_collections.ConfigDict) -> None:
+    """Cheap checks of a whole experiment config, before anything is built or written; raises
+    ValueError naming the field (the environment's own checks included)."""
+    algorithm(config.agent)
+    if config.agent not in config:
+        raise ValueError(f"config has no group '{config.agent}' for agent '{config.agent}'")
+    for field in POSITIVE_INTS:
+        group, name = field.split(".")
+        value = config[group][name]
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{field} must be a positive int, got {value!r}")
+    actors.validate_config(merge_config(actors.default_config(), config.train.get("actors"),
+                                        "train.actors"))
+    level = config.train.get("transfer_guard", "disallow")
+    if level not in TRANSFER_GUARD_LEVELS:
+        raise ValueError(f"train.transfer_guard must be one of {TRANSFER_GUARD_LEVELS}, got '{level}'")
+    envs.validate_config(config.env)
+
+
+def has_checkpoint(run_dir: str | Path) -> bool:
+    """Whether `run_dir/checkpoints` holds a complete checkpoint (without opening it)."""
+    directory = Path(run_dir) / "checkpoints"
+    return directory.is_dir() and any(p.name.isdigit() and p.is_dir() for p in directory.iterdir())
+
+
+def config_changes(saved: ml_collections.ConfigDict, config: ml_collections.ConfigDict
+                   ) -> dict[str, tuple]:
+    """`{dotted field: (saved value, new value)}` for every leaf both have that differs (a field
+    added to the code since the run was saved keeps its default's behaviour)."""
+    old, new = (_flatten(json.loads(c.to_json_best_effort(sort_keys=True))) for c in (saved, config))
+    return {k: (old[k], new[k]) for k in sorted(old.keys() & new.keys()) if old[k] != new[k]}
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def _resumable(field: str) -> bool:
+    def under(names):
+        return any(field == name or field.startswith(name + ".") for name in names)
+    return under(RESUMABLE) and not under(NOT_RESUMABLE)
+
+
+@jax.jit
+def _finite_parts(state) -> dict[str, jax.Array]:
+    """One bool per top-level field of `state` (e.g. '.actor_params'): all its float leaves finite."""
+    parts: dict[str, list] = defaultdict(list)
+    for path, leaf in jax.tree_util.tree_flatten_with_path(state)[0]:
+        if jnp.issubdtype(leaf.dtype, jnp.inexact):
+            parts[jax.tree_util.keystr(path[:1])].append(jnp.all(jnp.isfinite(leaf)))
+    return {name: jnp.all(jnp.stack(flags)) for name, flags in parts.items()}
 
 
 def save_config(config: ml_collections.ConfigDict, run_dir: Path) -> None:
@@ -80,22 +172,20 @@ class Trainer:
 
     def __init__(self, config: ml_collections.ConfigDict, run_dir: Path | None = None,
                  resume: bool = False):
+        validate_config(config)               # before any directory or expensive object exists
+        if run_dir is not None and not resume and has_checkpoint(run_dir):
+            raise ValueError(f"{run_dir} already holds a run with checkpoints: continue it with "
+                             f"--resume {run_dir}, or pick another --run_dir")
         self.algo = algorithm(config.agent)
-        if config.agent not in config:
-            raise ValueError(f"config has no group '{config.agent}' for agent '{config.agent}'")
         self.agent_config = config[config.agent]
         self.config = config
         self.actors_config = merge_config(actors.default_config(), config.train.get("actors"),
                                           "train.actors")
-        actors.validate_config(self.actors_config)
         self.inline = self.actors_config.backend == "inline"
         self.inputs = tuple(self.agent_config.inputs)     # the observations the policy reads
         if "state" in self.inputs:      # an oracle (sac_state): the env adds its privileged vector
             config.env.observe_state = True
         self.transfer_guard = config.train.get("transfer_guard", "disallow")  # absent in old runs
-        if self.transfer_guard not in TRANSFER_GUARD_LEVELS:
-            raise ValueError(f"train.transfer_guard must be one of {TRANSFER_GUARD_LEVELS}, "
-                             f"got '{self.transfer_guard}'")
         # First, before any computation: it may join a multi-host job (jax.distributed).
         self.learner = sharding.make_learner(self.algo.train_step, config.train.get("sharding"))
         self.run_dir = Path(run_dir) if run_dir else make_run_dir(config.train.log_dir,
@@ -103,6 +193,8 @@ class Trainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if not resume:
             save_config(config, self.run_dir)
+        # The step whose later metric lines a resumed (or restarted) run drops: see logger.py.
+        self.resumed_step = 0 if (self.run_dir / "metrics.jsonl").exists() else None
         # Actors own their environments; inline, the loop steps its own.
         self.env = (envs.make_env(config.env, action_repeat=config.train.action_repeat)
                     if self.inline else None)
@@ -142,11 +234,19 @@ class Trainer:
         self.pool: actors.ActorPool | None = None               # actor mode, while run() runs
         self.actor_events: list[str] = []                       # actor deaths and hangs seen
         self.policy_lag = 0                                     # updates - version of the last step
+        self.stop_signal: int | None = None                     # set by SIGINT / SIGTERM in run()
+        self._pending = None                 # (step, device metrics, device finite flags) unchecked
+        self._rate_start = (time.perf_counter(), 0)            # (time, step) steps/s counts from
 
         self.checkpointer = Checkpointer(self.run_dir / "checkpoints")
         if resume:
-            self._restore()
-        self.logger = MetricsLogger(self.run_dir)
+            try:
+                self._restore()
+            except BaseException:
+                self.close()         # Orbax's threads would print pages at interpreter exit
+                raise
+            self.resumed_step = self.step
+        self.logger: MetricsLogger | None = None                # opened by the first line logged
 
     # ----------------------------------------------------------------------------------- state
     def _checkpoint_trees(self):
@@ -179,11 +279,22 @@ class Trainer:
     def _restore(self) -> None:
         step, trees, host = self.checkpointer.restore(self._checkpoint_trees())
         saved = ml_collections.ConfigDict(_lists_to_tuples(json.loads(str(host["config"]))))
-        name = self.config.agent
-        if saved.agent != name or saved[name].to_dict() != self.agent_config.to_dict():
-            raise ValueError(f"checkpoint in {self.run_dir} was written for another agent config "
-                             f"({saved.agent}); resume with the run's own config "
-                             f"({self.run_dir / CONFIG_FILE})")
+        changes = config_changes(saved, self.config)
+        refused = [field for field in changes if not _resumable(field)]
+        if refused:
+            old, new = changes[refused[0]]
+            raise ValueError(
+                f"cannot resume {self.run_dir} with {refused[0]} changed ({old!r} in its checkpoint, "
+                f"{new!r} now)" + (f" nor {', '.join(refused[1:])}" if refused[1:] else "") +
+                f": the checkpoint was written for another config; only {', '.join(RESUMABLE)} "
+                f"may change on resume")
+        if self.config.train.total_steps < step:
+            raise ValueError(f"train.total_steps={self.config.train.total_steps} is below the "
+                             f"checkpoint's step {step} in {self.run_dir}")
+        if changes:
+            save_config(self.config, self.run_dir)
+            print("resume with " + ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changes.items()),
+                  flush=True)
         counters = json.loads(str(host["counters"]))
         if counters["backend"] != self.actors_config.backend and "inline" in (
                 counters["backend"], self.actors_config.backend):
@@ -250,12 +361,13 @@ class Trainer:
             return None
         self.episodes += 1
         self.obs = None
-        return actors.episode_summary(self.episode_return, self.episode_length, info)
+        return actors.episode_summary(self.episode_return, self.env.unwrapped.ticks, info)
 
     def _receive_step(self) -> dict[str, float] | None:
         """Actor mode: stores actor messages until one environment step arrived (restarting dead
         or hung actors meanwhile); returns episode stats when that step ended an episode."""
         while True:
+            self._check_stop()                   # a safe point: nothing in flight while waiting
             with self._timed("wait"):
                 message = self.pool.get(timeout=WAIT_S)
                 self.actor_events += self.pool.check()
@@ -280,7 +392,8 @@ class Trainer:
 
     # ------------------------------------------------------------------------------- training
     def train_iteration(self):
-        """One jitted train step on a fresh replay batch; returns the (device) metrics."""
+        """One jitted train step on a fresh replay batch; returns the (device) metrics. The new
+        state is unchecked: `run` checks it (`_check_pending`) before using it."""
         batch_size = self.agent_config.get("sac_batch", self.agent_config.get("batch_size"))
         with self._timed("sample"):
             batch = self.replay.sample(self.learner.local_batch_size(batch_size))
@@ -320,9 +433,36 @@ class Trainer:
                 if not metrics["loss/finite"]:
                     raise FloatingPointError(f"non-finite model loss at pre-training step "
                                              f"{self.pretrain_updates}: {metrics}")
-                self.logger.write(self.pretrain_updates, metrics, prefix="pretrain/")
+                self._log(self.pretrain_updates, metrics, prefix="pretrain/")
                 print(f"model pre-training {self.pretrain_updates}/{total}: "
                       f"elbo={metrics['model/elbo']:.1f}", flush=True)
+
+    def _train(self) -> None:
+        """A train step whose metrics and state finiteness are checked before the state is used:
+        at once inline (it acts next), else before the next policy push, evaluation or checkpoint
+        (or after the next step is dispatched, overlapping the fetch with it)."""
+        metrics = self.train_iteration()
+        with self._timed("train"), self._transfer_guard():
+            finite = _finite_parts(self.state)
+        previous, self._pending = self._pending, (self.step, metrics, finite)
+        if previous is not None:
+            self._check_pending(previous)
+        if self.inline or self.updates % self.actors_config.param_sync_every == 0:
+            self._check_pending()
+        if self.pool is not None and self.updates % self.actors_config.param_sync_every == 0:
+            self._sync_policy()
+
+    def _check_pending(self, pending=None) -> None:
+        """Fetches, checks and logs a train step's metrics (default: the latest unchecked one)."""
+        if pending is None:
+            pending, self._pending = self._pending, None
+            if pending is None:
+                return
+        step, metrics, finite = pending
+        with self._timed("train"):              # waits for that step's computation
+            metrics, finite = jax.device_get((metrics, finite))
+        with self._timed("log"):
+            self._check_and_log(step, metrics, finite)
 
     def evaluate(self) -> dict[str, float]:
         """Evaluation episodes (no action repeat) with the figures written under eval/<step>/."""
@@ -335,74 +475,122 @@ class Trainer:
             deterministic=cfg.deterministic, gamma=self.agent_config.gamma,
             record_episodes=cfg.record_episodes, keep_last=cfg.failure_frames)
         out = self.run_dir / "eval" / f"{self.step:08d}"
-        evaluation.write_figures(out, self.algo, self.state, episodes, cfg, figure_key)
+        evaluation.write_figures(out, self.algo, self.state, episodes, cfg, figure_key,
+                                 step=self.step, dt=self.config.env.dt)
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
-        self.logger.write(self.step, summary, prefix="eval/")
+        self._log(self.step, summary, prefix="eval/")
         self.latest["eval_return"] = summary["return"]
         return summary
 
     def run(self) -> dict[str, float]:
-        """Trains until `train.total_steps`; checkpoints on the way, at the end and on Ctrl-C.
+        """Trains until `train.total_steps`; checkpoints on the way and at the end.
 
-        A non-finite loss stops the run with FloatingPointError and writes no checkpoint, so the
-        last good one stays the latest. In actor mode the actors are started here and stopped
-        (every thread, process or Ray actor) before it returns or raises; steps they sent beyond
-        `total_steps` are not stored.
+        SIGINT / SIGTERM: checkpoint at the next safe point, print the resume command, raise
+        `Interrupted`. A non-finite metric or state stops the run with FloatingPointError naming
+        the step and the terms, before that state is used or saved, so the latest checkpoint
+        stays finite. A resumed run that had already finished returns its final evaluation.
+        In actor mode the actors are started here and stopped (every thread, process or Ray
+        actor) before it returns or raises; steps they sent beyond `total_steps` are not stored.
         """
         cfg = self.config.train
+        final = self.run_dir / "final_eval.json"
+        if self.step >= cfg.total_steps and final.exists():
+            print(f"{self.run_dir} already finished at step {self.step} (train.total_steps="
+                  f"{cfg.total_steps}); extend it with --config.train.total_steps=N", flush=True)
+            return json.loads(final.read_text())
         progress = Progress(cfg.total_steps, initial=self.step)
-        pending = None                       # the previous iteration's metrics (fetched late)
-        start_time, start_step = time.perf_counter(), self.step
-        summary = {}
+        self._rate_start = (time.perf_counter(), self.step)
+        done = self.run_dir / "eval" / f"{self.step:08d}" / "summary.json"   # before a resume
+        summary = json.loads(done.read_text()) if self.step and done.exists() else {}
         try:
-            if not self.inline:
-                self.pool = actors.make_pool(self.config, self.actors_config,
-                                             actors.policy_snapshot(self.state), self.updates,
-                                             self.step)
-                self.pool.start()
-            while self.step < cfg.total_steps:
-                episode = self.collect_step() if self.inline else self._receive_step()
-                with self._timed("log"):
-                    if episode is not None:
-                        self.logger.write(self.step, episode, prefix="train_episode/")
-                        self.latest["train_return"] = round(episode["return"], 2)
-                if (self.step >= cfg.learning_starts and self.step % cfg.train_every == 0
-                        and self.replay.can_sample()):
-                    self.pretrain_model()
-                    metrics = self.train_iteration()
-                    if self.pool is not None and self.updates % self.actors_config.param_sync_every == 0:
-                        self._sync_policy()
-                    if pending is not None:
-                        with self._timed("train"):      # waits for that step's computation
-                            pending = jax.device_get(pending)
-                        with self._timed("log"):
-                            self._check_and_log(pending, start_time, start_step)
-                    pending = metrics
-                if self.step % self.config.eval.every == 0:
+            with self._stop_requests():
+                if not self.inline:
+                    self.pool = actors.make_pool(self.config, self.actors_config,
+                                                 actors.policy_snapshot(self.state), self.updates,
+                                                 self.step)
+                    self.pool.start()
+                while self.step < cfg.total_steps:
+                    self._check_stop()
+                    episode = self.collect_step() if self.inline else self._receive_step()
+                    with self._timed("log"):
+                        if episode is not None:
+                            self._log(self.step, episode, prefix="train_episode/")
+                            self.latest["train_return"] = round(episode["return"], 2)
+                    if (self.step >= cfg.learning_starts and self.step % cfg.train_every == 0
+                            and self.replay.can_sample()):
+                        self.pretrain_model()
+                        self._train()
+                    if self.step % self.config.eval.every == 0:
+                        self._check_pending()
+                        with self._timed("evaluate"):
+                            summary = self.evaluate()
+                    if self.step % cfg.checkpoint_every == 0:
+                        self._check_pending()
+                        self.save()
+                    with self._timed("log"):
+                        progress.update(1, **self.latest)
+                self._check_pending()
+                if not summary or self.step % self.config.eval.every != 0:
                     with self._timed("evaluate"):
                         summary = self.evaluate()
-                if self.step % cfg.checkpoint_every == 0:
-                    self.save()
-                with self._timed("log"):
-                    progress.update(1, **self.latest)
-            if pending is not None:
-                self._check_and_log(jax.device_get(pending), start_time, start_step, force=True)
-            if not summary or self.step % self.config.eval.every != 0:
-                with self._timed("evaluate"):
-                    summary = self.evaluate()
-        except KeyboardInterrupt:
+                self.save()
+        except _StopRequested:
             self._close_pool()
+            self._check_pending()
             self.save()
-            print(f"\ninterrupted at step {self.step}: checkpoint written; continue with "
-                  f"python -m experiments.run --resume {self.run_dir}")
-            raise
+            name = signal.Signals(self.stop_signal).name
+            message = (f"{name} at step {self.step}: checkpoint written; continue with "
+                       f"python -m experiments.run --resume {self.run_dir}")
+            print("\n" + message, flush=True)
+            raise Interrupted(self.stop_signal, message) from None
         finally:
             self._close_pool()
             progress.close()
-            self.logger.close()
-        self.save()
-        (self.run_dir / "final_eval.json").write_text(json.dumps(summary, indent=2))
+            self._close_logger()
+        final.write_text(json.dumps(summary, indent=2))
         return summary
+
+    def _check_stop(self) -> None:
+        if self.stop_signal is not None:
+            raise _StopRequested
+
+    @contextlib.contextmanager
+    def _stop_requests(self):
+        """While the loop runs, SIGINT and SIGTERM request a stop (honoured by `_check_stop`); a
+        second signal exits at once (SystemExit 128 + signal, no checkpoint). Main thread only."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def request(signum, frame):
+            if self.stop_signal is not None:
+                raise SystemExit(128 + signum)
+            self.stop_signal = signum
+            print(f"\n{signal.Signals(signum).name}: stopping at the next safe point to write a "
+                  f"checkpoint (send it again to exit at once, losing the steps since step "
+                  f"{self.checkpointer.latest_step() or 0})", file=sys.stderr, flush=True)
+
+        previous = {signum: signal.signal(signum, request) for signum in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+
+    def _log(self, step: int, metrics: dict, prefix: str) -> None:
+        if self.logger is None:       # a resumed run first drops lines written after its checkpoint
+            self.logger = MetricsLogger(self.run_dir, resume_step=self.resumed_step)
+            self.resumed_step = None
+        self.logger.write(step, metrics, prefix=prefix)
+
+    def _close_logger(self) -> None:
+        if self.logger is not None:
+            self.logger.close()
+            self.logger = None
+
+    def close(self) -> None:
+        """Releases the checkpoint manager (and its threads); the trainer saves no more."""
+        self.checkpointer.close()
 
     def _close_pool(self) -> None:
         if self.pool is not None:
@@ -424,17 +612,22 @@ class Trainer:
         finally:
             self.timings[phase] += time.perf_counter() - start
 
-    def _check_and_log(self, metrics: dict, start_time: float, start_step: int,
-                       force: bool = False) -> None:
-        """Stops on a non-finite metric; writes one line every `train.log_every` steps."""
+    def _check_and_log(self, step: int, metrics: dict, finite_state: dict | None = None) -> None:
+        """Stops on a non-finite metric or state part; writes one line every `train.log_every` steps."""
         metrics = {k: float(v) for k, v in metrics.items()}
         bad = sorted(k for k, v in metrics.items() if not np.isfinite(v))
+        bad += [f"state{name}" for name, ok in sorted((finite_state or {}).items()) if not ok]
         if bad:
-            raise FloatingPointError(f"non-finite training metrics at step {self.step}: {bad}")
-        if force or self.step % self.config.train.log_every < self.config.train.train_every:
+            latest = self.checkpointer.latest_step()
+            raise FloatingPointError(
+                f"training diverged at step {step} (train step {self.updates}): non-finite "
+                f"{', '.join(bad)}; this state was not used or saved"
+                + (f", the latest checkpoint (step {latest}) is finite" if latest is not None else ""))
+        if step % self.config.train.log_every < self.config.train.train_every:
+            start_time, start_step = self._rate_start
             elapsed = time.perf_counter() - start_time
-            metrics["steps_per_second"] = (self.step - start_step) / max(elapsed, 1e-9)
+            metrics["steps_per_second"] = (step - start_step) / max(elapsed, 1e-9)
             if self.pool is not None:
                 metrics["actor_restarts"] = float(self.pool.restarts)
                 metrics["actor_policy_lag"] = float(self.policy_lag)   # train steps behind
-            self.logger.write(self.step, metrics, prefix="train/")
+            self._log(step, metrics, prefix="train/")

@@ -4,6 +4,11 @@ Host-side numpy/imageio/matplotlib only (no jax). Frame inputs are dicts ``name 
 arrays, either uint8 or float in [0, 1] (decoder outputs; values outside are clipped for display,
 NaN raises). All panels of one picture share ``(H, W)``. Panels are separated by ``pad`` pixels and
 groups of panels by ``GROUP_GAP_FACTOR * pad`` pixels, both of colour ``BACKGROUND`` (white).
+
+Given a ``title`` (and ``times``, one label per frame), the pictures are labelled for people:
+white margins with black text (OpenCV) name each row (true / decoded / predicted), each column
+(camera / lidar / mask, or the time of the frame) and the whole picture (e.g. the training step);
+the panels themselves are left untouched. Without a title the layout is the bare one documented.
 """
 
 from __future__ import annotations
@@ -11,14 +16,18 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import cv2
 import imageio.v2 as imageio
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 SENSOR_NAMES = ("camera", "lidar", "birdeye")
+DISPLAY_NAMES = {"birdeye": "mask"}      # column labels: the bird-eye image is the semantic mask
 BACKGROUND = 255
 GROUP_GAP_FACTOR = 3
+LABEL_BAND = 14          # [px] height of a text band
+LABEL_SCALE = 0.38       # cv2.FONT_HERSHEY_SIMPLEX scale (about 8 px tall)
 
 
 def frame_grid(
@@ -27,11 +36,15 @@ def frame_grid(
     names: Sequence[str] = SENSOR_NAMES,
     blocks_per_row: int = 4,
     pad: int = 2,
+    title: str | None = None,
+    times: Sequence[str] | None = None,
 ) -> np.ndarray:
     """The paper's figure: per sampled frame a block with the true row above the decoded row.
 
     Each block is ``2 x len(names)`` panels (left to right in ``names`` order); blocks are laid
-    out ``blocks_per_row`` to a row, frame 0 at the top left.
+    out ``blocks_per_row`` to a row, frame 0 at the top left. With ``title``, each block is
+    labelled (rows true / decoded, columns by name, ``times[i]`` above it) and the title heads the
+    picture; the bare layout's shape is:
 
     Returns:
       uint8 ``(rows*(2H+pad) + (rows-1)*gap, cols*(K*W+(K-1)*pad) + (cols-1)*gap, 3)`` with
@@ -42,15 +55,20 @@ def frame_grid(
     if blocks_per_row < 1:
         raise ValueError(f"blocks_per_row must be positive, got {blocks_per_row}")
     num_frames = true[0].shape[0]
-    blocks = [  # (2H+pad, K*W+(K-1)*pad, 3) each
+    times = _frame_labels(times, num_frames)
+    blocks = [  # (2H+pad, K*W+(K-1)*pad, 3) each, bare
         _tile([[frames[i] for frames in true], [frames[i] for frames in decoded]], pad)
         for i in range(num_frames)
     ]
+    if title is not None:
+        blocks = [_labelled(block, pad, ["true", "decoded"], _display(names), times[i])
+                  for i, block in enumerate(blocks)]
     columns = min(num_frames, blocks_per_row)
     blank = np.full_like(blocks[0], BACKGROUND)
     blocks += [blank] * (-num_frames % columns)
     rows = [blocks[start : start + columns] for start in range(0, len(blocks), columns)]
-    return _tile(rows, GROUP_GAP_FACTOR * pad)
+    grid = _tile(rows, GROUP_GAP_FACTOR * pad)
+    return grid if title is None else _titled(grid, title)
 
 
 def side_by_side(
@@ -58,18 +76,29 @@ def side_by_side(
     decoded_frames: Mapping[str, np.ndarray],
     names: Sequence[str] = SENSOR_NAMES,
     pad: int = 2,
+    title: str | None = None,
+    times: Sequence[str] | None = None,
 ) -> np.ndarray:
     """Video frames: true panels (``names`` order) on the left, decoded panels on the right.
+
+    With ``title``, each group is headed "true" / "decoded" and its columns by name, and each
+    frame by ``f"{title} | {times[i]}"``. Bare:
 
     Returns:
       uint8 ``(N, H, 2*(K*W + (K-1)*pad) + gap, 3)``, ``gap = GROUP_GAP_FACTOR * pad``.
     """
     true, decoded = _paired_frames(true_frames, decoded_frames, names)
+    times = _frame_labels(times, true[0].shape[0])
     frames_out = []
     for i in range(true[0].shape[0]):
         # true and decoded groups, each (H, K*W + (K-1)*pad, 3)
         groups = [_tile([[frames[i] for frames in group]], pad) for group in (true, decoded)]
-        frames_out.append(_tile([groups], GROUP_GAP_FACTOR * pad))
+        if title is None:
+            frames_out.append(_tile([groups], GROUP_GAP_FACTOR * pad))
+            continue
+        groups = [_labelled(group, pad, None, _display(names), label)
+                  for group, label in zip(groups, ("true", "decoded"), strict=True)]
+        frames_out.append(_titled(_tile([groups], GROUP_GAP_FACTOR * pad), f"{title} | {times[i]}"))
     return np.stack(frames_out)
 
 
@@ -78,18 +107,28 @@ def prediction_strip(
     predicted_seq: Mapping[str, np.ndarray],
     names: Sequence[str] = SENSOR_NAMES,
     pad: int = 2,
+    title: str | None = None,
+    times: Sequence[str] | None = None,
+    bottom_label: str = "predicted",
 ) -> np.ndarray:
     """Open-loop imagination beside reality: time runs left to right.
 
     For each name (top to bottom) a pair of rows: what happened, then the decoded prior
-    prediction for the same steps.
+    prediction for the same steps. With ``title``, rows are labelled "<name> true" /
+    "<name> <bottom_label>", columns by ``times`` and the picture by the title. Bare:
 
     Returns:
       uint8 ``(K*(2H+pad) + (K-1)*gap, T*W + (T-1)*pad, 3)``.
     """
     actual, predicted = _paired_frames(actual_seq, predicted_seq, names)
     pairs = [_tile([list(top), list(bottom)], pad) for top, bottom in zip(actual, predicted, strict=True)]
-    return _tile([[pair] for pair in pairs], GROUP_GAP_FACTOR * pad)
+    if title is None:
+        return _tile([[pair] for pair in pairs], GROUP_GAP_FACTOR * pad)
+    times = _frame_labels(times, actual[0].shape[0])
+    rows = [[f"{name} true", f"{name} {bottom_label}"] for name in _display(names)]
+    width = max(_text_width(label) for labels in rows for label in labels) + 6
+    pairs = [_labelled(pair, pad, labels, times, None, width) for pair, labels in zip(pairs, rows, strict=True)]
+    return _titled(_tile([[pair] for pair in pairs], GROUP_GAP_FACTOR * pad), title)
 
 
 def failure_strip(
@@ -98,10 +137,13 @@ def failure_strip(
     last_k: int,
     names: Sequence[str] = SENSOR_NAMES,
     pad: int = 2,
+    title: str | None = None,
+    times: Sequence[str] | None = None,
 ) -> np.ndarray:
     """The last ``last_k`` frames before a collision (all if the episode is shorter), true vs decoded.
 
-    Same layout as :func:`prediction_strip`: per name a true row above a decoded row.
+    Same layout as :func:`prediction_strip`: per name a true row above a decoded row; ``times``
+    label every frame of the sequences (the kept last ones are shown).
     """
     if last_k < 1:
         raise ValueError(f"last_k must be positive, got {last_k}")
@@ -110,6 +152,9 @@ def failure_strip(
         {name: np.asarray(decoded_seq[name])[-last_k:] for name in names if name in decoded_seq},
         names,
         pad,
+        title=title,
+        times=None if times is None else list(times)[-last_k:],
+        bottom_label="decoded",
     )
 
 
@@ -240,6 +285,61 @@ def _paired_frames(
                     f"but {names[0]} has {list(shape)}; all must match"
                 )
     return stacks[0], stacks[1]
+
+
+def _display(names: Sequence[str]) -> list[str]:
+    return [DISPLAY_NAMES.get(name, name) for name in names]
+
+
+def _frame_labels(times: Sequence[str] | None, count: int) -> list[str]:
+    """One label per frame: ``times`` as given (checked), else "frame i"."""
+    if times is None:
+        return [f"frame {i}" for i in range(count)]
+    if len(times) != count:
+        raise ValueError(f"times must label each of the {count} frames, got {len(times)} labels")
+    return [str(t) for t in times]
+
+
+def _text_width(text: str) -> int:
+    return cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, LABEL_SCALE, 1)[0][0]
+
+
+def _put_text(band: np.ndarray, text: str, left: int, width: int) -> None:
+    """Black ``text`` into ``band`` (a white (h, w, 3) strip), centred in ``[left, left+width)``,
+    shrunk to fit that width."""
+    scale = LABEL_SCALE * min(1.0, (width - 2) / max(_text_width(text), 1))
+    (text_w, text_h), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    x = left + max((width - text_w) // 2, 0)
+    y = (band.shape[0] + text_h) // 2
+    cv2.putText(band, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
+
+
+def _titled(image: np.ndarray, title: str) -> np.ndarray:
+    """``image`` under a text band holding ``title``."""
+    band = np.full((LABEL_BAND, image.shape[1], 3), BACKGROUND, np.uint8)
+    _put_text(band, title, 0, image.shape[1])
+    return np.concatenate([band, image])
+
+
+def _labelled(body: np.ndarray, pad: int, row_labels: Sequence[str] | None,
+              column_labels: Sequence[str], title: str | None, side_width: int = 0) -> np.ndarray:
+    """A tiled ``body`` of ``len(row_labels or [0])`` rows x ``len(column_labels)`` equal panels
+    (``pad`` apart) with a label band above each column, beside each row (at least
+    ``side_width`` wide) and the title on top."""
+    rows, columns = len(row_labels) if row_labels else 1, len(column_labels)
+    panel_h, panel_w = (body.shape[0] + pad) // rows - pad, (body.shape[1] + pad) // columns - pad
+    header = np.full((LABEL_BAND, body.shape[1], 3), BACKGROUND, np.uint8)
+    for c, label in enumerate(column_labels):
+        _put_text(header, label, c * (panel_w + pad), panel_w)
+    image = np.concatenate([header, body])
+    if row_labels:
+        width = max(side_width, max(_text_width(label) for label in row_labels) + 6)
+        side = np.full((image.shape[0], width, 3), BACKGROUND, np.uint8)
+        for r, label in enumerate(row_labels):
+            top = LABEL_BAND + r * (panel_h + pad) + (panel_h - LABEL_BAND) // 2
+            _put_text(side[max(top, 0):max(top, 0) + LABEL_BAND], label, 0, width)
+        image = np.concatenate([side, image], axis=1)
+    return image if title is None else _titled(image, title)
 
 
 def _tile(rows: list[list[np.ndarray]], pad: int) -> np.ndarray:

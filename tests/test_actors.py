@@ -195,7 +195,8 @@ def test_process_backend_restarts_dead_and_hung_actors_without_losing_steps(tmp_
     assert actor_processes() == []
 
 
-def test_ctrl_c_stops_every_actor_process(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_sigterm_checkpoints_and_stops_every_actor_process(tmp_path, signum):
     trainer = training.Trainer(actor_config(tmp_path, "process", total_steps=100_000))
     seen = {}
 
@@ -203,11 +204,12 @@ def test_ctrl_c_stops_every_actor_process(tmp_path):
         while trainer.step < 3:
             time.sleep(0.02)
         seen["pids"] = list(trainer.pool.pids)
-        os.kill(os.getpid(), signal.SIGINT)     # what Ctrl-C in the terminal delivers
+        os.kill(os.getpid(), signum)            # what Ctrl-C in the terminal / a scheduler delivers
 
     threading.Thread(target=press_ctrl_c, daemon=True).start()
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(training.Interrupted) as stop:
         trainer.run()
+    assert stop.value.exit_code == 128 + signum
     assert len(seen["pids"]) == 2 and trainer.pool is None
     assert trainer.checkpointer.latest_step() == trainer.step >= 3
     assert not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE

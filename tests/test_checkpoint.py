@@ -251,3 +251,39 @@ def test_checksum_mismatch_raises(tmp_path):
         manifest_file.write_text(json.dumps(manifest))
         with pytest.raises(CheckpointError, match=r"host_state\['replay'\]\['big'\] fails its checksum"):
             checkpointer.restore(make_agent(0))
+
+
+def _flip_checksum(directory: Path, step: int) -> None:
+    manifest_file = _step_dir(directory, step) / "manifest" / "metadata"
+    manifest = json.loads(manifest_file.read_text())
+    manifest["agent"][0]["crc32"] ^= 1
+    manifest_file.write_text(json.dumps(manifest))
+
+
+def test_latest_falls_back_to_the_newest_valid_checkpoint(tmp_path, capsys):
+    directory = tmp_path / "checkpoints"
+    with Checkpointer(directory) as checkpointer:
+        for step in (1, 2, 3):
+            checkpointer.save(step, make_agent(step), {"step": step})
+        _flip_checksum(directory, 3)
+        step, agent, host = checkpointer.restore(make_agent(0))
+        assert step == 2 and host == {"step": 2} and int(agent.step) == 2
+        warning = capsys.readouterr().err.strip().splitlines()
+        assert len(warning) == 1 and "skipped corrupt checkpoint step 3" in warning[0]
+        assert "fails its checksum" in warning[0] and "restored step 2" in warning[0]
+        assert checkpointer.all_steps() == [1, 2] and (tmp_path / "checkpoints_corrupt" / "3").is_dir()
+        checkpointer.save(3, make_agent(3), {"step": 3})      # the skipped step can be written again
+        assert checkpointer.restore(make_agent(0))[0] == 3
+        with pytest.raises(CheckpointError, match="mismatch|another tree structure"):
+            checkpointer.restore({"other": jnp.zeros(2)})   # a template mismatch is never skipped
+        assert checkpointer.all_steps() == [1, 2, 3]
+
+
+def test_no_valid_checkpoint_raises_and_moves_nothing(tmp_path):
+    with Checkpointer(tmp_path) as checkpointer:
+        for step in (1, 2):
+            checkpointer.save(step, make_agent(step), {})
+            _flip_checksum(tmp_path, step)
+        with pytest.raises(CheckpointError, match=r"no valid checkpoint .*\[1, 2\].*step 2 .*checksum"):
+            checkpointer.restore(make_agent(0))
+        assert checkpointer.all_steps() == [1, 2]

@@ -156,3 +156,25 @@ def test_make_run_dir_unique(tmp_path):
     for bad in ("", "a/b", ".."):
         with pytest.raises(ValueError, match="plain directory name"):
             make_run_dir(tmp_path, bad)
+
+
+def test_resumed_logger_drops_lines_after_the_checkpoint_and_a_torn_line(tmp_path):
+    with MetricsLogger(tmp_path) as logger:
+        for step in (10, 20, 30):
+            logger.write(step, {"loss": float(step)}, prefix="train")
+    with (tmp_path / "metrics.jsonl").open("a") as file:
+        file.write('{"step": 40, "train/lo')                 # killed mid-write
+    with MetricsLogger(tmp_path, resume_step=20) as logger:    # resumed from the step-20 checkpoint
+        logger.write(30, {"loss": 31.0}, prefix="train")
+    assert [(r["step"], r["train/loss"]) for r in read_metrics(tmp_path)] == [(10, 10.0), (20, 20.0),
+                                                                              (30, 31.0)]
+    purge = []   # TensorBoard is told to hide the old events from step 21 on
+    for event_file in sorted(tmp_path.glob("events.out.tfevents.*")):
+        data, offset = event_file.read_bytes(), 0
+        while offset < len(data):
+            (length,) = struct.unpack("<Q", data[offset : offset + 8])
+            event = event_pb2.Event.FromString(data[offset + 12 : offset + 12 + length])
+            offset += 12 + length + 4
+            if event.HasField("session_log") and event.session_log.status == event.session_log.START:
+                purge.append(event.step)
+    assert purge == [21]

@@ -1,8 +1,13 @@
 """End-to-end: a tiny training run produces every output; resume equals an uninterrupted run."""
 
 import json
+import os
+import random
+import shutil
+import signal
 import subprocess
 import sys
+import time
 
 import imageio.v3 as iio
 import jax
@@ -10,7 +15,7 @@ import numpy as np
 import pytest
 
 from experiments import urban_cpu
-from jax_interp_drive import evaluation, training
+from jax_interp_drive import evaluation, training, viz
 from jax_interp_drive.logger import read_metrics
 
 
@@ -37,7 +42,11 @@ def finished_run(tmp_path_factory):
     config = tiny_config(tmp_path_factory.mktemp("runs"))
     trainer = training.Trainer(config)
     summary = trainer.run()
+    FINISHED["state"] = trainer.state          # for the interrupted runs to compare with
     return trainer.run_dir, summary
+
+
+FINISHED = {}
 
 
 def test_run_directory_has_every_output(finished_run):
@@ -54,13 +63,13 @@ def test_run_directory_has_every_output(finished_run):
     evals = [r for r in records if "eval/return" in r]
     assert [r["step"] for r in evals] == [20, 40]
     assert 0.0 <= summary["mask_error_e"] <= 1.0
-    assert summary["episodes"] == 1 and 1 <= summary["episode_length"] <= 30
+    assert summary["episodes"] == 1 and 1 <= summary["length_ticks"] <= 30
     assert json.loads((run_dir / "final_eval.json").read_text()) == summary
     assert list(run_dir.glob("events.out.tfevents*"))
     assert (run_dir / "checkpoints" / "40").is_dir()
 
     figures = run_dir / "eval" / "00000040"
-    length = int(summary["episode_length"])
+    length = int(summary["length_ticks"])
     grid = iio.imread(figures / "frames.png")
     assert grid.dtype == np.uint8 and grid.ndim == 3 and grid.shape[2] == 3
     assert grid.shape[0] >= 2 * 128 and grid.shape[1] >= 3 * 128     # panels enlarged to 128 px
@@ -95,29 +104,224 @@ def test_resume_with_another_model_config_is_refused(finished_run):
         training.Trainer(config, run_dir=run_dir, resume=True)
     config = training.load_config(run_dir)
     config.latent_sac.model_lr = 1e-3      # same shapes, other hyperparameters
-    with pytest.raises(ValueError, match="another agent config"):
+    with pytest.raises(ValueError, match=r"with latent_sac.model_lr changed \(0.0001 in its checkpoint, "
+                                         r"0.001 now\): .*another config"):
         training.Trainer(config, run_dir=run_dir, resume=True)
-
-
-def test_non_finite_loss_stops_the_run(finished_run):
-    run_dir, _ = finished_run
-    trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
-    with pytest.raises(FloatingPointError, match="model_loss"):
-        trainer._check_and_log({"model_loss": np.float32("nan"), "q": 1.0}, 0.0, 0)
 
 
 def _run_cli(*args):
     return subprocess.run([sys.executable, "-m", "experiments.run", *args],
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=600)
 
 
-def test_cli_refuses_unknown_field_and_bad_value():
-    result = _run_cli("--config", "urban_cpu.py", "--config.train.no_such_field=3")
-    assert result.returncode != 0 and "no_such_field" in result.stderr
-    result = _run_cli("--config", "urban_cpu.py", "--config.train.total_steps=many")
-    assert result.returncode != 0 and "total_steps" in result.stderr
-    result = _run_cli("--config", "no_such_config.py")
-    assert result.returncode != 0 and "urban_cpu.py" in result.stderr
+def _error_line(result) -> str:
+    """The one line a refused command prints (and nothing else)."""
+    assert result.returncode != 0 and result.stdout == "", (result.stdout, result.stderr)
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    return lines[0]
+
+
+def test_cli_errors_are_one_line_naming_the_field(tmp_path):
+    run_dir = tmp_path / "never"
+    assert "unknown config field 'train.no_such_field' (fields of train:" in _error_line(
+        _run_cli("--config", "urban_cpu.py", "--config.train.no_such_field=3"))
+    assert "unknown config field 'bogus.x' (fields of the config:" in _error_line(
+        _run_cli("--config", "urban_cpu.py", "--config.bogus.x=3"))
+    assert "--config.train.total_steps=many" in _error_line(
+        _run_cli("--config", "urban_cpu.py", "--config.train.total_steps=many"))
+    assert "train.total_steps must be a positive int, got 0" in _error_line(_run_cli(
+        "--config", "urban_cpu.py", "--run_dir", str(run_dir), "--config.train.total_steps=0"))
+    line = _error_line(_run_cli("--config", "urban_cpu.py", "--run_dir", str(run_dir),
+                                "--config.env.num_vehicles=2000"))
+    assert "env.num_vehicles=2000 is more than the town holds: at most" in line
+    assert not run_dir.exists()                      # nothing written for a bad config
+    line = _error_line(_run_cli("--config", "no_such_config.py"))
+    assert "urban_cpu.py" in line and "cli.py" not in line
+    assert f"{tmp_path / 'config.json'} not found" in _error_line(_run_cli("--resume", str(tmp_path)))
+
+
+def _records(run_dir):
+    """metrics.jsonl without what differs between runs of the same seed (times, rates)."""
+    return [{k: v for k, v in record.items() if k not in ("wall_time", "train/steps_per_second")}
+            for record in read_metrics(run_dir)]
+
+
+def _assert_same_as_uninterrupted(run_dir, finished_dir):
+    resumed = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
+    assert resumed.step == 40
+    jax.tree.map(np.testing.assert_array_equal, resumed.state, FINISHED["state"])
+    resumed.close()
+    assert _records(run_dir) == _records(finished_dir)   # no line missing, none twice
+
+
+def _signal_after(trainer, calls: int, *signums):
+    """Sends `signums` to this process right after the `calls`-th donated train step returns,
+    before its result is stored: the instant a Ctrl-C used to lose the state."""
+    train_step, count = trainer.learner.train_step, [0]
+
+    def wrapped(*args):
+        out = train_step(*args)
+        count[0] += 1
+        if count[0] == calls:
+            for signum in signums:
+                os.kill(os.getpid(), signum)
+        return out
+
+    trainer.learner.train_step = wrapped
+
+
+def test_signals_at_several_instants_then_resume_exactly(finished_run, tmp_path, capsys):
+    finished_dir, _ = finished_run
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    config = tiny_config(tmp_path)
+    trainer = training.Trainer(config)
+    run_dir = trainer.run_dir
+    _signal_after(trainer, 3, signal.SIGINT)                   # inside the 3rd train step (step 14)
+    with pytest.raises(training.Interrupted) as stop:
+        trainer.run()
+    assert stop.value.exit_code == 130 and trainer.checkpointer.latest_step() == trainer.step == 14
+    assert f"continue with python -m experiments.run --resume {run_dir}" in capsys.readouterr().out
+    trainer.close()
+
+    trainer = training.Trainer(config, run_dir=run_dir, resume=True)
+    evaluate = trainer.evaluate
+
+    def evaluate_with_sigterm():                                   # during the evaluation at 20
+        os.kill(os.getpid(), signal.SIGTERM)
+        return evaluate()
+
+    trainer.evaluate = evaluate_with_sigterm
+    with pytest.raises(training.Interrupted) as stop:
+        trainer.run()
+    assert stop.value.exit_code == 143 and trainer.checkpointer.all_steps() == [14, 20]
+    trainer.close()
+
+    trainer = training.Trainer(config, run_dir=run_dir, resume=True)
+    _signal_after(trainer, 2, signal.SIGINT, signal.SIGINT)    # a second signal: out at once
+    with pytest.raises(SystemExit) as exit_:
+        trainer.run()
+    assert exit_.value.code == 130 and trainer.checkpointer.latest_step() == 20
+    assert max(r["step"] for r in read_metrics(run_dir)) > 20  # lines the resume must drop
+    trainer.close()
+
+    training.Trainer(config, run_dir=run_dir, resume=True).run()
+    _assert_same_as_uninterrupted(run_dir, finished_dir)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers
+
+
+def test_sigterm_from_outside_then_resume_through_the_cli(finished_run, tmp_path):
+    finished_dir, _ = finished_run
+    config_file = tmp_path / "tiny.py"
+    config_file.write_text("from tests.test_training import tiny_config\n\n\ndef get_config():\n"
+                           f"    return tiny_config({str(tmp_path)!r})\n")
+    run_dir = tmp_path / "run"
+    process = subprocess.Popen([sys.executable, "-m", "experiments.run", "--config", str(config_file),
+                                "--run_dir", str(run_dir)], stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 600
+    while not (run_dir / "metrics.jsonl").exists() or '"train/' not in (run_dir / "metrics.jsonl").read_text():
+        assert process.poll() is None and time.monotonic() < deadline
+        time.sleep(0.2)
+    time.sleep(random.uniform(0.0, 1.0))                     # some instant of the training loop
+    process.send_signal(signal.SIGTERM)
+    output, _ = process.communicate(timeout=600)
+    assert process.returncode == 143, output
+    stopped = max(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
+    assert 10 <= stopped < 40
+    assert f"SIGTERM at step {stopped}: checkpoint written; continue with python -m experiments.run " \
+           f"--resume {run_dir}" in output
+    result = _run_cli("--resume", str(run_dir), "--config.train.checkpoint_every=10")
+    assert result.returncode == 0, result.stderr
+    assert "resume with train.checkpoint_every: 20 -> 10" in result.stdout
+    _assert_same_as_uninterrupted(run_dir, finished_dir)
+
+
+def test_divergence_stops_before_the_state_acts_or_is_saved(tmp_path):
+    config = tiny_config(tmp_path)
+    config.latent_sac.model_lr = 1e6
+    config.train.checkpoint_every = 1
+    trainer = training.Trainer(config)
+    with pytest.raises(FloatingPointError, match=r"training diverged at step (\d+) \(train step \d+\): "
+                                                 r"non-finite .*model/loss") as error:
+        trainer.run()
+    step = int(str(error.value).split()[4])
+    assert trainer.checkpointer.latest_step() == step - 1      # the step before: finite
+    trainer.close()
+    latest = training.Trainer(config, run_dir=trainer.run_dir, resume=True)
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(latest.state)
+               if jax.numpy.issubdtype(leaf.dtype, jax.numpy.inexact))
+    latest.close()
+
+
+def _copy(run_dir, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    return copy
+
+
+def test_resume_refuses_changes_it_cannot_honour(finished_run, tmp_path):
+    run_dir = _copy(finished_run[0], tmp_path)
+    saved = json.loads((run_dir / "config.json").read_text())
+    saved["env"]["num_vehicles"] = 12                     # the pickled env has 8: refused
+    (run_dir / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match=r"with env.num_vehicles changed \(8 in its checkpoint, 12 now\)"):
+        training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
+    config = training.load_config(finished_run[0])
+    config.train.total_steps = 30
+    with pytest.raises(ValueError, match="train.total_steps=30 is below the checkpoint's step 40"):
+        training.Trainer(config, run_dir=run_dir, resume=True)
+    with pytest.raises(ValueError, match="already holds a run with checkpoints: continue it with --resume"):
+        training.Trainer(config, run_dir=run_dir)
+
+
+def test_resume_of_a_finished_run_says_so_and_extends(finished_run, tmp_path, capsys):
+    run_dir = _copy(finished_run[0], tmp_path)
+    lines = (run_dir / "metrics.jsonl").read_text()
+    trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
+    assert trainer.run() == finished_run[1]
+    assert "already finished at step 40" in capsys.readouterr().out
+    assert (run_dir / "metrics.jsonl").read_text() == lines       # no evaluation re-run
+    trainer.close()
+    config = training.load_config(run_dir)
+    config.train.total_steps = 44
+    trainer = training.Trainer(config, run_dir=run_dir, resume=True)
+    assert "train.total_steps: 40 -> 44" in capsys.readouterr().out
+    trainer.run()
+    assert trainer.step == 44 and training.load_config(run_dir).train.total_steps == 44
+    assert [r["step"] for r in read_metrics(run_dir) if "eval/return" in r] == [20, 40, 44]
+    trainer.close()
+
+
+def test_corrupt_latest_checkpoint_falls_back_and_resumes_exactly(finished_run, tmp_path, capsys):
+    finished_dir, _ = finished_run
+    run_dir = _copy(finished_dir, tmp_path)
+    (run_dir / "final_eval.json").unlink()
+    manifest_file = run_dir / "checkpoints" / "40" / "manifest" / "metadata"
+    manifest = json.loads(manifest_file.read_text())
+    manifest["agent"][0]["crc32"] ^= 1                     # stands in for a damaged file
+    manifest_file.write_text(json.dumps(manifest))
+    trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
+    warning = capsys.readouterr().err.strip().splitlines()
+    assert len(warning) == 1 and "skipped corrupt checkpoint step 40" in warning[0]
+    assert trainer.step == 20
+    trainer.run()                                          # lines after step 20 are written anew
+    trainer.close()
+    _assert_same_as_uninterrupted(run_dir, finished_dir)
+
+
+def test_restart_of_a_run_stopped_before_its_first_checkpoint(tmp_path):
+    config = tiny_config(tmp_path)
+    trainer = training.Trainer(config)
+    trainer._log(3, {"return": 1.0}, prefix="train_episode/")   # written before any checkpoint
+    trainer._close_logger()
+    trainer.close()
+    assert not training.has_checkpoint(trainer.run_dir)
+    restarted = training.Trainer(config, run_dir=trainer.run_dir)   # what --resume does then
+    restarted._log(2, {"return": 2.0}, prefix="train_episode/")
+    restarted._close_logger()
+    assert [r["step"] for r in read_metrics(trainer.run_dir)] == [2]
+    restarted.close()
 
 
 def test_unknown_agent_is_refused(tmp_path):
@@ -166,9 +370,10 @@ def test_evaluation_figures_of_the_papers_variants(tmp_path, inputs, reconstruct
         assert (out / name).exists(), name
     grid = iio.imread(out / "frames.png")
     size = config.env.sensors.image_size * max(1, evaluation.FIGURE_PANEL_PX // config.env.sensors.image_size)
-    # Two frames side by side, each len(reconstruct) panels wide with 2-pixel gaps, a 6-pixel gap between.
+    # Two frames side by side, each len(reconstruct) panels wide with 2-pixel gaps, a 6-pixel gap
+    # between, each with its row labels (true / decoded) on the left.
     panels = len(reconstruct)
-    assert grid.shape[1] == 2 * (panels * size + (panels - 1) * 2) + 6
+    assert grid.shape[1] == 2 * (panels * size + (panels - 1) * 2 + viz._text_width("decoded") + 6) + 6
     assert ("mask_error_e" in summary) == ("birdeye" in reconstruct)
 
 
@@ -211,5 +416,7 @@ def test_evaluate_entry_point_under_another_protocol(finished_run):
                              "--no-deterministic"])
     out = run_dir / "evaluate" / "00000040_repeat1_stochastic"
     assert json.loads((out / "summary.json").read_text()) == summary
-    assert summary["length_ticks"] == summary["episode_length"]    # one tick per action
+    import imageio
+    with imageio.get_reader(out / "episode.mp4") as video:          # one frame per action
+        assert video.count_frames() == summary["length_ticks"]       # = one tick per action
     assert training.load_config(run_dir).eval.action_repeat == 4   # the run's config untouched

@@ -8,6 +8,7 @@ from gymnasium.utils.env_checker import check_env
 from jax_interp_drive import envs
 from jax_interp_drive.envs import town as town_lib
 from jax_interp_drive.envs import traffic as traffic_lib
+from jax_interp_drive.envs import urban
 
 SMALL = {"grid": 2, "num_vehicles": 4}
 TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat")
@@ -136,7 +137,7 @@ def test_route_completion_terminates():
 
 
 def test_running_a_red_light_is_reported():
-    env = _empty_env()
+    env = _empty_env(terminate_out_of_lane=False)      # the ego is placed off its route
     k = 0
     plan = env.traffic.signals
     plan.offsets[:] = 0.0
@@ -194,3 +195,34 @@ def test_image_size_comes_from_the_sensor_config():
     obs, _ = env.reset(seed=0)
     assert env.observation_space["camera"].shape == (32, 32, 3)
     assert all(o.shape == (32, 32, 3) for o in obs.values())
+
+
+def test_step_after_the_episode_ended_needs_a_reset():
+    env = _empty_env(max_ticks=2)
+    assert env.ticks == 0
+    env.step(np.zeros(2))
+    *_, truncated, _ = env.step(np.zeros(2))
+    assert truncated and env.ticks == 2
+    with pytest.raises(RuntimeError, match="episode ended at tick 2 .*call reset"):
+        env.step(np.zeros(2))
+    env.reset(seed=1)
+    env.step(np.zeros(2))
+    assert env.ticks == 1
+
+
+def test_more_vehicles_than_the_town_holds_are_refused():
+    most = urban.max_vehicles(2, 150.0, True)
+    assert 0 < most < 200
+    envs.UrbanEnv({**SMALL, "num_vehicles": most, "images": False})       # the maximum is accepted
+    with pytest.raises(ValueError, match=rf"env.num_vehicles={most + 1} is more than the town holds: "
+                                         rf"at most {most} NPCs"):
+        envs.validate_config({**SMALL, "num_vehicles": most + 1})
+    with pytest.raises(ValueError, match="env.bogus"):
+        envs.validate_config({"bogus": 1})
+
+
+def test_registered_time_limit_matches_max_ticks():
+    spec = gym.spec(envs.ENV_ID)
+    assert spec.max_episode_steps == envs.default_config().max_ticks == 500
+    env = gym.make(envs.ENV_ID, config={**SMALL, "images": False})
+    assert env.spec.max_episode_steps == env.unwrapped.config.max_ticks

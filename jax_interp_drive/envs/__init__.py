@@ -1,20 +1,22 @@
 """The urban driving environment: town, traffic, sensors, the gymnasium Env and its wrappers.
 
 Registers ``jax_interp_drive/Urban-v0`` (``gymnasium.make("jax_interp_drive/Urban-v0",
-config={...})``).
+config={...})``) with ``max_episode_steps`` = the default ``max_ticks`` (500; one step is one tick):
+with ``config={"max_ticks": N}`` pass ``max_episode_steps=N`` too.
 """
 
 from __future__ import annotations
 
 import gymnasium as gym
 
-from jax_interp_drive.envs.urban import UrbanEnv, default_config
+from jax_interp_drive.envs.urban import UrbanEnv, default_config, validate_config
 from jax_interp_drive.envs.wrappers import ActionRepeat, DiscreteActions
 
 ENV_ID = "jax_interp_drive/Urban-v0"
 
 if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="jax_interp_drive.envs.urban:UrbanEnv")
+    gym.register(id=ENV_ID, entry_point="jax_interp_drive.envs.urban:UrbanEnv",
+                 max_episode_steps=default_config().max_ticks)
 
 
 def make_env(config=None, action_repeat: int = 1) -> gym.Env:
@@ -22,4 +24,5 @@ def make_env(config=None, action_repeat: int = 1) -> gym.Env:
     return ActionRepeat(UrbanEnv(config), action_repeat)
 
 
-__all__ = ["ENV_ID", "ActionRepeat", "DiscreteActions", "UrbanEnv", "default_config", "make_env"]
+__all__ = ["ENV_ID", "ActionRepeat", "DiscreteActions", "UrbanEnv", "default_config", "make_env",
+           "validate_config"]

@@ -834,6 +834,19 @@ class Traffic:
             return lane_index, s
         return None
 
+    def capacity(self) -> int:
+        """How many NPCs the town holds under the spawn rule: the places ``SPAWN_GAP`` apart that a
+        sweep along the spawn lanes (1 m steps, the spawn range of each lane) finds. Random
+        spawning fills fewer (about 3/4 of them); a larger ``num_vehicles`` can never be reached."""
+        places = np.zeros((0, 2))
+        for lane_index in self.spawn_lanes:
+            lane = self.town.network.get_lane(lane_index)
+            for s in np.arange(Vehicle.LENGTH, lane.length - 2 * Vehicle.LENGTH, 1.0):
+                p = lane.position(s, 0.0)
+                if not len(places) or np.min(np.linalg.norm(places - p, axis=1)) >= self.SPAWN_GAP:
+                    places = np.vstack([places, p])
+        return len(places)
+
     def random_route(self, node: str, n: int) -> list[LaneIndex]:
         """A random walk of up to ``n`` lanes from graph node ``node``."""
         route = []

@@ -15,6 +15,8 @@ route, ``steer`` in rad and ``r_lat = −|steer|·v_lon²``.
 
 from __future__ import annotations
 
+import functools
+
 import gymnasium as gym
 import ml_collections
 import numpy as np
@@ -73,6 +75,26 @@ def default_config() -> ml_collections.ConfigDict:
         fast=True,  # False: stock highway-env road and vehicle classes (no signals; benchmarks)
         sensors=sensors.default_config(),
     ))
+
+
+def validate_config(config=None) -> ml_collections.ConfigDict:
+    """The merged ``env`` config; raises ValueError naming a bad field (before an env is built)."""
+    config = merge_config(default_config(), config, name="env")
+    _validate(config)
+    most = max_vehicles(config.grid, float(config.junction_spacing_m), config.roundabout, config.fast)
+    if config.num_vehicles > most:
+        raise ValueError(f"env.num_vehicles={config.num_vehicles} is more than the town holds: at most "
+                         f"{most} NPCs fit {traffic_lib.Traffic.SPAWN_GAP:g} m apart on its spawn "
+                         f"lanes (env.grid={config.grid}, env.junction_spacing_m={config.junction_spacing_m:g})")
+    return config
+
+
+@functools.lru_cache(maxsize=8)
+def max_vehicles(grid: int, spacing: float, roundabout: bool, fast: bool = True) -> int:
+    """:meth:`Traffic.capacity` of the town these settings build."""
+    town = town_lib.build_town(grid, spacing, roundabout,
+                               traffic_lib.FastRoadNetwork if fast else RoadNetwork)
+    return traffic_lib.Traffic(town, 0, traffic_lights=False, fast=fast).capacity()
 
 
 def _validate(config: ml_collections.ConfigDict) -> None:
@@ -137,10 +159,11 @@ class UrbanEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    _ticks = 0
+    _ended = False        # the episode terminated or truncated: step() needs a reset()
 
     def __init__(self, config=None, render_mode: str | None = None):
-        self.config = merge_config(default_config(), config, name="env")
-        _validate(self.config)
+        self.config = validate_config(config)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
@@ -166,6 +189,11 @@ class UrbanEnv(gym.Env):
         self.route: Route | None = None
         self._images: dict[str, np.ndarray] | None = None
 
+    @property
+    def ticks(self) -> int:
+        """Simulator ticks since the last reset (an episode's length, whatever the action repeat)."""
+        return self._ticks
+
     # --- episode ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -185,6 +213,7 @@ class UrbanEnv(gym.Env):
         self._segment, self._arc, lateral, heading = self.route.project(self.ego.position, 0, 0, len(self.route.seg_len))
         self._start_arc = self._arc
         self._ticks = 0
+        self._ended = False
         self._images = self._observe()
         info = self._info(dict(r_collision=0.0, v_lon=0.0, r_fast=0.0, r_out=0.0, r_steer=0.0, r_lat=0.0),
                           collision=False, out_of_lane=False, completed=False, ran_red=False, lateral=lateral)
@@ -213,6 +242,9 @@ class UrbanEnv(gym.Env):
             raise ValueError(f"action must be finite, got {action.tolist()} (NaN or inf)")
         if self.ego is None:
             raise RuntimeError("call reset() before step()")
+        if self._ended:
+            raise RuntimeError(f"the episode ended at tick {self._ticks} (terminated or truncated): "
+                               f"call reset() before step()")
         c, ego = self.config, self.ego
         a = np.clip(action, -1.0, 1.0)
         steer = float(c.max_steer * a[1])
@@ -238,6 +270,7 @@ class UrbanEnv(gym.Env):
                   + 5 * terms["r_steer"] + 0.2 * terms["r_lat"] - 0.1)
         terminated = collision or completed or (out_of_lane and c.terminate_out_of_lane)
         truncated = not terminated and self._ticks >= c.max_ticks
+        self._ended = terminated or truncated
         self._images = self._observe()
         info = self._info(terms, collision=collision, out_of_lane=out_of_lane, completed=completed,
                           ran_red=self._ran_red_light(previous, ego.position, states), lateral=lateral)
