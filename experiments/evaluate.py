@@ -44,10 +44,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         min_mask_frames=args.frames)
     protocol = f"repeat{cfg.action_repeat}_{'deterministic' if cfg.deterministic else 'stochastic'}"
     out = trainer.run_dir / "evaluate" / f"{trainer.step:08d}_{protocol}"
-    evaluation.write_figures(out, trainer.algo, trainer.state, episodes, cfg, key_figures)
+    evaluation.write_figures(out, trainer.algo, trainer.state, episodes, cfg, key_figures,
+                             step=trainer.step, dt=config.env.dt)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
     print(f"figures and summary in {out}")
+    trainer.close()
     return summary
 
 

@@ -235,6 +235,7 @@ class Trainer:
         self.actor_events: list[str] = []                       # actor deaths and hangs seen
         self.policy_lag = 0                                     # updates - version of the last step
         self.stop_signal: int | None = None                     # set by SIGINT / SIGTERM in run()
+        self.config_changes: dict[str, tuple] = {}              # resumed with these (honoured)
         self._pending = None                 # (step, device metrics, device finite flags) unchecked
         self._rate_start = (time.perf_counter(), 0)            # (time, step) steps/s counts from
 
@@ -291,10 +292,7 @@ class Trainer:
         if self.config.train.total_steps < step:
             raise ValueError(f"train.total_steps={self.config.train.total_steps} is below the "
                              f"checkpoint's step {step} in {self.run_dir}")
-        if changes:
-            save_config(self.config, self.run_dir)
-            print("resume with " + ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changes.items()),
-                  flush=True)
+        self.config_changes = changes                # written to config.json once run() resumes
         counters = json.loads(str(host["counters"]))
         if counters["backend"] != self.actors_config.backend and "inline" in (
                 counters["backend"], self.actors_config.backend):
@@ -498,6 +496,11 @@ class Trainer:
             print(f"{self.run_dir} already finished at step {self.step} (train.total_steps="
                   f"{cfg.total_steps}); extend it with --config.train.total_steps=N", flush=True)
             return json.loads(final.read_text())
+        if self.config_changes:
+            save_config(self.config, self.run_dir)
+            print("resume with " + ", ".join(f"{k}: {a!r} -> {b!r}"
+                                             for k, (a, b) in self.config_changes.items()), flush=True)
+            self.config_changes = {}
         progress = Progress(cfg.total_steps, initial=self.step)
         self._rate_start = (time.perf_counter(), self.step)
         done = self.run_dir / "eval" / f"{self.step:08d}" / "summary.json"   # before a resume

@@ -286,8 +286,8 @@ def test_resume_of_a_finished_run_says_so_and_extends(finished_run, tmp_path, ca
     config = training.load_config(run_dir)
     config.train.total_steps = 44
     trainer = training.Trainer(config, run_dir=run_dir, resume=True)
-    assert "train.total_steps: 40 -> 44" in capsys.readouterr().out
     trainer.run()
+    assert "resume with train.total_steps: 40 -> 44" in capsys.readouterr().out
     assert trainer.step == 44 and training.load_config(run_dir).train.total_steps == 44
     assert [r["step"] for r in read_metrics(run_dir) if "eval/return" in r] == [20, 40, 44]
     trainer.close()
