@@ -77,8 +77,8 @@ def test_run_directory_has_every_output(finished_run):
     assert grid.dtype == np.uint8 and grid.ndim == 3 and grid.shape[2] == 3
     assert grid.shape[0] >= 2 * 128 and grid.shape[1] >= 3 * 128     # panels enlarged to 128 px
     import imageio
-    with imageio.get_reader(figures / "episode.mp4") as video:
-        assert video.count_frames() == length
+    with imageio.get_reader(figures / "episode.mp4") as video:   # one frame per agent step
+        assert video.count_frames() == -(-length // saved.eval.action_repeat)
     assert iio.imread(figures / "prediction.png").shape[1] >= 4 * 128
     assert json.loads((figures / "summary.json").read_text())["return"] == pytest.approx(
         summary["return"])
