@@ -27,11 +27,12 @@ def get_config() -> ml_collections.ConfigDict:
     for name in ("dqn", "ddpg", "td3", "sac"):
         config[name].batch_size = 32
         config[name].seq_len = 8
-    # Levers that made latent SAC learn here (docs/learning.md measures each): SAC on the last 4
-    # transitions of every window with 3-step returns, the model pre-trained on the random phase
+    # Levers (docs/learning.md measures each): SAC on the last 2 transitions of every window with
+    # 2-step returns (its latents then have >= 4 steps of filtering history: on earlier ones the
+    # critic could not tell standing from driving), the model pre-trained on the random phase
     # before SAC starts, one train iteration per environment step.
-    config.latent_sac.sac_transitions = 4
-    config.latent_sac.n_step = 3
+    config.latent_sac.sac_transitions = 2
+    config.latent_sac.n_step = 2
     config.latent_sac.model_pretrain_steps = 500
     config.replay.capacity = 20_000
     config.train.total_steps = 3000

@@ -288,7 +288,7 @@ class Trainer:
                 f"cannot resume {self.run_dir} with {refused[0]} changed ({old!r} in its checkpoint, "
                 f"{new!r} now)" + (f" nor {', '.join(refused[1:])}" if refused[1:] else "") +
                 f": the checkpoint was written for another config; only {', '.join(RESUMABLE)} "
-                f"may change on resume")
+                f"may change on resume (not {', '.join(NOT_RESUMABLE)})")
         if self.config.train.total_steps < step:
             raise ValueError(f"train.total_steps={self.config.train.total_steps} is below the "
                              f"checkpoint's step {step} in {self.run_dir}")

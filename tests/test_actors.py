@@ -152,6 +152,7 @@ def test_actor_run_resumes_from_its_checkpoint(tmp_path):
     resumed.run()
     assert resumed.step == 30 and resumed.updates > first.updates
     inline = tiny_config(tmp_path, total_steps=30)
+    inline.train.actors.num_actors = 2      # the same shard count: only the backend differs
     with pytest.raises(ValueError, match="backend='thread'"):
         training.Trainer(inline, run_dir=first.run_dir, resume=True)
 
