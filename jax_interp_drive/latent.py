@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from jax_interp_drive.networks import Decoder64, Encoder64, GaussianHead, compute_dtype
+from jax_interp_drive.networks import Decoder64, Encoder64, GaussianHead, check_conv_backend, compute_dtype
 
 SENSORS = ("camera", "lidar", "birdeye")
 IMAGE_CHANNELS = 3  # every reconstructed image is (S, S, 3)
@@ -38,11 +38,12 @@ def default_config() -> ml_collections.ConfigDict:
         hidden_dim=256,
         likelihood_std=float(np.sqrt(0.1)),
         compute_dtype="float32",
+        conv_backend="onednn",  # "xla" | "onednn" (falls back to "xla" where oneDNN is unavailable)
     ))
 
 
 def check_config(config: ml_collections.ConfigDict) -> None:
-    """Raises ValueError naming a bad ``inputs``/``reconstruct`` entry or dtype."""
+    """Raises ValueError naming a bad ``inputs``/``reconstruct`` entry, dtype or conv backend."""
     for field in ("inputs", "reconstruct"):
         names = tuple(config[field])
         if not names:
@@ -51,6 +52,7 @@ def check_config(config: ml_collections.ConfigDict) -> None:
         if unknown:
             raise ValueError(f"config.{field} has unknown image names {unknown}; known: {SENSORS}")
     compute_dtype(config.compute_dtype)
+    check_conv_backend(config.conv_backend)
 
 
 class Modules(NamedTuple):
@@ -71,8 +73,8 @@ def modules(config: ml_collections.ConfigDict) -> Modules:
     z1_head = GaussianHead(config.z1_dim, config.hidden_dim, dtype)
     z2_head = GaussianHead(config.z2_dim, config.hidden_dim, dtype)
     return Modules(
-        encoder=Encoder64(config.image_size, config.feature_dim, dtype),
-        decoder=Decoder64(config.image_size, IMAGE_CHANNELS, dtype),
+        encoder=Encoder64(config.image_size, config.feature_dim, dtype, config.conv_backend),
+        decoder=Decoder64(config.image_size, IMAGE_CHANNELS, dtype, config.conv_backend),
         z1_post_first=z1_head, z1_post=z1_head, z1_prior=z1_head, z2_first=z2_head, z2_prior=z2_head,
     )
 

@@ -11,6 +11,12 @@ depth-to-space (:func:`conv_transpose_2x`); the stride-2 encoder convs stay XLA'
 the im2col and space-to-depth forms that were measured, with the 3-channel first layer's input
 zero-padded to 4 channels (:func:`encoder_conv`).
 
+Convolution backend (``conv_backend``, same parameters and function either way): ``"xla"`` is the
+lowering above; ``"onednn"`` runs the stride-2 encoder convs and the decoders' sub-pixel convs
+(forward, backward-data, backward-weights) as oneDNN kernels through XLA FFI
+(:mod:`jax_interp_drive.ops.onednn`), bf16 on AMX. Where that extension cannot be built or loaded,
+``"onednn"`` falls back to ``"xla"`` with a warning that says why (:func:`resolve_conv_backend`).
+
 Image sizes: ``Encoder64``/``Decoder64`` work for ``image_size = 4 · 2**k`` with ``1 <= k <= 4``
 (8, 16, 32, 64). At 64 they are the paper's networks; smaller sizes use the first ``k`` stride-2
 encoder layers and the last ``k`` stride-2 decoder layers of the paper's stacks.
@@ -19,6 +25,7 @@ encoder layers and the last ``k`` stride-2 decoder layers of the paper's stacks.
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import Any
 
 import distrax
@@ -27,11 +34,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jax_interp_drive.ops import onednn
+
 # The paper's stride-2 stacks (kernel size, output channels).
 ENCODER_LAYERS = ((5, 32), (3, 64), (3, 128), (3, 256))
 DECODER_LAYERS = ((3, 128), (3, 64), (3, 32), (5, 3))
 BASE_SIZE = 4  # spatial size of the 4×4 VALID layer at the bottom of both stacks
-MIN_CONV_CHANNELS = 4  # encoder convs on fewer input channels are zero-padded up to this
+MIN_CONV_CHANNELS = 4  # XLA encoder convs on fewer input channels are zero-padded up to this
+CONV_BACKENDS = ("xla", "onednn")
 
 _f32_dot = functools.partial(jax.lax.dot_general, preferred_element_type=jnp.float32)
 _f32_conv = functools.partial(jax.lax.conv_general_dilated, preferred_element_type=jnp.float32)
@@ -43,6 +53,29 @@ def compute_dtype(name: str) -> Any:
     if name not in dtypes:
         raise ValueError(f"compute_dtype must be one of {sorted(dtypes)}, got {name!r}")
     return dtypes[name]
+
+
+def check_conv_backend(name: str) -> str:
+    """Returns ``name`` if it is one of :data:`CONV_BACKENDS`; raises ValueError naming it otherwise."""
+    if name not in CONV_BACKENDS:
+        raise ValueError(f"conv_backend must be one of {CONV_BACKENDS}, got {name!r}")
+    return name
+
+
+@functools.cache
+def resolve_conv_backend(name: str) -> str:
+    """The backend that runs for config value ``name``: ``"onednn"`` becomes ``"xla"`` (with one
+    warning giving the reason) where the oneDNN extension is unavailable."""
+    if check_conv_backend(name) == "onednn" and not onednn.available():
+        warnings.warn(f"conv_backend='onednn' falls back to 'xla': {onednn.status()}", RuntimeWarning, stacklevel=2)
+        return "xla"
+    return name
+
+
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """XLA's SAME (low, high) padding of one spatial axis."""
+    total = max((-(-size // stride) - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
 
 
 def num_stride_layers(image_size: int) -> int:
@@ -57,13 +90,16 @@ def _dense(features: int, dtype: Any, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, dtype=dtype, dot_general=_f32_dot, name=name)
 
 
-def encoder_conv(x: jax.Array, kernel: jax.Array, dtype: Any) -> jax.Array:
+def encoder_conv(x: jax.Array, kernel: jax.Array, dtype: Any, backend: str = "xla") -> jax.Array:
     """SAME stride-2 convolution (N, H, W, C_in) x (k, k, C_in, C_out) -> (N, H/2, W/2, C_out) float32.
 
-    Fewer than ``MIN_CONV_CHANNELS`` input channels (the RGB images) are zero-padded up to it, in
-    the input and the kernel: the same result (and gradient), but XLA:CPU's convolution runs about
-    twice as fast on 4 input channels as on 3 (``benchmarks/profile_train_step.py``, enc1 rows).
+    On XLA, fewer than ``MIN_CONV_CHANNELS`` input channels (the RGB images) are zero-padded up to
+    it, in the input and the kernel: the same result (and gradient), but XLA:CPU's convolution runs
+    about twice as fast on 4 input channels as on 3 (``benchmarks/profile_train_step.py``, enc1 rows).
     """
+    if resolve_conv_backend(backend) == "onednn":
+        padding = tuple(same_padding(x.shape[axis], kernel.shape[axis - 1], 2) for axis in (1, 2))
+        return onednn.conv2d(x, kernel, (2, 2), padding, dtype)
     missing = MIN_CONV_CHANNELS - x.shape[-1]
     if missing > 0:
         x = jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, missing)))
@@ -78,13 +114,14 @@ class StrideConv(nn.Module):
     features: int
     kernel_size: int
     dtype: Any = jnp.float32
+    conv_backend: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:  # (N, H, W, C_in) -> (N, H/2, W/2, features)
         k = self.kernel_size
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        return encoder_conv(x, kernel, self.dtype) + bias
+        return encoder_conv(x, kernel, self.dtype, self.conv_backend) + bias
 
 
 class VectorConv(nn.Module):
@@ -111,6 +148,7 @@ class Encoder64(nn.Module):
     image_size: int = 64
     feature_dim: int = 256
     dtype: Any = jnp.float32
+    conv_backend: str = "xla"  # "xla" | "onednn"
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
@@ -120,7 +158,7 @@ class Encoder64(nn.Module):
         x = image.reshape((-1,) + image.shape[-3:]).astype(self.dtype) / 255.0  # (N, S, S, C)
         layers = ENCODER_LAYERS[: num_stride_layers(self.image_size)]
         for index, (kernel, channels) in enumerate(layers):  # names as nn.Conv's: checkpoints unchanged
-            x = StrideConv(channels, kernel, self.dtype, name=f"Conv_{index}")(x)
+            x = StrideConv(channels, kernel, self.dtype, self.conv_backend, name=f"Conv_{index}")(x)
             x = nn.leaky_relu(x).astype(self.dtype)
         x = VectorConv(self.feature_dim, self.dtype, name=f"Conv_{len(layers)}")(x)  # (N, F)
         x = nn.leaky_relu(x)
@@ -161,10 +199,12 @@ def depth_to_space(x: jax.Array, stride: int = 2) -> jax.Array:
     return x.reshape(n, h * stride, w * stride, c_out)
 
 
-def conv_transpose_2x(x: jax.Array, kernel: jax.Array, dtype: Any) -> jax.Array:
+def conv_transpose_2x(x: jax.Array, kernel: jax.Array, dtype: Any, backend: str = "xla") -> jax.Array:
     """SAME stride-2 conv-transpose (N, H, W, C_in) x (k, k, C_in, C_out) -> (N, 2H, 2W, C_out) float32,
     as one ordinary convolution with the :func:`subpixel_kernel` followed by depth-to-space."""
     combined, (low, high) = subpixel_kernel(kernel)
+    if resolve_conv_backend(backend) == "onednn":
+        return depth_to_space(onednn.conv2d(x, combined, (1, 1), ((low, high), (low, high)), dtype))
     y = _f32_conv(x.astype(dtype), combined.astype(dtype), window_strides=(1, 1),
                   padding=((low, high), (low, high)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
     return depth_to_space(y)
@@ -177,13 +217,14 @@ class SubPixelConvTranspose(nn.Module):
     features: int
     kernel_size: int
     dtype: Any = jnp.float32
+    conv_backend: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:  # (N, H, W, C_in) -> (N, 2H, 2W, features)
         k = self.kernel_size
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        return conv_transpose_2x(x, kernel, self.dtype) + bias  # float32
+        return conv_transpose_2x(x, kernel, self.dtype, self.conv_backend) + bias  # float32
 
 
 class VectorConvTranspose(nn.Module):
@@ -210,6 +251,7 @@ class Decoder64(nn.Module):
     image_size: int = 64
     channels: int = 3
     dtype: Any = jnp.float32
+    conv_backend: str = "xla"  # "xla" | "onednn"
 
     @nn.compact
     def __call__(self, latent: jax.Array) -> jax.Array:
@@ -220,7 +262,7 @@ class Decoder64(nn.Module):
         for index, (kernel, channels) in enumerate(layers):
             x = nn.leaky_relu(x).astype(self.dtype)
             last = index == len(layers) - 1
-            x = SubPixelConvTranspose(self.channels if last else channels, kernel, dtype=self.dtype)(x)
+            x = SubPixelConvTranspose(self.channels if last else channels, kernel, self.dtype, self.conv_backend)(x)
         return x.reshape(lead + x.shape[1:]).astype(jnp.float32)
 
 

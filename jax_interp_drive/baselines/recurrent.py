@@ -26,7 +26,7 @@ import optax
 from flax import struct
 
 from jax_interp_drive.config import merge_config
-from jax_interp_drive.networks import Encoder64, compute_dtype
+from jax_interp_drive.networks import Encoder64, check_conv_backend, compute_dtype
 from jax_interp_drive.sac import weighted_mean
 
 BATCH_KEYS = ("action", "reward", "is_first", "is_terminal")  # is_truncated: bootstrapped, unused
@@ -45,6 +45,7 @@ def base_config() -> ml_collections.ConfigDict:
         "output_dim": 100,  # Dense after the LSTM
         "hidden_dim": 256,  # hidden width of the Q / actor heads
         "compute_dtype": "float32",  # of the conv encoders: float32 | bfloat16
+        "conv_backend": "onednn",  # of the conv encoders: xla | onednn (falls back to xla if unavailable)
         "batch_size": 256,
         "seq_len": 11,  # T+1
         "gamma": 0.99,
@@ -67,6 +68,7 @@ def make_config(defaults: ml_collections.ConfigDict, overrides: Any) -> ml_colle
     if "td_loss" in config and config.td_loss not in TD_LOSSES:
         raise ValueError(f"config.td_loss must be one of {TD_LOSSES}, got {config.td_loss!r}")
     compute_dtype(config.compute_dtype)
+    check_conv_backend(config.conv_backend)
     return ml_collections.FrozenConfigDict(config)
 
 
@@ -103,13 +105,15 @@ class RecurrentEncoder(nn.Module):
     lstm_size: int
     output_dim: int
     dtype: Any = jnp.float32
+    conv_backend: str = "xla"
 
     @nn.compact
     def __call__(self, carry: Carry, observations: Mapping[str, jax.Array], prev_action: jax.Array,
                  is_first: jax.Array) -> tuple[Carry, jax.Array]:
         """carry (B, L) pair; observations name -> uint8 (B, T, S, S, 3); prev_action (B, T, A);
         is_first (B, T) bool -> (final carry, features (B, T, output_dim) float32)."""
-        embedded = sum(Encoder64(self.image_size, self.feature_dim, self.dtype, name=f"encoder_{name}")(
+        embedded = sum(Encoder64(self.image_size, self.feature_dim, self.dtype, self.conv_backend,
+                                 name=f"encoder_{name}")(
             observations[name]) for name in self.inputs)  # (B, T, F)
         x = jnp.concatenate([embedded, prev_action.astype(jnp.float32)], axis=-1)  # (B, T, F + A)
         scan = nn.scan(_ResettingLSTM, variable_broadcast="params", split_rngs={"params": False},
@@ -120,7 +124,7 @@ class RecurrentEncoder(nn.Module):
 
 def make_encoder(config: ml_collections.FrozenConfigDict) -> RecurrentEncoder:
     return RecurrentEncoder(tuple(config.inputs), config.image_size, config.feature_dim, config.lstm_size,
-                            config.output_dim, compute_dtype(config.compute_dtype))
+                            config.output_dim, compute_dtype(config.compute_dtype), config.conv_backend)
 
 
 def zero_carry(config: ml_collections.FrozenConfigDict, batch_shape: tuple[int, ...] = ()) -> Carry:

@@ -1,0 +1,1 @@
+"""Native kernels behind the networks (optional; every caller has an XLA fall-back)."""

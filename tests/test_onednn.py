@@ -1,0 +1,151 @@
+"""The oneDNN convolution extension against XLA's convolution, and the fall-back to XLA."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jax_interp_drive import latent, networks
+from jax_interp_drive.ops import onednn
+
+needs_onednn = pytest.mark.skipif(not onednn.available(), reason=onednn.status())
+
+# name: (x shape NHWC, kernel shape HWIO, strides, padding) — the networks' conv kinds, odd batches.
+CASES = {
+    "enc1 5x5/2 on 3 channels": ((3, 16, 16, 3), (5, 5, 3, 8), (2, 2), ((1, 2), (1, 2))),
+    "enc 3x3/2": ((5, 8, 8, 16), (3, 3, 16, 32), (2, 2), ((0, 1), (0, 1))),
+    "dec sub-pixel 2x2 (3x3 transposed)": ((1, 4, 4, 32), (2, 2, 32, 64), (1, 1), ((1, 0), (1, 0))),
+    "dec sub-pixel 3x3 (5x5 transposed)": ((7, 8, 8, 8), (3, 3, 8, 12), (1, 1), ((1, 1), (1, 1))),
+    "odd sizes, uneven padding": ((2, 9, 7, 4), (3, 3, 4, 6), (2, 2), ((1, 1), (0, 2))),
+}
+TOLERANCE = {"float32": 1e-5, "bfloat16": 2e-2}  # max |error| / max |reference|
+
+
+def _operands(x_shape, kernel_shape, seed=0):
+    kx, kk = jax.random.split(jax.random.PRNGKey(seed))
+    return jax.random.normal(kx, x_shape), jax.random.normal(kk, kernel_shape) / np.sqrt(np.prod(kernel_shape[:3]))
+
+
+def _xla(x, kernel, strides, padding, dtype):
+    return jax.lax.conv_general_dilated(x.astype(dtype), kernel.astype(dtype), strides, padding,
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                        preferred_element_type=jnp.float32)
+
+
+def _relative_error(actual, reference) -> float:
+    return float(jnp.max(jnp.abs(actual - reference)) / jnp.max(jnp.abs(reference)))
+
+
+def _loss(conv, strides, padding, dtype):
+    return lambda x, kernel: jnp.sum(jnp.sin(conv(x, kernel, strides, padding, dtype)))  # non-uniform cotangent
+
+
+@needs_onednn
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+@pytest.mark.parametrize("case", list(CASES))
+def test_values_and_gradients_match_xla(case, dtype):
+    x_shape, kernel_shape, strides, padding = CASES[case]
+    x, kernel = _operands(x_shape, kernel_shape)
+    dtype = jnp.dtype(dtype)
+    ours = jax.jit(onednn.conv2d, static_argnums=(2, 3, 4))(x, kernel, strides, padding, dtype)
+    reference = _xla(x, kernel, strides, padding, jnp.float32)  # the fp32 function both dtypes approximate
+    assert ours.shape == reference.shape and ours.dtype == jnp.float32
+    assert _relative_error(ours, reference) <= TOLERANCE[dtype.name]
+    grads = jax.jit(jax.grad(_loss(onednn.conv2d, strides, padding, dtype), (0, 1)))(x, kernel)
+    expected = jax.grad(_loss(_xla, strides, padding, jnp.float32), (0, 1))(x, kernel)
+    for got, want in zip(grads, expected):
+        assert got.shape == want.shape and got.dtype == jnp.float32
+        assert _relative_error(got, want) <= TOLERANCE[dtype.name]
+
+
+@needs_onednn
+def test_bf16_forward_is_an_f32_accumulation_of_bf16_operands():
+    x_shape, kernel_shape, strides, padding = CASES["enc 3x3/2"]
+    x, kernel = _operands(x_shape, kernel_shape)
+    ours = onednn.conv2d(x, kernel, strides, padding, jnp.bfloat16)
+    same_operands = _xla(x, kernel, strides, padding, jnp.bfloat16)  # XLA on the same bf16 values
+    assert _relative_error(ours, same_operands) <= 1e-5 < _relative_error(ours, _xla(x, kernel, strides, padding,
+                                                                                    jnp.float32))
+
+
+@needs_onednn
+def test_vmap_over_inputs_and_kernels():
+    x_shape, kernel_shape, strides, padding = CASES["odd sizes, uneven padding"]
+    xs = jax.random.normal(jax.random.PRNGKey(3), (3,) + x_shape)
+    kernels = jax.random.normal(jax.random.PRNGKey(4), (3,) + kernel_shape)
+    conv = lambda x, k: onednn.conv2d(x, k, strides, padding, jnp.float32)  # noqa: E731
+    shared = jax.jit(jax.vmap(conv, in_axes=(0, None)))(xs, kernels[0])
+    paired = jax.jit(jax.vmap(jax.grad(lambda x, k: jnp.sum(conv(x, k) ** 2), 1)))(xs, kernels)
+    for i in range(3):
+        np.testing.assert_allclose(shared[i], _xla(xs[i], kernels[0], strides, padding, jnp.float32),
+                                   rtol=1e-5, atol=1e-5)
+        want = jax.grad(lambda k: jnp.sum(_xla(xs[i], k, strides, padding, jnp.float32) ** 2))(kernels[i])
+        assert _relative_error(paired[i], want) <= 1e-5
+
+
+def test_bad_shapes_raise_errors_naming_the_problem():
+    x, kernel = jnp.zeros((2, 8, 8, 3)), jnp.zeros((3, 3, 4, 8))
+    with pytest.raises(ValueError, match="3 channels but the kernel expects 4"):
+        onednn.output_shape(x.shape, kernel.shape, (2, 2), ((0, 1), (0, 1)))
+    with pytest.raises(ValueError, match="NHWC|N, H, W"):
+        onednn.output_shape((8, 8, 3), kernel.shape, (2, 2), ((0, 1), (0, 1)))
+    config = latent.default_config()
+    config.conv_backend = "cuda"
+    with pytest.raises(ValueError, match="conv_backend must be one of"):
+        latent.check_config(config)
+
+
+@needs_onednn
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_networks_give_the_same_function_on_both_backends(dtype):
+    dtype = jnp.dtype(dtype)
+    images = jax.random.randint(jax.random.PRNGKey(0), (3, 16, 16, 3), 0, 256).astype(jnp.uint8)
+    latent_vector = jax.random.normal(jax.random.PRNGKey(1), (5, 24))
+    for module, x in ((networks.Encoder64(16, 32, dtype), images), (networks.Decoder64(16, 3, dtype), latent_vector)):
+        params = module.init(jax.random.PRNGKey(2), x)
+        fast = module.clone(conv_backend="onednn")
+        assert jax.tree.structure(fast.init(jax.random.PRNGKey(2), x)) == jax.tree.structure(params)
+        loss = lambda p, m: jnp.sum(jnp.sin(m.apply(p, x)))  # noqa: E731
+        assert _relative_error(jax.jit(fast.apply)(params, x), module.apply(params, x)) <= TOLERANCE[dtype.name]
+        grads = jax.jit(jax.grad(loss), static_argnums=1)(params, fast)
+        for got, want in zip(jax.tree.leaves(grads), jax.tree.leaves(jax.grad(loss)(params, module))):
+            assert _relative_error(got, want) <= 2 * TOLERANCE[dtype.name]
+
+
+def test_onednn_root_not_found_names_where_it_looked(monkeypatch, tmp_path):
+    monkeypatch.setenv("JID_ONEDNN_ROOT", str(tmp_path))
+    with pytest.raises(onednn.BuildError, match="oneDNN not found under"):
+        onednn._onednn_root()
+
+
+def test_without_a_compiler_onednn_falls_back_to_xla(tmp_path):
+    """A fresh process with no compiler and an empty build cache: unavailable, with the reason, and
+    conv_backend="onednn" warns and computes what "xla" computes."""
+    script = textwrap.dedent("""
+        import warnings, jax, jax.numpy as jnp
+        from jax_interp_drive import networks
+        from jax_interp_drive.ops import onednn
+        assert not onednn.available()
+        print(onednn.status())
+        images = jnp.arange(2 * 8 * 8 * 3, dtype=jnp.uint8).reshape(2, 8, 8, 3)
+        module = networks.Encoder64(8, 16)
+        params = module.init(jax.random.PRNGKey(0), images)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            fallback = module.clone(conv_backend="onednn").apply(params, images)
+        print([str(w.message) for w in caught])
+        assert (fallback == module.apply(params, images)).all()
+    """)
+    env = dict(os.environ, CXX=str(tmp_path / "no-such-compiler"), JID_CACHE_DIR=str(tmp_path / "cache"))
+    result = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
+                            cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert result.returncode == 0, result.stderr
+    assert "oneDNN extension unavailable: no C++ compiler found" in result.stdout
+    assert "conv_backend='onednn' falls back to 'xla'" in result.stdout
