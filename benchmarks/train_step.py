@@ -1,12 +1,16 @@
-"""Seconds per agent.train_step (median after warm-up), compile time, XLA FLOPs, utilisation, bf16 speed-up.
+"""Seconds per agent.train_step for each conv backend × compute dtype, utilisation, bf16 speed-up.
 
 Configs: "paper" (batch 256/32 windows of 11 steps, 2 encoders, 3 decoders, 64×64) and "cpu" (the
 ``latent_sac`` group of ``experiments/urban_cpu.py``: 32×32, batch 32/8, 8 steps). Each config runs
-with ``compute_dtype`` float32 and bfloat16. Utilisation = achieved GFLOP/s (XLA cost-analysis FLOPs
-of the compiled fp32 step over its median time) / this machine's dense fp32 4096² matmul GFLOP/s,
-measured in the same run right before that config; ``bf16_speedup`` = fp32 s/step / bf16 s/step.
+with ``conv_backend`` "xla" and "onednn" (the latter only where the oneDNN extension loads) and
+``compute_dtype`` float32 and bfloat16, all in one process. FLOPs per step are XLA's cost analysis of
+the XLA-backend fp32 step (XLA does not count the FLOPs inside oneDNN's custom calls, and every run
+computes the same function), so GFLOP/s = those FLOPs / the run's median s/step; utilisation = that
+over this machine's dense fp32 4096² matmul GFLOP/s, measured in the same run right before the
+config; ``bf16_speedup`` = fp32 s/step / bf16 s/step of the same backend; ``onednn_speedup`` = XLA
+fp32 s/step / the oneDNN run's s/step.
 
-    python benchmarks/train_step.py [--quick] [--configs paper,cpu] [--steps N] [--json PATH]
+    python benchmarks/train_step.py [--quick] [--configs paper,cpu] [--backends xla,onednn] [--steps N] [--json PATH]
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax_interp_drive import agent
+from jax_interp_drive.networks import CONV_BACKENDS
+from jax_interp_drive.ops import onednn
 
 DTYPES = ("float32", "bfloat16")
 
@@ -67,10 +73,10 @@ def matmul_gflops(dtype=jnp.float32, size: int = 4096, repeats: int = 5) -> floa
     return 2.0 * size**3 / statistics.median(times) / 1e9
 
 
-def bench_step(overrides: dict, dtype: str, steps: int) -> dict:
-    """Compile and time agent.train_step for one config and compute dtype."""
+def bench_step(overrides: dict, backend: str, dtype: str, steps: int) -> dict:
+    """Compile and time agent.train_step for one config, conv backend and compute dtype."""
     config = agent.default_config()
-    config.update(overrides, compute_dtype=dtype)
+    config.update(overrides, compute_dtype=dtype, conv_backend=backend)
     size = config.image_size
     spec = {image: (size, size, 3) for image in ("camera", "lidar", "birdeye")}
     state = agent.init(jax.random.PRNGKey(0), config, spec, 2)
@@ -88,59 +94,73 @@ def bench_step(overrides: dict, dtype: str, steps: int) -> dict:
         state, metrics = compiled(state, batch, jax.random.PRNGKey(step))
         jax.block_until_ready(metrics)
         times.append(time.perf_counter() - start)
-    seconds = statistics.median(times)
-    return dict(compute_dtype=dtype, seconds_per_step=seconds, seconds_all=times, compile_seconds=compile_seconds,
-                flops=flops, gflops_per_second=flops / seconds / 1e9, loss_finite=float(metrics["loss/finite"]))
+    return dict(conv_backend=backend, compute_dtype=dtype, seconds_per_step=statistics.median(times),
+                seconds_all=times, compile_seconds=compile_seconds, xla_counted_flops=flops,
+                loss_finite=float(metrics["loss/finite"]))
 
 
-def bench_config(overrides: dict, steps: int) -> dict:
-    """fp32 and bf16 runs of one config, with the fp32 matmul peak measured just before."""
+def bench_config(overrides: dict, backends: list[str], steps: int) -> dict:
+    """Every backend × dtype run of one config, with the fp32 matmul peak measured just before."""
     peak = matmul_gflops()
-    runs = {dtype: bench_step(overrides, dtype, steps) for dtype in DTYPES}
-    fp32 = runs["float32"]
-    return dict(**overrides, **{k: fp32[k] for k in ("seconds_per_step", "seconds_all", "compile_seconds", "flops",
-                                                      "gflops_per_second")},
-                matmul_gflops_per_second=peak, utilisation=fp32["gflops_per_second"] / peak,
-                bf16=runs["bfloat16"], bf16_speedup=fp32["seconds_per_step"] / runs["bfloat16"]["seconds_per_step"])
+    runs = {f"{backend}/{dtype}": bench_step(overrides, backend, dtype, steps)
+            for backend in ["xla"] + [b for b in backends if b != "xla"] for dtype in DTYPES}
+    flops = runs["xla/float32"]["xla_counted_flops"]
+    for run in runs.values():
+        run.update(gflops_per_second=flops / run["seconds_per_step"] / 1e9,
+                   utilisation=flops / run["seconds_per_step"] / 1e9 / peak,
+                   onednn_speedup=runs["xla/float32"]["seconds_per_step"] / run["seconds_per_step"])
+        run["bf16_speedup"] = (runs[f"{run['conv_backend']}/float32"]["seconds_per_step"]
+                               / runs[f"{run['conv_backend']}/bfloat16"]["seconds_per_step"])
+    if "xla" not in backends:
+        runs = {name: run for name, run in runs.items() if not name.startswith("xla/")}
+    return dict(**overrides, flops=flops, matmul_gflops_per_second=peak, runs=runs)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="cpu config only, 3 timed steps (~1 min)")
     parser.add_argument("--configs", default="paper,cpu", help="comma-separated subset of paper,cpu")
+    parser.add_argument("--backends", default="xla,onednn", help="comma-separated subset of xla,onednn")
     parser.add_argument("--steps", type=int, default=None, help="timed steps per run (default 3 paper, 10 cpu)")
     parser.add_argument("--json", default=None, help="write the results to this path")
     args = parser.parse_args()
     configs = {"paper": {}, "cpu": cpu_preset()}
     names = ["cpu"] if args.quick else [name.strip() for name in args.configs.split(",")]
-    unknown = [name for name in names if name not in configs]
+    backends = [name.strip() for name in args.backends.split(",")]
+    unknown = [name for name in names if name not in configs] + [b for b in backends if b not in CONV_BACKENDS]
     if unknown:
-        raise SystemExit(f"unknown config(s) {unknown}; choose from {sorted(configs)}")
+        raise SystemExit(f"unknown config(s)/backend(s) {unknown}; choose from {sorted(configs)} / {CONV_BACKENDS}")
+    if "onednn" in backends and not onednn.available():
+        print(f"skipping conv_backend=onednn: {onednn.status()}")
+        backends = [b for b in backends if b != "onednn"] or ["xla"]
     bf16_peak = matmul_gflops(jnp.bfloat16)
-    print(f"device: {jax.devices()[0].device_kind}, jax {jax.__version__}; bf16→f32 matmul 4096²: {bf16_peak:.1f} GFLOP/s")
-    header = (f"{'config':<6} {'dtype':<9} {'s/step':>8} {'compile s':>9} {'GFLOP':>7} {'GFLOP/s':>8} "
-              f"{'fp32 mm GFLOP/s':>15} {'util':>5} {'bf16 x':>6}")
+    print(f"device: {jax.devices()[0].device_kind}, jax {jax.__version__}; {onednn.status()}")
+    print(f"bf16→f32 matmul 4096²: {bf16_peak:.1f} GFLOP/s")
+    header = (f"{'config':<6} {'backend':<7} {'dtype':<9} {'s/step':>8} {'compile s':>9} {'GFLOP':>7} {'GFLOP/s':>8} "
+              f"{'fp32 mm GFLOP/s':>15} {'util':>5} {'bf16 x':>6} {'vs xla fp32':>11}")
     results = {}
     for name in names:
         steps = args.steps or (3 if args.quick or name == "paper" else 10)
-        results[name] = result = bench_config(configs[name], steps)
+        results[name] = result = bench_config(configs[name], backends, steps)
         print(header)
-        print(f"{name:<6} {'float32':<9} {result['seconds_per_step']:8.3f} {result['compile_seconds']:9.1f} "
-              f"{result['flops'] / 1e9:7.1f} {result['gflops_per_second']:8.1f} "
-              f"{result['matmul_gflops_per_second']:15.1f} {result['utilisation']:5.2f}")
-        bf16 = result["bf16"]
-        print(f"{name:<6} {'bfloat16':<9} {bf16['seconds_per_step']:8.3f} {bf16['compile_seconds']:9.1f} "
-              f"{bf16['flops'] / 1e9:7.1f} {bf16['gflops_per_second']:8.1f} {'':>15} {'':>5} "
-              f"{result['bf16_speedup']:6.2f}", flush=True)
+        for run in result["runs"].values():
+            bf16 = run["compute_dtype"] == "bfloat16"
+            print(f"{name:<6} {run['conv_backend']:<7} {run['compute_dtype']:<9} {run['seconds_per_step']:8.3f} "
+                  f"{run['compile_seconds']:9.1f} {result['flops'] / 1e9:7.1f} {run['gflops_per_second']:8.1f} "
+                  f"{result['matmul_gflops_per_second']:15.1f} {run['utilisation']:5.2f} "
+                  f"{run['bf16_speedup'] if bf16 else float('nan'):6.2f} {run['onednn_speedup']:11.2f}", flush=True)
     peak_rss_bytes = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # ru_maxrss is KiB on Linux
     print(f"peak host memory (ru_maxrss): {peak_rss_bytes / 2**20:.0f} MiB")
     if args.json:
         first = results[names[0]]
-        summary = {k: first[k] for k in ("seconds_per_step", "compile_seconds", "flops", "gflops_per_second",
-                                         "matmul_gflops_per_second", "utilisation", "bf16_speedup")}
+        main_run = first["runs"][f"{backends[-1]}/float32"]  # the default backend where it loads
+        summary = {k: main_run[k] for k in ("seconds_per_step", "compile_seconds", "gflops_per_second",
+                                            "utilisation", "bf16_speedup")}
         with open(args.json, "w") as file:
-            json.dump(dict(device=jax.devices()[0].device_kind, jax=jax.__version__, summary_config=names[0],
-                           **summary, bf16_matmul_gflops_per_second=bf16_peak, peak_rss_bytes=peak_rss_bytes,
+            json.dump(dict(device=jax.devices()[0].device_kind, jax=jax.__version__, onednn=onednn.status(),
+                           summary_config=names[0], summary_backend=backends[-1], flops=first["flops"],
+                           matmul_gflops_per_second=first["matmul_gflops_per_second"], **summary,
+                           bf16_matmul_gflops_per_second=bf16_peak, peak_rss_bytes=peak_rss_bytes,
                            configs=results), file, indent=2)
 
 
