@@ -34,11 +34,11 @@ METHODS = {
     # Ablations of the CPU preset's levers (docs/learning.md), one switched off each, and all.
     "latent_sac_1transition": ("latent_sac", ["latent_sac.sac_transitions=1"]),
     "latent_sac_1step": ("latent_sac", ["latent_sac.n_step=1"]),
-    "latent_sac_4transitions_3step": ("latent_sac", ["latent_sac.sac_transitions=4", "latent_sac.n_step=3"]),
+    "latent_sac_2transitions_2step": ("latent_sac", ["latent_sac.sac_transitions=2", "latent_sac.n_step=2"]),
     "latent_sac_no_pretrain": ("latent_sac", ["latent_sac.model_pretrain_steps=0"]),
     # The diagnosis levers: 32-pixel images over 32 m (1 m per pixel) instead of the preset's 16 m
-    # (with SAC on 4 transitions and 3-step returns, as it ran), and SAC on 4 transitions per
-    # window with 3-step returns (latents from the window's second step on).
+    # (with SAC on 4 transitions and 3-step returns, as it ran), and SAC on 2 transitions per
+    # window with 2-step returns (latents with at least 4 steps of filtering history).
     "latent_sac_1mpx": ("latent_sac", ["env.sensors.view_m=32.0", "env.sensors.ego_offset_m=12.0",
                                        "latent_sac.sac_transitions=4", "latent_sac.n_step=3"]),
     "latent_sac_no_levers": ("latent_sac", ["latent_sac.sac_transitions=1", "latent_sac.n_step=1",

@@ -9,7 +9,9 @@ checkpoint restarts from step 0; a finished one says so. SIGINT / SIGTERM checkp
 
 from __future__ import annotations
 
+import re
 import sys
+from pathlib import Path
 
 from absl import app, flags, logging
 from ml_collections import config_flags
@@ -22,12 +24,20 @@ _RUN_DIR = flags.DEFINE_string("run_dir", None, "run directory for a new run (de
                                "under config.train.log_dir)")
 
 
+def one_line(error: Exception) -> str:
+    """The message of ``error``; where it is a traceback (a config file that failed to load),
+    the message of the exception it shows first."""
+    raised = [line.split(": ", 1)[1] for line in str(error).splitlines()
+              if re.match(r"^\w+(Error|Exception): ", line)]
+    return raised[0] if raised else str(error)
+
+
 def parse_flags(argv: list[str]) -> list[str]:
     """absl's flag parsing, every failure as one line (a config override's names its field)."""
     try:
         return flags.FLAGS(argv)
     except flags.Error as error:
-        sys.exit(f"error: {error}")
+        sys.exit(f"error: {one_line(error)}")
     except (AttributeError, KeyError) as error:      # ml_collections: an unknown override field
         sys.exit(f"error: {override_error(argv, error)}")
     except Exception as error:                          # e.g. --resume of a directory without a run
@@ -44,7 +54,8 @@ def main(argv: list[str]) -> None:
     from jax_interp_drive import training
 
     try:
-        if _RESUME.value and not training.has_checkpoint(_RESUME.value):
+        is_run_dir = _RESUME.value and (Path(_RESUME.value) / training.CONFIG_FILE).exists()
+        if is_run_dir and not training.has_checkpoint(_RESUME.value):
             print(f"no checkpoint in {_RESUME.value} yet (stopped before its first one): "
                   f"restarting it from step 0", flush=True)
             trainer = training.Trainer(_CONFIG.value, run_dir=_RESUME.value)
@@ -52,8 +63,8 @@ def main(argv: list[str]) -> None:
             trainer = training.Trainer(_CONFIG.value, run_dir=_RESUME.value, resume=True)
         else:
             trainer = training.Trainer(_CONFIG.value, run_dir=_RUN_DIR.value)
-    except (ValueError, FileNotFoundError) as error:    # a bad config, run dir or checkpoint
-        sys.exit(f"error: {error}")
+    except (ValueError, OSError) as error:    # a bad config, run dir or checkpoint (config_flags
+        sys.exit(f"error: {one_line(error)}")  # reports a config file that failed to load as OSError)
     print(f"run directory: {trainer.run_dir}", flush=True)
     try:
         summary = trainer.run()

@@ -27,15 +27,17 @@ def get_config() -> ml_collections.ConfigDict:
     for name in ("dqn", "ddpg", "td3", "sac"):
         config[name].batch_size = 32
         config[name].seq_len = 8
-    # Levers (docs/learning.md measures each): SAC on the last 2 transitions of every window with
-    # 2-step returns (its latents then have >= 4 steps of filtering history: on earlier ones the
-    # critic could not tell standing from driving), the model pre-trained on the random phase
-    # before SAC starts, one train iteration per environment step.
-    config.latent_sac.sac_transitions = 2
-    config.latent_sac.n_step = 2
+    # Levers (docs/learning.md): SAC on the last 4 transitions of every window with 3-step
+    # returns, the model pre-trained on the random phase before SAC starts, one train iteration
+    # per environment step. Measured: route progress 0.50 / 0.47 (seeds 0 / 1) after 2000 steps;
+    # trained longer, both collapsed into standing still (the critic overvalues it on latents
+    # with one or two steps of filtering history); 2 transitions with 2-step returns is the
+    # candidate fix under test there.
+    config.latent_sac.sac_transitions = 4
+    config.latent_sac.n_step = 3
     config.latent_sac.model_pretrain_steps = 500
     config.replay.capacity = 20_000
-    config.train.total_steps = 3000
+    config.train.total_steps = 2000
     config.train.random_steps = 1000
     config.train.learning_starts = 1000
     config.train.train_every = 1

@@ -38,7 +38,7 @@ def default_config() -> ml_collections.ConfigDict:
         hidden_dim=256,
         likelihood_std=float(np.sqrt(0.1)),
         compute_dtype="float32",
-        conv_backend="onednn",  # "xla" | "onednn" (falls back to "xla" where oneDNN is unavailable)
+        conv_backend="xla",  # "xla" | "onednn" (opt-in; falls back to "xla" without oneDNN)
     ))
 
 

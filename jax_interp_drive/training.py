@@ -428,11 +428,14 @@ class Trainer:
                 self.state, metrics = model_train_step(self.state, jax.device_put(
                     {k: v for k, v in batch.items() if k not in actors.SIDE_FIELDS}), train_key)
             self.pretrain_updates += 1
+            metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            bad = sorted(k for k, v in metrics.items() if not np.isfinite(v))
+            if bad:             # the state is not used to act nor saved
+                raise FloatingPointError(
+                    f"training diverged at step {self.step} (pre-training step "
+                    f"{self.pretrain_updates}): non-finite {', '.join(bad)}; this state was not "
+                    f"used or saved")
             if self.pretrain_updates % log_every == 0 or self.pretrain_updates == total:
-                metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                if not metrics["loss/finite"]:
-                    raise FloatingPointError(f"non-finite model loss at pre-training step "
-                                             f"{self.pretrain_updates}: {metrics}")
                 if self.pretrain_updates == total:
                     self._log(self.step, {**metrics, "updates": float(total)}, prefix="pretrain/")
                 print(f"model pre-training {self.pretrain_updates}/{total}: "

@@ -245,7 +245,7 @@ def test_divergence_stops_before_the_state_acts_or_is_saved(tmp_path):
     config.latent_sac.model_lr = 1e6
     config.train.checkpoint_every = 1
     trainer = training.Trainer(config)
-    with pytest.raises(FloatingPointError, match=r"training diverged at step (\d+) \(train step \d+\): "
+    with pytest.raises(FloatingPointError, match=r"training diverged at step (\d+) \((train|pre-training) step \d+\): "
                                                  r"non-finite .*model/loss") as error:
         trainer.run()
     step = int(str(error.value).split()[4])

@@ -45,7 +45,7 @@ def base_config() -> ml_collections.ConfigDict:
         "output_dim": 100,  # Dense after the LSTM
         "hidden_dim": 256,  # hidden width of the Q / actor heads
         "compute_dtype": "float32",  # of the conv encoders: float32 | bfloat16
-        "conv_backend": "onednn",  # of the conv encoders: xla | onednn (falls back to xla if unavailable)
+        "conv_backend": "xla",  # of the conv encoders: xla | onednn (opt-in; falls back to xla if unavailable)
         "batch_size": 256,
         "seq_len": 11,  # T+1
         "gamma": 0.99,
