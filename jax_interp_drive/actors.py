@@ -57,6 +57,11 @@ def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
     return carried, now
 
 
+def policy_inputs(agent_config) -> tuple[str, ...]:
+    """The observations the policy reads: its images (or state) and its measurements."""
+    return tuple(agent_config.inputs) + tuple(agent_config.get("measurements", ()))
+
+
 def policy_action(algo, state: Any, filter_state: Any, inputs: tuple[str, ...],
                   obs: Mapping[str, np.ndarray], prev_action: np.ndarray, is_first: bool,
                   key: jax.Array) -> tuple[np.ndarray, Any]:
@@ -195,7 +200,7 @@ class EnvActor:
     def __init__(self, algo, config: ml_collections.ConfigDict, index: int, seed_words: tuple,
                  random_steps: int):
         self.algo, self.index = algo, index
-        self.inputs = tuple(config[config.agent].inputs)
+        self.inputs = policy_inputs(config[config.agent])
         self.env = envs.make_env(config.env, action_repeat=config.train.action_repeat)
         self.action_dim = int(self.env.action_space.shape[0])
         self.rng = np.random.default_rng([config.seed, 3, index, *seed_words])

@@ -124,7 +124,11 @@ def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
         channels_ok = len(shape) == 3 and (name not in config.reconstruct or shape[2] == latent_model.IMAGE_CHANNELS)
         if not channels_ok or shape[:2] != (size, size):
             raise ValueError(f"observation '{name}' must be ({size}, {size}, 3), got {shape}")
-    spec = {name: spec[name] for name in sorted(set(config.inputs) | set(config.reconstruct))}
+    for name in config.measurements:
+        if name not in spec or len(spec[name]) != 1:
+            raise ValueError(f"config.measurements names '{name}': the observation_spec must have it as a "
+                             f"vector (M,); has {spec.get(name, 'no such key')} (env.measurements turns it on)")
+    spec = {name: spec[name] for name in sorted(set(config.inputs) | set(config.reconstruct) | set(config.measurements))}
 
     key_model, key_sac = jax.random.split(key)
     model_params = latent_model.init_params(key_model, config, spec, action_dim)
@@ -296,6 +300,11 @@ def _check_array(name: str, value: Any, shape: tuple, dtypes: tuple) -> None:
         raise ValueError(f"batch['{name}'] must have dtype {'/'.join(map(str, dtypes))}, got {value.dtype}")
 
 
+def _observation_dtypes(state: AgentState, name: str) -> tuple:
+    """Images are uint8, measurement vectors float32."""
+    return (jnp.float32,) if name in state.config.measurements else (jnp.uint8,)
+
+
 def validate_batch(state: AgentState, batch: Mapping[str, Any]) -> dict[str, Any]:
     """Checks keys, shapes and dtypes (no device transfer); returns the entries train_step uses."""
     config = state.config
@@ -305,7 +314,7 @@ def validate_batch(state: AgentState, batch: Mapping[str, Any]) -> dict[str, Any
     if missing:
         raise ValueError(f"batch is missing {missing} (needs {required})")
     for name, shape in state.observation_spec:
-        _check_array(name, batch[name], lead + tuple(shape), (jnp.uint8,))
+        _check_array(name, batch[name], lead + tuple(shape), _observation_dtypes(state, name))
     _check_array("action", batch["action"], lead + (state.action_dim,), (jnp.float32,))
     _check_array("reward", batch["reward"], lead, (jnp.float32,))
     for name in FLAG_KEYS:
@@ -356,22 +365,25 @@ def act(state: AgentState, filter_state: FilterState, observation: Mapping[str, 
         is_first: Any, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
     """Filters the latent with this observation and acts (jitted core).
 
-    Unbatched: observation {name: uint8 (H, W, C)}, prev_action (A,), is_first (), latent (z,).
+    Unbatched: observation {name: uint8 (H, W, C) image, or float32 (M,) for config.measurements},
+    prev_action (A,), is_first (), latent (z,).
     Batched over N parallel envs: add a leading N to all of them (``initial_filter_state(state,
     (N,))``). ``prev_action`` is the action that led to this observation (ignored where is_first).
     Returns action (..., A) in (−1, 1) (tanh of the mean if deterministic) and the new filter state.
     """
     lead = filter_state.latent.shape[:-1]
-    for name in state.config.inputs:
+    names = tuple(state.config.inputs) + tuple(state.config.measurements)
+    for name in names:
         if name not in observation:
             raise ValueError(f"observation is missing '{name}'")
         expected = lead + dict(state.observation_spec)[name]
-        if tuple(observation[name].shape) != expected or observation[name].dtype != jnp.uint8:
-            raise ValueError(f"observation['{name}'] must be uint8 {expected}, got "
+        dtype = _observation_dtypes(state, name)[0]
+        if tuple(observation[name].shape) != expected or observation[name].dtype != dtype:
+            raise ValueError(f"observation['{name}'] must be {jnp.dtype(dtype)} {expected}, got "
                              f"{observation[name].dtype} {tuple(observation[name].shape)}")
     if tuple(jnp.shape(prev_action)) != lead + (state.action_dim,):
         raise ValueError(f"prev_action must have shape {lead + (state.action_dim,)}, got {jnp.shape(prev_action)}")
-    inputs = {name: observation[name] for name in state.config.inputs}
+    inputs = {name: observation[name] for name in names}
     is_first = jnp.broadcast_to(jnp.asarray(is_first, bool), lead)
     return _act_jit(state, filter_state, inputs, jnp.asarray(prev_action, jnp.float32), is_first, key,
                     deterministic=bool(deterministic))

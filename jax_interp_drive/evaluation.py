@@ -109,7 +109,8 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
             decoded = {name: np.asarray(image) for name, image in decoded.items()}
         if MASK in decoded:
             ep.mask_errors.append(float(mask_error(decoded[MASK], obs[MASK])))
-        for frames, images in ((ep.true_frames, obs), (ep.decoded_frames, decoded)):
+        true_images = {name: image for name, image in obs.items() if np.ndim(image) == 3}  # not vectors
+        for frames, images in ((ep.true_frames, true_images), (ep.decoded_frames, decoded)):
             for name, image in images.items():
                 kept = frames.setdefault(name, [])
                 kept.append(viz.to_uint8(name, image))

@@ -20,7 +20,8 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from jax_interp_drive.networks import Decoder64, Encoder64, GaussianHead, check_conv_backend, compute_dtype
+from jax_interp_drive.networks import (Decoder64, Encoder64, GaussianHead, MeasurementDecoder, MeasurementEncoder,
+                                       check_conv_backend, compute_dtype)
 
 SENSORS = ("camera", "lidar", "birdeye")
 IMAGE_CHANNELS = 3  # every reconstructed image is (S, S, 3)
@@ -37,6 +38,10 @@ def default_config() -> ml_collections.ConfigDict:
         feature_dim=256,
         hidden_dim=256,
         likelihood_std=float(np.sqrt(0.1)),
+        # Float32 vector observations (e.g. ("speed",), the env's `measurements`) encoded beside the
+        # images and reconstructed with `measurement_std`; the paper uses none.
+        measurements=(),
+        measurement_std=0.1,
         compute_dtype="float32",
         conv_backend="xla",  # "xla" | "onednn" (opt-in; falls back to "xla" without oneDNN)
     ))
@@ -51,6 +56,11 @@ def check_config(config: ml_collections.ConfigDict) -> None:
         unknown = [name for name in names if name not in SENSORS]
         if unknown:
             raise ValueError(f"config.{field} has unknown image names {unknown}; known: {SENSORS}")
+    images = [name for name in config.measurements if name in SENSORS]
+    if images:
+        raise ValueError(f"config.measurements names images {images}; put them in config.inputs")
+    if not config.measurement_std > 0:
+        raise ValueError(f"config.measurement_std must be > 0, got {config.measurement_std}")
     compute_dtype(config.compute_dtype)
     check_conv_backend(config.conv_backend)
 
@@ -65,6 +75,7 @@ class Modules(NamedTuple):
     z1_prior: GaussianHead  # p(z1_{t+1} | z2_t, a)
     z2_first: GaussianHead  # p(z2_1 | z1_1) = q(z2_1 | ·)
     z2_prior: GaussianHead  # p(z2_{t+1} | z1_{t+1}, z2_t, a) = q(z2_{t+1} | ·)
+    measurement_encoder: MeasurementEncoder  # measurement (..., M) -> (..., F), one per name
 
 
 def modules(config: ml_collections.ConfigDict) -> Modules:
@@ -76,7 +87,13 @@ def modules(config: ml_collections.ConfigDict) -> Modules:
         encoder=Encoder64(config.image_size, config.feature_dim, dtype, config.conv_backend),
         decoder=Decoder64(config.image_size, IMAGE_CHANNELS, dtype, config.conv_backend),
         z1_post_first=z1_head, z1_post=z1_head, z1_prior=z1_head, z2_first=z2_head, z2_prior=z2_head,
+        measurement_encoder=MeasurementEncoder(config.feature_dim, config.hidden_dim, dtype),
     )
+
+
+def measurement_decoder(config: ml_collections.ConfigDict, size: int) -> MeasurementDecoder:
+    """The decoder of one ``size``-vector measurement."""
+    return MeasurementDecoder(size, config.hidden_dim, compute_dtype(config.compute_dtype))
 
 
 def latent_dim(config: ml_collections.ConfigDict) -> int:
@@ -85,10 +102,12 @@ def latent_dim(config: ml_collections.ConfigDict) -> int:
 
 def init_params(key: jax.Array, config: ml_collections.ConfigDict,
                 observation_spec: Mapping[str, tuple[int, int, int]], action_dim: int) -> dict:
-    """Initial parameters: {"encoders": {name}, "decoders": {name}, and the five Gaussian heads}."""
+    """Initial parameters: {"encoders": {name}, "decoders": {name}, and the five Gaussian heads},
+    plus {"measurement_encoders": {name}, "measurement_decoders": {name}} where the config has
+    measurements (``observation_spec[name]`` = (M,))."""
     check_config(config)
     m = modules(config)
-    keys = iter(jax.random.split(key, 5 + len(config.inputs) + len(config.reconstruct)))
+    keys = iter(jax.random.split(key, 5 + len(config.inputs) + len(config.reconstruct) + 2 * len(config.measurements)))
     z1, z2 = jnp.zeros((1, config.z1_dim)), jnp.zeros((1, config.z2_dim))
     feature, action = jnp.zeros((1, config.feature_dim)), jnp.zeros((1, action_dim))
     params = {
@@ -102,13 +121,26 @@ def init_params(key: jax.Array, config: ml_collections.ConfigDict,
         "z2_first": m.z2_first.init(next(keys), z1),
         "z2_prior": m.z2_prior.init(next(keys), jnp.concatenate([z1, z2, action], -1)),
     }
+    if config.measurements:
+        latent = jnp.zeros((1, latent_dim(config)))
+        params["measurement_encoders"] = {
+            name: m.measurement_encoder.init(next(keys), jnp.zeros((1,) + tuple(observation_spec[name])))
+            for name in config.measurements}
+        params["measurement_decoders"] = {
+            name: measurement_decoder(config, observation_spec[name][-1]).init(next(keys), latent)
+            for name in config.measurements}
     return params
 
 
 def encode(params: dict, config: ml_collections.ConfigDict, observation: Mapping[str, jax.Array]) -> jax.Array:
-    """Σ over ``config.inputs`` of the per-sensor features: uint8 (..., S, S, C) -> (..., feature_dim)."""
-    encoder = modules(config).encoder
-    return sum(encoder.apply(params["encoders"][name], observation[name]) for name in config.inputs)
+    """Σ over ``config.inputs`` of the per-sensor features, uint8 (..., S, S, C) -> (..., feature_dim),
+    plus Σ over ``config.measurements`` of theirs, float32 (..., M) -> (..., feature_dim)."""
+    m = modules(config)
+    feature = sum(m.encoder.apply(params["encoders"][name], observation[name]) for name in config.inputs)
+    for name in config.measurements:
+        feature = feature + m.measurement_encoder.apply(params["measurement_encoders"][name], observation[name])
+    return feature
+
 
 
 def decode(params: dict, config: ml_collections.ConfigDict, latent: jax.Array) -> dict[str, jax.Array]:
@@ -123,10 +155,11 @@ def kl_diag_normal(mean_q: jax.Array, std_q: jax.Array, mean_p: jax.Array, std_p
     return 0.5 * jnp.sum(var_ratio + ((mean_q - mean_p) / std_p) ** 2 - 1.0 - jnp.log(var_ratio), axis=-1)
 
 
-def normal_log_likelihood(x: jax.Array, loc: jax.Array, std: float) -> jax.Array:
-    """Σ over (H, W, C) of log N(x; loc, std²): images (..., H, W, C) -> (...)."""
+def normal_log_likelihood(x: jax.Array, loc: jax.Array, std: float, event_ndims: int = 3) -> jax.Array:
+    """Σ over the last ``event_ndims`` axes of log N(x; loc, std²): images (..., H, W, C) -> (...)
+    (``event_ndims=1``: vectors (..., M) -> (...))."""
     log_density = -0.5 * ((x - loc) / std) ** 2 - np.log(std) - 0.5 * np.log(2.0 * np.pi)
-    return jnp.sum(log_density, axis=(-3, -2, -1))
+    return jnp.sum(log_density, axis=tuple(range(-event_ndims, 0)))
 
 
 def filter_step(params: dict, config: ml_collections.ConfigDict, prev_latent: jax.Array, action: jax.Array,
@@ -224,6 +257,13 @@ def elbo_terms(params: dict, config: ml_collections.ConfigDict, batch: Mapping[s
         metrics[f"model/log_likelihood/{name}"] = jnp.mean(jnp.sum(image_ll, axis=1))
         metrics[f"model/mse/{name}"] = jnp.mean((mean - target) ** 2)
         metrics[f"model/mae/{name}"] = jnp.mean(jnp.abs(mean - target))
+    for name in config.measurements:
+        target = batch[name].astype(jnp.float32)  # (B, T, M)
+        mean = measurement_decoder(config, target.shape[-1]).apply(params["measurement_decoders"][name], latents)
+        measurement_ll = normal_log_likelihood(target, mean, config.measurement_std, event_ndims=1)  # (B, T)
+        log_likelihood = log_likelihood + measurement_ll
+        metrics[f"model/log_likelihood/{name}"] = jnp.mean(jnp.sum(measurement_ll, axis=1))
+        metrics[f"model/mae/{name}"] = jnp.mean(jnp.abs(mean - target))
     elbo_value = jnp.mean(jnp.sum(log_likelihood - kl1, axis=1))
     metrics["model/kl1"] = jnp.mean(jnp.sum(kl1, axis=1))
     metrics["model/kl2"] = jnp.zeros((), jnp.float32)  # q(z2) is p(z2)'s network
@@ -234,10 +274,11 @@ def elbo_terms(params: dict, config: ml_collections.ConfigDict, batch: Mapping[s
 
 def elbo(params: dict, config: ml_collections.ConfigDict, batch: Mapping[str, jax.Array],
          key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Model loss −mean_B Σ_t [Σ_images log N(x | decoded, std) − KL1_t − KL2_t] and its metrics.
+    """Model loss −mean_B Σ_t [Σ_images log N(x | decoded, std) + Σ_measurements log N(m | decoded,
+    measurement_std) − KL1_t − KL2_t] and its metrics.
 
-    batch: images uint8 (B, T, S, S, C) for ``config.inputs``/``reconstruct``, ``action``
-    (B, T, A), ``is_first`` (B, T). Metrics (f32 scalars): model/loss, model/elbo, model/kl1,
+    batch: images uint8 (B, T, S, S, C) for ``config.inputs``/``reconstruct``, measurements float32
+    (B, T, M) for ``config.measurements``, ``action`` (B, T, A), ``is_first`` (B, T). Metrics (f32 scalars): model/loss, model/elbo, model/kl1,
     model/kl2 (= 0), and per image model/log_likelihood/{name}, model/mse/{name}, model/mae/{name}.
     """
     loss, metrics, _ = elbo_terms(params, config, batch, key)

@@ -266,6 +266,33 @@ class Decoder64(nn.Module):
         return x.reshape(lead + x.shape[1:]).astype(jnp.float32)
 
 
+class MeasurementEncoder(nn.Module):
+    """float32 measurement vector (..., M) -> feature (..., feature_dim): Dense → Dense (leaky_relu),
+    added to the image features (a speedometer beside the cameras)."""
+
+    feature_dim: int = 256
+    hidden_dim: int = 256
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = nn.leaky_relu(_dense(self.hidden_dim, self.dtype)(x.astype(self.dtype))).astype(self.dtype)
+        return nn.leaky_relu(_dense(self.feature_dim, self.dtype)(x)).astype(jnp.float32)
+
+
+class MeasurementDecoder(nn.Module):
+    """Latent (..., z) -> measurement mean (..., size) float32: Dense (leaky_relu) → Dense."""
+
+    size: int
+    hidden_dim: int = 256
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, latent: jax.Array) -> jax.Array:
+        x = nn.leaky_relu(_dense(self.hidden_dim, self.dtype)(latent.astype(self.dtype))).astype(self.dtype)
+        return _dense(self.size, self.dtype)(x).astype(jnp.float32)
+
+
 class GaussianHead(nn.Module):
     """x (..., in) -> (mean, std) each (..., size): Dense → Dense (leaky_relu) → 2·size;
     std = softplus + 1e-5."""

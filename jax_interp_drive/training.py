@@ -182,9 +182,12 @@ class Trainer:
         self.actors_config = merge_config(actors.default_config(), config.train.get("actors"),
                                           "train.actors")
         self.inline = self.actors_config.backend == "inline"
-        self.inputs = tuple(self.agent_config.inputs)     # the observations the policy reads
+        self.inputs = actors.policy_inputs(self.agent_config)  # the observations the policy reads
         if "state" in self.inputs:      # an oracle (sac_state): the env adds its privileged vector
             config.env.observe_state = True
+        measurements = tuple(name for name in self.inputs if name in envs.urban.MEASUREMENTS)
+        if measurements:                # e.g. the speedometer: the env adds those observations
+            config.env.measurements = tuple(dict.fromkeys(tuple(config.env.measurements) + measurements))
         self.transfer_guard = config.train.get("transfer_guard", "disallow")  # absent in old runs
         # First, before any computation: it may join a multi-host job (jax.distributed).
         self.learner = sharding.make_learner(self.algo.train_step, config.train.get("sharding"))

@@ -169,3 +169,36 @@ def test_overfits_a_fixed_batch():
         params, opt_state, loss = update(params, opt_state, jax.random.PRNGKey(step))
         losses.append(float(loss))
     assert np.mean(losses[-5:]) < 0.6 * losses[0], (losses[0], losses[-5:])
+
+
+def test_measurements_are_encoded_and_reconstructed():
+    """A float32 measurement (the speedometer) feeds the features and adds its own Gaussian
+    log-likelihood to the ELBO, which the model learns to raise."""
+    config = tiny_config(measurements=("speed",))
+    spec = {**SPEC, "speed": (1,)}
+    params = latent.init_params(jax.random.PRNGKey(0), config, spec, A)
+    assert set(params["measurement_encoders"]) == set(params["measurement_decoders"]) == {"speed"}
+    batch = random_batch()
+    batch["speed"] = np.linspace(0.0, 1.5, B * T, dtype=np.float32).reshape(B, T, 1)
+    features = latent.encode(params, config, batch)
+    moved = latent.encode(params, config, {**batch, "speed": batch["speed"] + 1.0})
+    assert features.shape == (B, T, 8) and not np.allclose(features, moved)
+    key = jax.random.PRNGKey(3)
+    _, metrics = latent.elbo(params, config, batch, key)
+    # The ELBO is the sum of every log-likelihood term minus KL1 (same key, same samples).
+    total = sum(float(metrics[f"model/log_likelihood/{name}"]) for name in (*config.reconstruct, "speed"))
+    np.testing.assert_allclose(float(metrics["model/elbo"]), total - float(metrics["model/kl1"]), rtol=1e-5)
+    # A vector log-likelihood sums over the last axis only: N(0; 1, 2²) twice per row.
+    per_value = -0.5 * (1.0 / 2.0) ** 2 - np.log(2.0) - 0.5 * np.log(2 * np.pi)
+    np.testing.assert_allclose(latent.normal_log_likelihood(jnp.zeros((3, 2)), jnp.ones((3, 2)), 2.0, event_ndims=1),
+                               [2 * per_value] * 3, rtol=1e-6)
+    optimizer = optax.adam(3e-3)
+    opt_state = optimizer.init(params)
+    grad_fn = jax.jit(jax.grad(lambda p, k: latent.elbo(p, config, batch, k)[0]))
+    for step in range(300):
+        updates, opt_state = optimizer.update(grad_fn(params, jax.random.PRNGKey(step)), opt_state)
+        params = optax.apply_updates(params, updates)
+    _, trained = latent.elbo(params, config, batch, key)
+    assert float(trained["model/mae/speed"]) < 0.5 * float(metrics["model/mae/speed"])
+    with pytest.raises(ValueError, match="camera"):
+        latent.check_config(tiny_config(measurements=("camera",)))

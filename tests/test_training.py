@@ -411,6 +411,18 @@ def test_state_oracle_trains_through_the_same_loop(tmp_path):
     assert int(trainer.state.step) > 0 and "q_bias" in summary and "mask_error_e" not in summary
 
 
+def test_speedometer_measurement_trains_through_the_same_loop(tmp_path):
+    config = tiny_config(tmp_path, total_steps=20)
+    config.latent_sac.measurements = ("speed",)
+    trainer = training.Trainer(config)
+    summary = trainer.run()
+    assert training.load_config(trainer.run_dir).env.measurements == ("speed",)     # saved as run
+    sample = trainer.replay.sample(2)["speed"]
+    assert sample.dtype == np.float32 and sample.shape == (2, 4, 1) and sample.max() > 0
+    assert "speed" in trainer.inputs and int(trainer.state.step) > 0
+    assert np.isfinite(summary["route_progress"])
+
+
 def test_evaluate_entry_point_under_another_protocol(finished_run):
     from experiments import evaluate
 

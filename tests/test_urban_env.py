@@ -226,3 +226,14 @@ def test_registered_time_limit_matches_max_ticks():
     assert spec.max_episode_steps == envs.default_config().max_ticks == 500
     env = gym.make(envs.ENV_ID, config={**SMALL, "images": False})
     assert env.spec.max_episode_steps == env.unwrapped.config.max_ticks
+
+
+def test_speedometer_measurement_on_request():
+    assert "speed" not in _empty_env().observation_space.spaces
+    env = _empty_env(measurements=("speed",))
+    env.ego.speed = 6.0
+    obs, _, _, _, info = env.step(np.zeros(2))
+    assert obs["speed"].dtype == np.float32 and obs["speed"].shape == (1,) and env.observation_space.contains(obs)
+    assert obs["speed"][0] == pytest.approx(info["speed"] / 8.0, rel=1e-6)      # desired_speed = 8 m/s
+    with pytest.raises(ValueError, match="radar"):
+        envs.UrbanEnv({**SMALL, "measurements": ("radar",)})

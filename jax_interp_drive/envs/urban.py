@@ -51,6 +51,12 @@ STATE_FIELDS = (
 )
 STATE_DIM = sum(size for _, size in STATE_FIELDS)
 
+# Optional measurement observations (``measurements``), each float32 (1,): what a car's own
+# instruments read, not privileged knowledge of the scene.
+MEASUREMENTS = {
+    "speed": "ego speed / desired_speed (the speedometer)",
+}
+
 
 def default_config() -> ml_collections.ConfigDict:
     """The paper's (gym-carla's) settings in the highway-env town."""
@@ -72,6 +78,7 @@ def default_config() -> ml_collections.ConfigDict:
         max_steer=0.3,  # [rad] at |a[1]| = 1
         images=True,  # False: observations are black (simulation-only benchmarks)
         observe_state=False,  # True: also a privileged "state" vector (STATE_FIELDS), for oracles
+        measurements=(),  # names from MEASUREMENTS, each an extra float32 (1,) observation
         fast=True,  # False: stock highway-env road and vehicle classes (no signals; benchmarks)
         sensors=sensors.default_config(),
     ))
@@ -110,6 +117,9 @@ def _validate(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"env.min_route_m must lie in [0, max_route_m], got {config.min_route_m}")
     if config.spawn_clearance_m < 0:
         raise ValueError(f"env.spawn_clearance_m must be >= 0, got {config.spawn_clearance_m}")
+    unknown = [name for name in config.measurements if name not in MEASUREMENTS]
+    if unknown:
+        raise ValueError(f"env.measurements has unknown names {unknown}; known: {sorted(MEASUREMENTS)}")
 
 
 class Route:
@@ -179,6 +189,8 @@ class UrbanEnv(gym.Env):
             name: spaces.Box(0, 255, (size, size, 3), np.uint8) for name in ("camera", "lidar", "birdeye")}
         if c.observe_state:
             observation_spaces["state"] = spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
+        for name in c.measurements:
+            observation_spaces[name] = spaces.Box(-np.inf, np.inf, (1,), np.float32)
         self.observation_space = spaces.Dict(observation_spaces)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self._ego_cls = traffic_lib.EgoVehicle if c.fast else Vehicle
@@ -317,6 +329,8 @@ class UrbanEnv(gym.Env):
             observation = self._render_sensors()
         if self.config.observe_state:
             observation["state"] = self._state_vector()
+        if "speed" in self.config.measurements:
+            observation["speed"] = np.array([self.ego.speed / self.config.desired_speed], np.float32)
         return observation
 
     def _state_vector(self) -> np.ndarray:
