@@ -117,6 +117,18 @@ def learning_rows(grid: Path) -> list[dict]:
     return rows
 
 
+def read_learning_csv(path: Path) -> list[dict]:
+    """The rows of a CSV written by :func:`plot_learning`, typed as :func:`learning_rows` gives them."""
+    if not path.is_file():
+        sys.exit(f"--include {path}: no such file")
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        if tuple(reader.fieldnames or ()) != LEARNING_COLUMNS:
+            sys.exit(f"--include {path}: columns {reader.fieldnames}, expected {list(LEARNING_COLUMNS)}")
+        return [{"method": r["method"], "seed": int(r["seed"]), "env_steps": int(r["env_steps"]),
+                 **{name: _number(r[name]) for name in LEARNING_COLUMNS[3:]}} for r in reader]
+
+
 def plot_learning(rows: list[dict], prefix: Path) -> list[Path]:
     """PREFIX.png/.svg: each LEARNING_KEYS metric (rows) against environment steps and wall
     minutes (columns); one line per run, one colour per method; and PREFIX.csv."""
@@ -160,6 +172,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("--learning", action="store_true",
                         help="learning curves of every run against steps and wall time, and their "
                              f"CSV ({', '.join(LEARNING_COLUMNS)})")
+    parser.add_argument("--include", action="append", default=[], metavar="CSV",
+                        help="with --learning: also draw the rows of an earlier learning CSV (repeatable)")
     args = parser.parse_args(argv)
     from jax_interp_drive import viz
 
@@ -167,7 +181,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     if not grid.is_dir():
         sys.exit(f"grid directory {grid} does not exist")
     if args.learning:
-        rows = learning_rows(grid)
+        rows = [row for path in args.include for row in read_learning_csv(Path(path))] + learning_rows(grid)
         if not rows:
             sys.exit(f"no evaluations found under {grid}/<method>/seed*/metrics.jsonl")
         prefix = Path(args.out) if args.out else grid / "learning"

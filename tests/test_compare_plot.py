@@ -53,6 +53,25 @@ def test_plot_main_writes_figure_and_tables(tmp_path):
         assert (grid / ("comparison" + suffix)).stat().st_size > 0
 
 
+def test_learning_curves_csv_and_include_of_an_earlier_csv(tmp_path):
+    first, second = tmp_path / "first", tmp_path / "second"
+    for grid, method, returns in ((first, "sac_state", (1.0, 2.0)), (second, "latent_sac", (3.0, 4.0))):
+        run = grid / method / "seed0"
+        run.mkdir(parents=True)
+        (run / "config.json").write_text("{}")
+        _write_run(run, [(1000, returns[0], 0.5, 0.1), (2000, returns[1], 0.0, float("nan"))])
+    plot.main([f"--grid={first}", "--learning", f"--out={tmp_path / 'a'}"])
+    plot.main([f"--grid={second}", "--learning", f"--out={tmp_path / 'b'}", f"--include={tmp_path / 'a.csv'}"])
+    rows = plot.read_learning_csv(tmp_path / "b.csv")
+    assert [(r["method"], r["env_steps"], r["return"]) for r in rows] == [
+        ("sac_state", 1000, 1.0), ("sac_state", 2000, 2.0), ("latent_sac", 1000, 3.0), ("latent_sac", 2000, 4.0)]
+    assert rows[0]["collision_rate"] == 0.5 and np.isnan(rows[1]["mask_error_e"]) and rows[0]["wall_s"] >= 0
+    assert (tmp_path / "b.png").stat().st_size > 0 and (tmp_path / "b.svg").stat().st_size > 0
+    (tmp_path / "bad.csv").write_text("method,seed\nx,0\n")
+    with pytest.raises(SystemExit, match="columns"):
+        plot.main([f"--grid={second}", "--learning", f"--include={tmp_path / 'bad.csv'}"])
+
+
 def test_compare_cell_command_new_and_resumed(tmp_path):
     run_dir = tmp_path / "td3" / "seed1"
     command = compare.cell_command("latent_sac_mask_only", 1, run_dir, "urban_cpu.py", ["x=1"])
