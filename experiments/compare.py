@@ -37,10 +37,12 @@ METHODS = {
     "latent_sac_2transitions_2step": ("latent_sac", ["latent_sac.sac_transitions=2", "latent_sac.n_step=2"]),
     "latent_sac_no_pretrain": ("latent_sac", ["latent_sac.model_pretrain_steps=0"]),
     "latent_sac_no_speedometer": ("latent_sac", ["latent_sac.measurements=()"]),
+    "latent_sac_speedometer_std0.1": ("latent_sac", ["latent_sac.measurement_std=0.1"]),
     # Diagnosis: the latent agent handed the oracle's privileged state as a measurement (how far
     # SAC on filtered latents gets with perfect information), and a 4x larger SAC batch.
-    "latent_sac_state_measured": ("latent_sac", ['latent_sac.measurements=("state",)']),
-    "latent_sac_batch128": ("latent_sac", ["latent_sac.sac_batch=128"]),
+    "latent_sac_state_measured": ("latent_sac", ['latent_sac.measurements=("state",)',
+                                                 "latent_sac.measurement_std=0.1"]),
+    "latent_sac_batch128": ("latent_sac", ["latent_sac.sac_batch=128", "latent_sac.measurement_std=0.1"]),
     # The diagnosis levers: 32-pixel images over 32 m (1 m per pixel) instead of the preset's 16 m
     # (with SAC on 4 transitions and 3-step returns, as it ran), and SAC on 2 transitions per
     # window with 2-step returns (latents with at least 4 steps of filtering history).

@@ -98,16 +98,28 @@ LEARNING_KEYS = {"route_progress": "eval/route_progress", "route_completion": "e
                  "mask_error_e": "eval/mask_error_e"}
 
 
+def _run_start(run: Path) -> float:
+    """When the run first started: its first TensorBoard events file's creation time (a resume
+    rewrites config.json but keeps that file), else the mtime of config.json."""
+    times = [(run / "config.json").stat().st_mtime]
+    for events in run.glob("events.out.tfevents.*"):
+        stamp = events.name.split(".")[3]
+        if stamp.isdigit():
+            times.append(float(stamp))
+    return min(times)
+
+
 def learning_rows(grid: Path) -> list[dict]:
     """Every evaluation of every run under GRID/<method>/seed<k>: its steps, wall seconds since the
-    run started (the mtime of its config.json) and the LEARNING_KEYS metrics (NaN if absent)."""
+    run first started (:func:`_run_start`; time stopped between a stop and its resume counts) and the
+    LEARNING_KEYS metrics (NaN if absent)."""
     from jax_interp_drive.logger import read_metrics
 
     rows = []
     for run in sorted(grid.glob("*/seed*")):
         if not (run / "metrics.jsonl").exists():
             continue
-        start = (run / "config.json").stat().st_mtime
+        start = _run_start(run)
         by_step = {r["step"]: r for r in read_metrics(run / "metrics.jsonl") if "eval/return" in r}
         for step in sorted(by_step):
             record = by_step[step]
