@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 import jax
 
@@ -33,7 +34,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         config.eval.action_repeat = args.action_repeat
     if args.deterministic is not None:
         config.eval.deterministic = args.deterministic
-    trainer = training.Trainer(config, run_dir=args.run, resume=True)
+    try:
+        trainer = training.Trainer(config, run_dir=args.run, resume=True)
+    except (ValueError, OSError) as error:       # a bad run directory or checkpoint: one line
+        sys.exit(f"error: {error}")
     cfg = config.eval
     key_eval, key_figures = jax.random.split(jax.random.key(config.seed + 17))
     summary, episodes = evaluation.evaluate(

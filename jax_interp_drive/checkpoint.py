@@ -1,12 +1,16 @@
 """Orbax checkpoints of the whole training state: agent pytree + host state, validated on restore.
 
 A checkpoint step directory holds three orbax items written together:
-  ``agent``     the agent pytree's non-empty array leaves, keyed by leaf index;
+  ``agent``     the agent pytree's non-empty array leaves as a nested dict named by their paths
+                (``actor/params/...``, ``critic/opt_state/0/mu/...``), so plain Orbax
+                (``ocp.StandardCheckpointer().restore(step_dir / "agent")``) restores it named;
   ``host``      the host state's non-empty numpy arrays (replay storage, ...);
                 (orbax refuses empty items: an item without arrays is left out, and
                 zero-size arrays live in the manifest alone);
-  ``manifest``  JSON: each agent leaf's path, shape, dtype and CRC-32; the host state's structure,
-                its arrays' shapes, dtypes and CRC-32s, and its scalar/string values.
+  ``manifest``  JSON: each agent leaf's path, name, shape, dtype and CRC-32; the host state's
+                structure, its arrays' shapes, dtypes and CRC-32s, and its scalar/string values;
+                the caller's ``info`` (JSON, e.g. what the agent observes).
+Everything is arrays, numbers and strings: nothing read back is unpickled or executed.
 Saves are synchronous and atomic: orbax writes into ``<step>.orbax-checkpoint-tmp*`` and renames it
 to ``<step>`` only once everything is written; older checkpoints beyond ``max_to_keep`` are deleted
 only after that rename, and leftover tmp directories of interrupted saves are removed when a
@@ -15,8 +19,8 @@ template and the data with its checksums, and raises :class:`CheckpointError` na
 mismatching leaf path. Restoring the latest checkpoint falls back to the newest valid one when newer
 ones are corrupt or truncated (:class:`CorruptCheckpointError`): each skipped one is named in a
 one-line warning on stderr and moved to ``<directory>_corrupt/<step>`` (once a valid one is found),
-so later saves can reuse its step; a template mismatch is never skipped (every checkpoint of a run
-has the same tree).
+so later saves can reuse its step; a template mismatch or another format is never skipped (every
+checkpoint of a run has the same tree and format).
 """
 
 from __future__ import annotations
@@ -32,13 +36,14 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2   # 1: agent leaves keyed by index and the environment pickled (refused)
 _ITEMS = ("agent", "host", "manifest")
 _JSON_SCALARS = (bool, int, float, str, type(None))
 
 
 class CheckpointError(ValueError):
-    """A checkpoint is missing, corrupt, truncated, or does not match the restore template."""
+    """A checkpoint is missing, corrupt, truncated, of another format, or does not match the
+    restore template."""
 
 
 class CorruptCheckpointError(CheckpointError):
@@ -46,17 +51,25 @@ class CorruptCheckpointError(CheckpointError):
 
 
 class Checkpointer:
-    """Saves and restores ``(step, agent_state, host_state)`` under ``directory``."""
+    """Saves and restores ``(step, agent_state, host_state)`` under ``directory``.
 
-    def __init__(self, directory: str | Path, max_to_keep: int = 3):
+    ``read_only=True`` opens an existing directory for restoring alone: nothing is created,
+    cleaned up or moved there (a corrupt checkpoint is skipped with its warning, not moved).
+    """
+
+    def __init__(self, directory: str | Path, max_to_keep: int = 3, read_only: bool = False):
         if not isinstance(max_to_keep, int) or max_to_keep < 1:
             raise ValueError(f"max_to_keep must be a positive int, got {max_to_keep!r}")
         self.directory = Path(directory).absolute()
+        self.read_only = read_only
+        if read_only and not self.directory.is_dir():
+            raise CheckpointError(f"no checkpoint directory {self.directory}")
         options = ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep,
             enable_async_checkpointing=False,
-            cleanup_tmp_directories=True,
-            create=True,
+            cleanup_tmp_directories=not read_only,
+            create=not read_only,
+            read_only=read_only,
         )
         self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
 
@@ -68,18 +81,23 @@ class Checkpointer:
         """Steps of all complete checkpoints, oldest first."""
         return sorted(self._manager.all_steps())
 
-    def save(self, step: int, agent_state: Any, host_state: Mapping[str, Any]) -> None:
+    def save(self, step: int, agent_state: Any, host_state: Mapping[str, Any],
+             info: Mapping[str, Any] | None = None) -> None:
         """Writes a checkpoint for ``step`` and returns once it is complete on disk.
 
         Args:
           step: non-negative training step, greater than every existing checkpoint's step.
-          agent_state: any pytree of jax/numpy arrays (e.g. the AgentState with optax states).
+          agent_state: a pytree of jax/numpy arrays (e.g. the AgentState with its optimizer
+            states); its leaves are stored under their path names (``actor/params/...``).
           host_state: nested dict (str keys) of numpy arrays, ints, floats, bools, strings, None.
+          info: JSON-serialisable facts about the checkpoint (read back by :meth:`restore`).
 
         Raises:
-          ValueError: a step not above the latest checkpoint's, a typed PRNG key leaf, or an
-            unsupported host_state value (named by its path).
+          ValueError: a step not above the latest checkpoint's, a typed PRNG key leaf, two leaves
+            with the same name, or an unsupported host_state value (named by its path).
         """
+        if self.read_only:
+            raise ValueError(f"{self.directory} was opened read-only")
         if not isinstance(step, int | np.integer) or isinstance(step, bool) or step < 0:
             raise ValueError(f"checkpoint step must be a non-negative int, got {step!r}")
         step = int(step)
@@ -87,20 +105,21 @@ class Checkpointer:
         if latest is not None and step <= latest:  # orbax would silently skip this save
             raise ValueError(f"a checkpoint for step {latest} >= {step} already exists in {self.directory}")
         agent_arrays, agent_manifest = {}, []
-        for index, (path, leaf) in enumerate(jax.tree_util.tree_flatten_with_path(agent_state)[0]):
+        for path, leaf in jax.tree_util.tree_flatten_with_path(agent_state)[0]:
             if isinstance(leaf, jax.Array) and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
                 raise ValueError(
                     f"agent leaf {jax.tree_util.keystr(path)} is a typed PRNG key: checkpoint "
                     "jax.random.key_data(key) and rebuild it with jax.random.wrap_key_data"
                 )
             array = np.asarray(jax.device_get(leaf))
-            key = f"leaf_{index:05d}"
-            agent_manifest.append({"path": jax.tree_util.keystr(path), "key": key, **_array_entry(array)})
+            name = leaf_name(path)
+            agent_manifest.append({"path": jax.tree_util.keystr(path), "key": name, **_array_entry(array)})
             if array.size:
-                agent_arrays[key] = array
+                _insert(agent_arrays, name, array)
         host_arrays: dict[str, np.ndarray] = {}
         host_manifest = _encode_host(host_state, "host_state", host_arrays)
-        manifest = {"format": FORMAT_VERSION, "step": step, "agent": agent_manifest, "host": host_manifest}
+        manifest = {"format": FORMAT_VERSION, "step": step, "agent": agent_manifest, "host": host_manifest,
+                    "info": dict(info or {})}
         items = {"manifest": ocp.args.JsonSave(manifest)}
         if agent_arrays:  # orbax refuses empty items
             items["agent"] = ocp.args.StandardSave(agent_arrays)
@@ -110,53 +129,59 @@ class Checkpointer:
             raise RuntimeError(f"orbax declined to save step {step} in {self.directory}")
         self._manager.wait_until_finished()
 
-    def restore(self, agent_template: Any, step: int | None = None) -> tuple[int, Any, dict[str, Any]]:
+    def restore(self, agent_template: Any, step: int | None = None, host: bool = True
+                ) -> tuple[int, Any, dict[str, Any]]:
         """Loads checkpoint ``step`` (default: the newest valid one) into ``agent_template``'s structure.
 
         Args:
           agent_template: a pytree with the expected structure, shapes and dtypes (e.g. a freshly
-            initialised agent state); its leaf types decide the restored types (jax.Array leaves
-            come back as jax arrays on the default device, numpy leaves as numpy).
+            initialised agent state, or its ``jax.eval_shape``); its leaf types decide the restored
+            types (jax.Array leaves come back as jax arrays on the default device, numpy leaves as
+            numpy). A callable is called with the checkpoint's ``info`` and returns the template.
           step: a given step is restored or raises; ``None`` tries the newest first and skips
-            (warning, moving it aside) each corrupt one.
+            (warning, moving it aside unless read-only) each corrupt one.
+          host: False restores the agent alone (the host item is not read; ``{}`` is returned).
 
         Returns:
           ``(step, agent_state, host_state)``.
 
         Raises:
-          CheckpointError: no (valid) checkpoint, a corrupt or truncated ``step``, or a tree
-            structure, shape or dtype that differs from the template (the message names the leaf).
+          CheckpointError: no (valid) checkpoint, a corrupt or truncated ``step``, another format,
+            or a tree structure, shape or dtype that differs from the template (the message names
+            the leaf).
         """
         steps = self.all_steps()
         if step is not None:
             if step not in steps:
                 raise CheckpointError(f"no checkpoint for step {step} in {self.directory} (have {steps})")
-            return self._restore_step(agent_template, step)
+            return self._restore_step(agent_template, step, host)
         if not steps:
             raise CheckpointError(f"no checkpoint found in {self.directory}")
         skipped: list[tuple[int, CorruptCheckpointError]] = []
         for candidate in reversed(steps):
             try:
-                restored = self._restore_step(agent_template, candidate)
+                restored = self._restore_step(agent_template, candidate, host)
             except CorruptCheckpointError as error:
                 skipped.append((candidate, error))
                 continue
             for bad, error in skipped:   # moved aside only once a valid one is found
-                aside = self.directory.with_name(self.directory.name + "_corrupt") / str(bad)
-                aside.parent.mkdir(exist_ok=True)
-                shutil.rmtree(aside, ignore_errors=True)
-                shutil.move(self.directory / str(bad), aside)
+                moved = ""
+                if not self.read_only:
+                    aside = self.directory.with_name(self.directory.name + "_corrupt") / str(bad)
+                    aside.parent.mkdir(exist_ok=True)
+                    shutil.rmtree(aside, ignore_errors=True)
+                    shutil.move(self.directory / str(bad), aside)
+                    moved = f"; moved step {bad} to {aside}"
                 print(f"warning: skipped corrupt checkpoint step {bad} ({_first_line(error)}); "
-                      f"restored step {candidate} instead; moved step {bad} to {aside}",
-                      file=sys.stderr, flush=True)
-            if skipped:
+                      f"restored step {candidate} instead{moved}", file=sys.stderr, flush=True)
+            if skipped and not self.read_only:
                 self._manager.reload()
             return restored
         newest, error = skipped[0]
         raise CorruptCheckpointError(f"no valid checkpoint in {self.directory} (steps {steps} are all "
                                      f"corrupt); the newest: {error}") from error
 
-    def _restore_step(self, agent_template: Any, step: int) -> tuple[int, Any, dict[str, Any]]:
+    def _restore_step(self, agent_template: Any, step: int, host: bool) -> tuple[int, Any, dict[str, Any]]:
         where = f"checkpoint step {step} in {self.directory}"
         try:
             manifest = self._manager.restore(step, args=ocp.args.Composite(manifest=ocp.args.JsonRestore()))[
@@ -164,30 +189,37 @@ class Checkpointer:
             ]
         except Exception as error:  # orbax/tensorstore raise many types for damaged files
             raise CorruptCheckpointError(
-                f"{where} is corrupt or truncated: cannot read its manifest ({error})"
+                f"{where} is corrupt or truncated: cannot read its manifest ({_first_line(error)})"
             ) from error
-        if not isinstance(manifest, Mapping) or manifest.get("format") != FORMAT_VERSION:
+        if not isinstance(manifest, Mapping) or "format" not in manifest:
             raise CorruptCheckpointError(f"{where} has no valid manifest (format {FORMAT_VERSION} expected)")
+        if manifest["format"] != FORMAT_VERSION:   # never skipped: every checkpoint of the run has it
+            raise CheckpointError(
+                f"{where} is in checkpoint format {manifest['format']!r}, this code reads format "
+                f"{FORMAT_VERSION} only: format 1 stored the environment as a pickle, which would run "
+                f"code from the run directory, so it is not restored (start a new run)")
+        if callable(agent_template):
+            agent_template = agent_template(manifest["info"])
         template_leaves, treedef = jax.tree_util.tree_flatten_with_path(agent_template)
         _check_template(manifest["agent"], template_leaves, where)
         restore_args = {}
         if any(_size(entry) for entry in manifest["agent"]):
             restore_args["agent"] = ocp.args.StandardRestore()
-        if _host_array_entries(manifest["host"]):
+        if host and _host_array_entries(manifest["host"]):
             restore_args["host"] = ocp.args.StandardRestore()
         try:
             restored = {}
             if restore_args:
                 restored = self._manager.restore(step, args=ocp.args.Composite(**restore_args))
         except Exception as error:
-            raise CorruptCheckpointError(f"{where} is corrupt or truncated: {error}") from error
-        agent_arrays = restored.get("agent") or {}
+            raise CorruptCheckpointError(f"{where} is corrupt or truncated: {_first_line(error)}") from error
+        agent_arrays = _flatten_named(restored.get("agent") or {})
         host_arrays = restored.get("host") or {}
         agent_leaves = []
         for entry, (_, template_leaf) in zip(manifest["agent"], template_leaves, strict=True):
             array = _verified_array(entry, agent_arrays, f"{where}: agent leaf {entry['path']}")
             agent_leaves.append(_like(template_leaf, array))
-        host_state = _decode_host(manifest["host"], host_arrays, where)
+        host_state = _decode_host(manifest["host"], host_arrays, where) if host else {}
         return step, jax.tree_util.tree_unflatten(treedef, agent_leaves), host_state
 
     def close(self) -> None:
@@ -199,6 +231,46 @@ class Checkpointer:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
+
+
+def leaf_name(path: tuple) -> str:
+    """A pytree leaf's path as the ``/``-joined name it is stored under, e.g. ``actor/params/
+    params/Dense_0/kernel`` (attribute, dict key or sequence index per level)."""
+    parts = []
+    for entry in path:
+        part = next((str(getattr(entry, field)) for field in ("name", "key", "idx")
+                     if hasattr(entry, field)), str(entry))
+        if not part or "/" in part:
+            raise ValueError(f"agent leaf {jax.tree_util.keystr(path)} has a path entry {part!r} "
+                             "that cannot name a stored array (empty or containing '/')")
+        parts.append(part)
+    if not parts:
+        raise ValueError("agent_state must be a container of arrays, not a single array")
+    return "/".join(parts)
+
+
+def _insert(tree: dict, name: str, array: np.ndarray) -> None:
+    """Puts ``array`` at the nested position ``name`` (``a/b/c``) of ``tree``."""
+    *parents, last = name.split("/")
+    node = tree
+    for part in parents:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ValueError(f"agent leaf name {name} runs through another leaf")
+    if last in node:
+        raise ValueError(f"two agent leaves are named {name}")
+    node[last] = array
+
+
+def _flatten_named(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """The leaves of a nested dict by ``/``-joined name (the inverse of :func:`_insert`)."""
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            out.update(_flatten_named(value, f"{prefix}{key}/"))
+        else:
+            out[prefix + key] = value
+    return out
 
 
 def _array_entry(array: np.ndarray) -> dict[str, Any]:

@@ -3,9 +3,10 @@
 The replay lives on the host; `agent.train_step` is the one jitted function (optionally compiled
 over a device mesh, `train.sharding`). Collection follows `train.actors.backend`:
   inline   the loop steps its own environment between train steps. Every piece of state it owns
-           (agent state, filter state, keys, replay, the pickled environment mid-episode, numpy
+           (agent state, filter state, keys, replay, the environment's episode as plain data: its
+           reset seed and generator state and the actions since, replayed on restore; numpy
            generators, counters) goes into each checkpoint, so an interrupted run resumed with
-           `resume=True` continues exactly where it stopped.
+           `resume=True` continues exactly where it stopped. Nothing read back is unpickled.
   thread / process / ray
            `actors.py`: N actors step their own environments concurrently with training and
            stream steps into one replay shard each; the loop counts the environment steps it
@@ -27,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import pickle
 import signal
 import sys
 import threading
@@ -35,13 +35,14 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import flax.serialization
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
 from jax_interp_drive import actors, agent, baselines, envs, evaluation, sac_state, sharding
-from jax_interp_drive.checkpoint import Checkpointer
+from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
 from jax_interp_drive.config import merge_config
 from jax_interp_drive.logger import MetricsLogger, Progress, make_run_dir
 from jax_interp_drive.replay import SequenceReplay
@@ -196,12 +197,16 @@ class Trainer:
         # The step whose later metric lines a resumed (or restarted) run drops: see logger.py.
         self.resumed_step = 0 if (self.run_dir / "metrics.jsonl").exists() else None
         # Actors own their environments; inline, the loop steps its own.
-        self.env = (envs.make_env(config.env, action_repeat=config.train.action_repeat)
+        self.env = (envs.EpisodeRecord(envs.make_env(config.env, action_repeat=config.train.action_repeat))
                     if self.inline else None)
         self.eval_env = envs.make_env(config.env, action_repeat=config.eval.action_repeat)
         spaces = self.eval_env.observation_space.spaces
         spec = {name: space.shape for name, space in spaces.items()}
         dtypes = {name: space.dtype for name, space in spaces.items() if space.dtype != np.uint8}
+        # What the agent observes, in every checkpoint: a policy loads without an environment.
+        self.checkpoint_info = {"agent": config.agent, "action_dim": int(self.eval_env.action_space.shape[0]),
+                                "observation_spec": {name: [list(space.shape), space.dtype.name]
+                                                     for name, space in spaces.items()}}
         self.action_dim = int(self.eval_env.action_space.shape[0])
 
         root = jax.random.key(config.seed)
@@ -250,10 +255,6 @@ class Trainer:
         self.logger: MetricsLogger | None = None                # opened by the first line logged
 
     # ----------------------------------------------------------------------------------- state
-    def _checkpoint_trees(self):
-        return {"agent": self.state, "filter": self.filter_state,
-                "key": jax.random.key_data(self.key)}
-
     def _host_state(self) -> dict:
         counters = {"step": self.step, "updates": self.updates, "episodes": self.episodes,
                     "pretrain_updates": self.pretrain_updates,
@@ -261,11 +262,13 @@ class Trainer:
                     "episode_length": self.episode_length, "rng": self.rng.bit_generator.state,
                     "latest": self.latest, "backend": self.actors_config.backend}
         host = {"replay": self.replay.state_dict(),
+                "filter": flax.serialization.to_state_dict(jax.device_get(self.filter_state)),
+                "key": np.asarray(jax.device_get(jax.random.key_data(self.key))),
                 "prev_action": self.prev_action,
                 "counters": json.dumps(counters),
                 "config": self.config.to_json_best_effort(sort_keys=True)}
         if self.inline:
-            host["env"] = np.frombuffer(pickle.dumps(self.env), np.uint8)
+            host["env"] = self.env.state_dict()
         if self.obs is not None:
             host["obs"] = dict(self.obs)
         return host
@@ -275,10 +278,10 @@ class Trainer:
         if self.checkpointer.latest_step() == self.step:
             return
         with self._timed("checkpoint"):
-            self.checkpointer.save(self.step, self._checkpoint_trees(), self._host_state())
+            self.checkpointer.save(self.step, self.state, self._host_state(), self.checkpoint_info)
 
     def _restore(self) -> None:
-        step, trees, host = self.checkpointer.restore(self._checkpoint_trees())
+        step, agent_state, host = self.checkpointer.restore(self.state)
         saved = ml_collections.ConfigDict(_lists_to_tuples(json.loads(str(host["config"]))))
         changes = config_changes(saved, self.config)
         refused = [field for field in changes if not _resumable(field)]
@@ -299,12 +302,11 @@ class Trainer:
             raise ValueError(f"checkpoint in {self.run_dir} was written with train.actors.backend="
                              f"'{counters['backend']}'; inline and actor runs store different "
                              f"replays: resume with that backend")
-        self.state = self.learner.place_state(trees["agent"])
-        self.filter_state = trees["filter"]
-        self.key = jax.random.wrap_key_data(trees["key"])
+        self.state = self.learner.place_state(agent_state)
+        self.filter_state = jax.device_put(
+            flax.serialization.from_state_dict(self.filter_state, host["filter"]))
+        self.key = jax.random.wrap_key_data(jax.device_put(host["key"]))
         self.replay.load_state_dict(host["replay"])
-        if self.inline:
-            self.env = pickle.loads(np.asarray(host["env"]).tobytes())
         self.prev_action = np.asarray(host["prev_action"], np.float32)
         self.step, self.episodes = counters["step"], counters["episodes"]
         self.updates = counters["updates"]
@@ -315,7 +317,24 @@ class Trainer:
         self.rng.bit_generator.state = counters["rng"]
         self.latest = counters["latest"]
         self.obs = {k: np.asarray(v) for k, v in host["obs"].items()} if "obs" in host else None
+        if self.inline:
+            self._restore_env(host["env"], step)
         assert step == self.step, (step, self.step)
+
+    def _restore_env(self, env_state, step: int) -> None:
+        """Replays the checkpoint's episode record (plain data) in the fresh environment; the
+        observation it ends on must be the one saved beside it."""
+        try:
+            replayed = self.env.load_state_dict(env_state)
+        except ValueError as error:
+            raise CheckpointError(f"checkpoint step {step} in {self.checkpointer.directory}: bad "
+                                  f"environment state: {error}") from None
+        if self.obs is not None and (replayed is None or any(
+                not np.array_equal(replayed[name], self.obs[name]) for name in self.obs)):
+            raise CheckpointError(
+                f"checkpoint step {step} in {self.checkpointer.directory}: replaying its episode "
+                f"({len(env_state['actions'])} actions) did not reproduce its saved observation: "
+                f"the environment code differs from the one that wrote it")
 
     # ------------------------------------------------------------------------------ collection
     def _reset_episode(self) -> None:

@@ -12,7 +12,7 @@ import pytest
 
 from jax_interp_drive import actors, agent, training
 from jax_interp_drive.replay import SequenceReplay
-from test_training import tiny_config
+from tiny import tiny_config
 
 SPEC = {"camera": (2, 2, 3)}
 

@@ -12,6 +12,7 @@ import optax
 import orbax.checkpoint as ocp
 import pytest
 
+from jax_interp_drive import checkpoint
 from jax_interp_drive.checkpoint import Checkpointer, CheckpointError
 from jax_interp_drive.replay import SequenceReplay
 
@@ -287,3 +288,46 @@ def test_no_valid_checkpoint_raises_and_moves_nothing(tmp_path):
         with pytest.raises(CheckpointError, match=r"no valid checkpoint .*\[1, 2\].*step 2 .*checksum"):
             checkpointer.restore(make_agent(0))
         assert checkpointer.all_steps() == [1, 2]
+
+
+def test_plain_orbax_restores_the_agent_by_name(tmp_path):
+    agent = make_agent(4)
+    with Checkpointer(tmp_path) as checkpointer:
+        checkpointer.save(3, agent, make_host_state(4))
+    named = ocp.StandardCheckpointer().restore(_step_dir(tmp_path, 3) / "agent")
+    np.testing.assert_array_equal(named["params"]["dense"]["kernel"], agent.params["dense"]["kernel"])
+    np.testing.assert_array_equal(named["opt_state"]["0"]["mu"]["dense"]["bias"], agent.opt_state[0].mu["dense"]["bias"])
+    assert int(named["opt_state"]["0"]["count"]) == 1 and int(named["step"]) == 4
+    assert not any(key.startswith("leaf_") for key in named)
+
+
+def test_agent_alone_from_a_read_only_directory_with_a_template_from_info(tmp_path):
+    agent = make_agent(5, hidden=6)
+    with Checkpointer(tmp_path) as checkpointer:
+        checkpointer.save(9, agent, make_host_state(5), info={"hidden": 6})
+    before = sorted((str(p), p.stat().st_mtime_ns) for p in tmp_path.rglob("*"))
+    with Checkpointer(tmp_path, read_only=True) as reader:
+        step, restored, host = reader.restore(lambda info: make_agent(0, hidden=info["hidden"]), host=False)
+        with pytest.raises(ValueError, match="read-only"):
+            reader.save(10, agent, {})
+    assert step == 9 and host == {}
+    assert_trees_equal(agent, restored)
+    assert sorted((str(p), p.stat().st_mtime_ns) for p in tmp_path.rglob("*")) == before   # nothing written
+    with pytest.raises(CheckpointError, match="no checkpoint directory"):
+        Checkpointer(tmp_path / "absent", read_only=True)
+    assert not (tmp_path / "absent").exists()
+
+
+def test_another_format_is_refused_by_name_and_never_skipped(tmp_path, monkeypatch):
+    with Checkpointer(tmp_path) as checkpointer:
+        checkpointer.save(1, make_agent(1), {})
+    monkeypatch.setattr(checkpoint, "FORMAT_VERSION", 1)
+    with Checkpointer(tmp_path) as checkpointer:
+        checkpointer.save(2, make_agent(2), {})
+    monkeypatch.undo()
+    with Checkpointer(tmp_path) as checkpointer:
+        with pytest.raises(CheckpointError) as error:
+            checkpointer.restore(make_agent(0))                   # the newest is not skipped
+        assert checkpointer.all_steps() == [1, 2]
+    message = str(error.value)
+    assert "checkpoint format 1, this code reads format 2 only" in message and "\n" not in message

@@ -14,43 +14,13 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import urban_cpu
 from jax_interp_drive import evaluation, training, viz
 from jax_interp_drive.logger import read_metrics
-
-
-def tiny_config(log_dir, total_steps=40):
-    config = urban_cpu.get_config()
-    config.env.num_vehicles = 8
-    config.env.max_ticks = 30
-    config.env.sensors.image_size = 16
-    config.latent_sac.update(dict(sac_batch=4, model_batch=2, seq_len=4, z1_dim=4,
-                                  z2_dim=8, feature_dim=16, hidden_dim=16, sac_transitions=2,
-                                  n_step=2, model_pretrain_steps=3))
-    config.sac_state.update(dict(sac_batch=4, hidden_dim=16))
-    config.replay.capacity = 500
-    config.train.update(dict(total_steps=total_steps, random_steps=10, learning_starts=10,
-                             train_every=2, log_every=10, checkpoint_every=20,
-                             log_dir=str(log_dir)))
-    config.eval.update(dict(every=20, episodes=1, failure_frames=3, prediction_horizon=4,
-                            grid_frames=4))
-    return config
-
-
-@pytest.fixture(scope="module")
-def finished_run(tmp_path_factory):
-    config = tiny_config(tmp_path_factory.mktemp("runs"))
-    trainer = training.Trainer(config)
-    summary = trainer.run()
-    FINISHED["state"] = trainer.state          # for the interrupted runs to compare with
-    return trainer.run_dir, summary
-
-
-FINISHED = {}
+from tiny import tiny_config
 
 
 def test_run_directory_has_every_output(finished_run):
-    run_dir, summary = finished_run
+    run_dir, summary = finished_run.run_dir, finished_run.summary
     saved = training.load_config(run_dir)
     assert saved.train.total_steps == 40 and saved.latent_sac.inputs == ("camera", "lidar")
     records = read_metrics(run_dir / "metrics.jsonl")
@@ -100,7 +70,7 @@ def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path):
 
 
 def test_resume_with_another_model_config_is_refused(finished_run):
-    run_dir, _ = finished_run
+    run_dir = finished_run.run_dir
     config = training.load_config(run_dir)
     config.latent_sac.z2_dim = 12          # other shapes: the checkpoint names the leaf
     with pytest.raises(ValueError, match=r"kernel.*in the checkpoint but.*in the template"):
@@ -150,12 +120,12 @@ def _records(run_dir):
             for record in read_metrics(run_dir)]
 
 
-def _assert_same_as_uninterrupted(run_dir, finished_dir):
+def _assert_same_as_uninterrupted(run_dir, finished):
     resumed = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
     assert resumed.step == 40
-    jax.tree.map(np.testing.assert_array_equal, resumed.state, FINISHED["state"])
+    jax.tree.map(np.testing.assert_array_equal, resumed.state, finished.state)
     resumed.close()
-    assert _records(run_dir) == _records(finished_dir)   # no line missing, none twice
+    assert _records(run_dir) == _records(finished.run_dir)   # no line missing, none twice
 
 
 def _signal_after(trainer, calls: int, *signums):
@@ -175,7 +145,6 @@ def _signal_after(trainer, calls: int, *signums):
 
 
 def test_signals_at_several_instants_then_resume_exactly(finished_run, tmp_path, capsys):
-    finished_dir, _ = finished_run
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     config = tiny_config(tmp_path)
     trainer = training.Trainer(config)
@@ -209,14 +178,13 @@ def test_signals_at_several_instants_then_resume_exactly(finished_run, tmp_path,
     trainer.close()
 
     training.Trainer(config, run_dir=run_dir, resume=True).run()
-    _assert_same_as_uninterrupted(run_dir, finished_dir)
+    _assert_same_as_uninterrupted(run_dir, finished_run)
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers
 
 
 def test_sigterm_from_outside_then_resume_through_the_cli(finished_run, tmp_path):
-    finished_dir, _ = finished_run
     config_file = tmp_path / "tiny.py"
-    config_file.write_text("from tests.test_training import tiny_config\n\n\ndef get_config():\n"
+    config_file.write_text("from tests.tiny import tiny_config\n\n\ndef get_config():\n"
                            f"    return tiny_config({str(tmp_path)!r})\n")
     run_dir = tmp_path / "run"
     process = subprocess.Popen([sys.executable, "-m", "experiments.run", "--config", str(config_file),
@@ -237,7 +205,7 @@ def test_sigterm_from_outside_then_resume_through_the_cli(finished_run, tmp_path
     result = _run_cli("--resume", str(run_dir), "--config.train.checkpoint_every=10")
     assert result.returncode == 0, result.stderr
     assert "resume with train.checkpoint_every: 20 -> 10" in result.stdout
-    _assert_same_as_uninterrupted(run_dir, finished_dir)
+    _assert_same_as_uninterrupted(run_dir, finished_run)
 
 
 def test_divergence_stops_before_the_state_acts_or_is_saved(tmp_path):
@@ -264,13 +232,13 @@ def _copy(run_dir, tmp_path):
 
 
 def test_resume_refuses_changes_it_cannot_honour(finished_run, tmp_path):
-    run_dir = _copy(finished_run[0], tmp_path)
+    run_dir = _copy(finished_run.run_dir, tmp_path)
     saved = json.loads((run_dir / "config.json").read_text())
-    saved["env"]["num_vehicles"] = 12                     # the pickled env has 8: refused
+    saved["env"]["num_vehicles"] = 12                     # the recorded episode ran with 8: refused
     (run_dir / "config.json").write_text(json.dumps(saved))
     with pytest.raises(ValueError, match=r"with env.num_vehicles changed \(8 in its checkpoint, 12 now\)"):
         training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
-    config = training.load_config(finished_run[0])
+    config = training.load_config(finished_run.run_dir)
     config.train.total_steps = 30
     with pytest.raises(ValueError, match="train.total_steps=30 is below the checkpoint's step 40"):
         training.Trainer(config, run_dir=run_dir, resume=True)
@@ -279,10 +247,10 @@ def test_resume_refuses_changes_it_cannot_honour(finished_run, tmp_path):
 
 
 def test_resume_of_a_finished_run_says_so_and_extends(finished_run, tmp_path, capsys):
-    run_dir = _copy(finished_run[0], tmp_path)
+    run_dir = _copy(finished_run.run_dir, tmp_path)
     lines = (run_dir / "metrics.jsonl").read_text()
     trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
-    assert trainer.run() == finished_run[1]
+    assert trainer.run() == finished_run.summary
     assert "already finished at step 40" in capsys.readouterr().out
     assert (run_dir / "metrics.jsonl").read_text() == lines       # no evaluation re-run
     trainer.close()
@@ -297,7 +265,7 @@ def test_resume_of_a_finished_run_says_so_and_extends(finished_run, tmp_path, ca
 
 
 def test_corrupt_latest_checkpoint_falls_back_and_resumes_exactly(finished_run, tmp_path, capsys):
-    finished_dir, _ = finished_run
+    finished_dir = finished_run.run_dir
     run_dir = _copy(finished_dir, tmp_path)
     (run_dir / "final_eval.json").unlink()
     manifest_file = run_dir / "checkpoints" / "40" / "manifest" / "metadata"
@@ -310,7 +278,7 @@ def test_corrupt_latest_checkpoint_falls_back_and_resumes_exactly(finished_run, 
     assert trainer.step == 20
     trainer.run()                                          # lines after step 20 are written anew
     trainer.close()
-    _assert_same_as_uninterrupted(run_dir, finished_dir)
+    _assert_same_as_uninterrupted(run_dir, finished_run)
 
 
 def test_restart_of_a_run_stopped_before_its_first_checkpoint(tmp_path):
@@ -388,7 +356,7 @@ def test_bad_transfer_guard_level_is_refused(tmp_path):
 
 
 def test_model_pretraining_runs_once_before_sac_and_is_logged(finished_run):
-    run_dir, _ = finished_run
+    run_dir = finished_run.run_dir
     records = read_metrics(run_dir / "metrics.jsonl")
     pretrain = [r for r in records if "pretrain/model/elbo" in r]
     assert [(r["step"], r["pretrain/updates"]) for r in pretrain] == [(10, 3)]   # at learning_starts
@@ -414,7 +382,7 @@ def test_state_oracle_trains_through_the_same_loop(tmp_path):
 def test_evaluate_entry_point_under_another_protocol(finished_run):
     from experiments import evaluate
 
-    run_dir, _ = finished_run
+    run_dir = finished_run.run_dir
     summary = evaluate.main(["--run", str(run_dir), "--episodes", "1", "--action_repeat", "1",
                              "--no-deterministic"])
     out = run_dir / "evaluate" / "00000040_repeat1_stochastic"
@@ -423,3 +391,72 @@ def test_evaluate_entry_point_under_another_protocol(finished_run):
     with imageio.get_reader(out / "episode.mp4") as video:          # one frame per action
         assert video.count_frames() == summary["length_ticks"]       # = one tick per action
     assert training.load_config(run_dir).eval.action_repeat == 4   # the run's config untouched
+
+
+def test_plain_orbax_restores_the_runs_agent_with_its_names(finished_run):
+    import orbax.checkpoint as ocp
+
+    from jax_interp_drive.checkpoint import leaf_name
+
+    named = ocp.StandardCheckpointer().restore(finished_run.run_dir / "checkpoints" / "40" / "agent")
+    leaves = jax.tree_util.tree_flatten_with_path(finished_run.state)[0]
+    for path, leaf in leaves:
+        node = named
+        for part in leaf_name(path).split("/"):
+            node = node[part]
+        np.testing.assert_array_equal(node, np.asarray(leaf))
+    assert {"actor_params", "critic_params", "model_params"} <= set(named)
+
+
+class _Payload:
+    """What an attacker pickles: unpickling it creates ``path`` (or runs anything else)."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return open, (self.path, "w")
+
+
+def _poisoned_copy(finished_run, tmp_path, format_version, monkeypatch):
+    """A copy of the finished run whose only checkpoint keeps a live pickle where format 1 kept
+    the pickled environment (host_state['env']), written as format ``format_version``."""
+    import pickle
+
+    from jax_interp_drive import checkpoint
+
+    marker = tmp_path / f"marker{format_version}"
+    pickle.loads(pickle.dumps(_Payload(tmp_path / "live")))          # the payload is live
+    assert (tmp_path / "live").exists()
+    payload = np.frombuffer(pickle.dumps(_Payload(marker)), np.uint8)
+    run_dir = tmp_path / f"poisoned{format_version}"
+    shutil.copytree(finished_run.run_dir, run_dir)
+    trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
+    host = {**trainer._host_state(), "env": payload}
+    trainer.close()
+    shutil.rmtree(run_dir / "checkpoints")
+    monkeypatch.setattr(checkpoint, "FORMAT_VERSION", format_version)
+    with checkpoint.Checkpointer(run_dir / "checkpoints") as writer:
+        writer.save(40, trainer.state, host, trainer.checkpoint_info)
+    monkeypatch.undo()
+    return run_dir, marker
+
+
+def test_a_poisoned_checkpoint_is_refused_without_running_it(finished_run, tmp_path, monkeypatch):
+    from experiments import evaluate
+
+    run_dir, marker = _poisoned_copy(finished_run, tmp_path, 1, monkeypatch)
+    line = _error_line(_run_cli("--resume", str(run_dir)))
+    assert "checkpoint step 40" in line and "is in checkpoint format 1, this code reads format 2" in line
+    result = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--run", str(run_dir),
+                             "--episodes", "1"], capture_output=True, text=True, timeout=600)
+    assert result.returncode != 0 and "is in checkpoint format 1" in result.stderr.strip().splitlines()[-1]
+    assert not marker.exists()
+    # The current format with the payload in the environment's place: resume refuses it by name.
+    run_dir, marker = _poisoned_copy(finished_run, tmp_path, 2, monkeypatch)
+    with pytest.raises(ValueError, match=r"checkpoint step 40 .*: bad environment state: an environment "
+                                         r"state is a dict with a JSON 'rng' string"):
+        training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
+    with pytest.raises(SystemExit, match="bad environment state"):
+        evaluate.main(["--run", str(run_dir), "--episodes", "1"])
+    assert not marker.exists()

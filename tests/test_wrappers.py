@@ -1,4 +1,4 @@
-"""ActionRepeat and DiscreteActions."""
+"""ActionRepeat, DiscreteActions and EpisodeRecord."""
 
 import gymnasium as gym
 import numpy as np
@@ -95,3 +95,41 @@ def test_action_repeat_sums_the_reward_terms():
     _, _, _, _, info = env.step(np.zeros(2, np.float32))        # stops early at tick 6
     assert info["v_lon"] == 0.5 * (5 + 6) and info["r_steer"] == -2.0 and info["ticks"] == 2
     assert "r_lat" not in info                                 # only the terms the env reports
+
+
+def _drive(env, rng, steps):
+    """Steps ``env`` with random actions, resetting (unseeded) when an episode ends."""
+    for _ in range(steps):
+        obs, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        if terminated or truncated:
+            obs, info = env.reset()
+    return obs
+
+
+def test_episode_record_replays_the_episode_bit_exactly_in_a_fresh_env():
+    config = {"num_vehicles": 8, "max_ticks": 30, "sensors": {"image_size": 16}}
+    recorded, rng = envs.EpisodeRecord(envs.make_env(config, 4)), np.random.default_rng(0)
+    assert recorded.load_state_dict(recorded.state_dict()) is None       # before any reset
+    recorded.reset(seed=3)
+    obs = _drive(recorded, rng, 20)       # several episodes: the last reset draws from np_random
+    state = recorded.state_dict()
+    assert isinstance(state["rng"], str) and state["actions"].dtype == np.float64
+    fresh = envs.EpisodeRecord(envs.make_env(config, 4))
+    replayed = fresh.load_state_dict(state)
+    for name in obs:
+        np.testing.assert_array_equal(replayed[name], obs[name])
+    assert fresh.unwrapped.ticks == recorded.unwrapped.ticks
+    later = _drive(recorded, np.random.default_rng(1), 12)            # the two go on alike,
+    replayed_later = _drive(fresh, np.random.default_rng(1), 12)      # through new episodes
+    for name in later:
+        np.testing.assert_array_equal(replayed_later[name], later[name])
+    np.testing.assert_array_equal(recorded.state_dict()["actions"], fresh.state_dict()["actions"])
+    assert recorded.state_dict()["rng"] == fresh.state_dict()["rng"]
+
+
+def test_episode_record_refuses_what_is_not_its_plain_data():
+    env = envs.EpisodeRecord(envs.make_env({"num_vehicles": 0, "sensors": {"image_size": 16}}))
+    with pytest.raises(ValueError, match="an environment state is a dict with a JSON 'rng' string"):
+        env.load_state_dict(np.frombuffer(b"\x80\x04pickled", np.uint8))
+    with pytest.raises(ValueError, match=r"actions must be float64 \(N, 2\)"):
+        env.load_state_dict({"rng": "", "seed": -1, "actions": np.zeros((3, 5), np.uint8)})

@@ -10,7 +10,7 @@ from __future__ import annotations
 import gymnasium as gym
 
 from jax_interp_drive.envs.urban import UrbanEnv, default_config, validate_config
-from jax_interp_drive.envs.wrappers import ActionRepeat, DiscreteActions
+from jax_interp_drive.envs.wrappers import ActionRepeat, DiscreteActions, EpisodeRecord
 
 ENV_ID = "jax_interp_drive/Urban-v0"
 
@@ -24,5 +24,5 @@ def make_env(config=None, action_repeat: int = 1) -> gym.Env:
     return ActionRepeat(UrbanEnv(config), action_repeat)
 
 
-__all__ = ["ENV_ID", "ActionRepeat", "DiscreteActions", "UrbanEnv", "default_config", "make_env",
-           "validate_config"]
+__all__ = ["ENV_ID", "ActionRepeat", "DiscreteActions", "EpisodeRecord", "UrbanEnv", "default_config",
+           "make_env", "validate_config"]

@@ -1,6 +1,11 @@
-"""Wrappers: action repeat (training acts every 4 ticks) and the 9 discrete actions of DQN."""
+"""Wrappers: action repeat (training acts every 4 ticks), the 9 discrete actions of DQN, and the
+episode record that makes an environment's mid-episode state plain data (for checkpoints)."""
 
 from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -69,3 +74,64 @@ class DiscreteActions(gym.ActionWrapper):
         if isinstance(action, np.ndarray) and action.shape == ():
             action = action.item()
         return self.action_to_continuous(action)
+
+
+class EpisodeRecord(gym.Wrapper):
+    """Records what determines the current episode of a deterministic environment: the state of
+    its ``np_random`` generator before the last ``reset``, that reset's seed, and every action
+    stepped since. :meth:`state_dict` is plain data (a JSON string and a float64 array), never
+    code; :meth:`load_state_dict` rebuilds the same state in a fresh environment of the same
+    config by replaying the episode, so a checkpoint never needs to pickle the environment.
+    Everything the environment draws must come from ``np_random`` (``UrbanEnv``'s does)."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self._rng_state: str | None = None      # JSON of np_random's state before the last reset
+        self._seed: int | None = None
+        self._actions: list[np.ndarray] = []
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if options is not None:
+            raise ValueError("EpisodeRecord replays resets without options; got options")
+        self._rng_state = json.dumps(self.env.unwrapped.np_random.bit_generator.state)
+        self._seed = None if seed is None else int(seed)
+        self._actions = []
+        return self.env.reset(seed=seed)
+
+    def step(self, action):
+        self._actions.append(np.array(action, np.float64))
+        return self.env.step(action)
+
+    def state_dict(self) -> dict[str, Any]:
+        """``{"rng": JSON text ("" before the first reset), "seed": int (-1: none), "actions":
+        float64 (N, A)}``: the last reset and the N actions stepped since."""
+        shape = self.action_space.shape
+        actions = np.stack(self._actions) if self._actions else np.zeros((0, *shape), np.float64)
+        return {"rng": self._rng_state or "", "seed": -1 if self._seed is None else self._seed,
+                "actions": actions}
+
+    def load_state_dict(self, state: Mapping[str, Any]):
+        """Replays a :meth:`state_dict` (the reset, then every action); returns the observation
+        the environment is at then (None before the first reset)."""
+        if not isinstance(state, Mapping) or not isinstance(state.get("rng"), str):
+            raise ValueError(f"an environment state is a dict with a JSON 'rng' string, 'seed' and "
+                             f"'actions'; got {type(state).__name__} {_keys(state)}")
+        actions = np.asarray(state["actions"])
+        if actions.dtype != np.float64 or actions.shape[1:] != self.action_space.shape:
+            raise ValueError(f"environment state actions must be float64 (N, "
+                             f"{', '.join(map(str, self.action_space.shape))}), got {actions.dtype} "
+                             f"{actions.shape}")
+        if not state["rng"]:
+            return None
+        generator = np.random.Generator(np.random.PCG64())
+        generator.bit_generator.state = json.loads(state["rng"])
+        self.env.unwrapped.np_random = generator
+        seed = int(state["seed"])
+        observation, _ = self.reset(seed=None if seed < 0 else seed)
+        for action in actions:
+            observation, *_ = self.step(action)
+        return observation
+
+
+def _keys(value: Any) -> list:
+    return sorted(value) if isinstance(value, Mapping) else []
