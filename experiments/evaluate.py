@@ -1,8 +1,10 @@
-"""Evaluate a run's latest checkpoint: `python -m experiments.evaluate --run RUN_DIR`.
+"""Evaluate a run's policy: `python -m experiments.evaluate --run RUN_DIR [--out DIR]`.
 
-Runs `--episodes` episodes (more until `--frames` frames have a decoded mask, for the paper's
-metric e over e.g. 10^4 frames), prints and writes the summary and the figures under
-RUN_DIR/evaluate/<step>/.
+Loads the policy of the newest valid checkpoint (or `--step`) with `jax_interp_drive.load_policy`
+(the agent alone: no trainer, replay or training environment; nothing is written into the run
+directory), runs `--episodes` episodes (more until `--frames` frames have a decoded mask, for the
+paper's metric e over e.g. 10^4 frames) and prints the summary; `--out DIR` also writes it
+(`summary.json`) and the figures (frames, video, prediction, collisions) into DIR.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import jax
 
@@ -17,6 +20,8 @@ import jax
 def main(argv: list[str] | None = None) -> dict[str, float]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--run", required=True, help="run directory")
+    parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the newest valid)")
+    parser.add_argument("--out", default=None, help="directory for summary.json and the figures")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes (at least)")
     parser.add_argument("--frames", type=int, default=0,
                         help="keep evaluating until e covers this many frames (paper: 10000)")
@@ -27,33 +32,33 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     parser.add_argument("--seed", type=int, default=None,
                         help="first episode seed (default: the config's eval.seed)")
     args = parser.parse_args(argv)
-    from jax_interp_drive import evaluation, training
+    from jax_interp_drive import evaluation, load_policy
 
-    config = training.load_config(args.run)
-    if args.action_repeat is not None:
-        config.eval.action_repeat = args.action_repeat
-    if args.deterministic is not None:
-        config.eval.deterministic = args.deterministic
     try:
-        trainer = training.Trainer(config, run_dir=args.run, resume=True)
+        policy = load_policy(args.run, args.step)
     except (ValueError, OSError) as error:       # a bad run directory or checkpoint: one line
         sys.exit(f"error: {error}")
+    config = policy.config
     cfg = config.eval
+    if args.action_repeat is not None:
+        cfg.action_repeat = args.action_repeat
+    if args.deterministic is not None:
+        cfg.deterministic = args.deterministic
     key_eval, key_figures = jax.random.split(jax.random.key(config.seed + 17))
     summary, episodes = evaluation.evaluate(
-        trainer.algo, trainer.state, trainer.eval_env, key_eval, episodes=args.episodes,
+        policy.algorithm, policy.agent_state, policy.make_env(), key_eval, episodes=args.episodes,
         seed=cfg.seed if args.seed is None else args.seed,
-        deterministic=cfg.deterministic, gamma=trainer.agent_config.gamma,
-        record_episodes=cfg.record_episodes, keep_last=cfg.failure_frames,
+        deterministic=cfg.deterministic, gamma=config[config.agent].gamma,
+        record_episodes=cfg.record_episodes if args.out else 0, keep_last=cfg.failure_frames,
         min_mask_frames=args.frames)
-    protocol = f"repeat{cfg.action_repeat}_{'deterministic' if cfg.deterministic else 'stochastic'}"
-    out = trainer.run_dir / "evaluate" / f"{trainer.step:08d}_{protocol}"
-    evaluation.write_figures(out, trainer.algo, trainer.state, episodes, cfg, key_figures,
-                             step=trainer.step, dt=config.env.dt)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
-    print(f"figures and summary in {out}")
-    trainer.close()
+    if args.out:
+        out = Path(args.out)
+        evaluation.write_figures(out, policy.algorithm, policy.agent_state, episodes, cfg, key_figures,
+                                 step=policy.step, dt=config.env.dt)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        print(f"step {policy.step}, repeat {cfg.action_repeat}, "
+              f"{'deterministic' if cfg.deterministic else 'stochastic'}: figures and summary in {out}")
     return summary
 
 

@@ -8,25 +8,22 @@ Paper-scale training is meant for an accelerator (one train step is ~380 GFLOP);
 
 import ml_collections
 
-from jax_interp_drive import actors, agent, baselines, envs, replay, sac_state, sharding
+from jax_interp_drive import actors, algorithms, envs, replay, sharding
 
 
 def get_config() -> ml_collections.ConfigDict:
     config = ml_collections.ConfigDict()
     config.seed = 0
     # Which algorithm trains: latent_sac (the paper's method), a baseline (dqn, ddpg, td3, sac) or
-    # the privileged-state oracle sac_state.
+    # the privileged-state oracle sac_state (not in the paper: SAC on env.observe_state's vector).
     config.agent = "latent_sac"
     config.env = envs.default_config()
-    config.latent_sac = agent.default_config()
-    # The privileged-state oracle (not in the paper): SAC on env.observe_state's vector.
-    config.sac_state = sac_state.default_config()
-    for name, module in baselines.ALGORITHMS.items():   # dqn, ddpg, td3, sac
+    for name, module in algorithms.ALGORITHMS.items():   # one group of hyperparameters each
         config[name] = module.default_config()
-    # One source for the image size: every agent's field follows env.sensors.image_size
-    # (so --config.env.sensors.image_size=32 changes them all).
-    for name in ("latent_sac", *baselines.ALGORITHMS):
-        config[name].image_size = config.env.sensors.get_ref("image_size")
+        # One source for the image size: every image agent's field follows env.sensors.image_size
+        # (so --config.env.sensors.image_size=32 changes them all).
+        if "image_size" in config[name]:
+            config[name].image_size = config.env.sensors.get_ref("image_size")
     config.replay = replay.default_config()
 
     config.train = ml_collections.ConfigDict()

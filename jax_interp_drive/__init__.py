@@ -9,6 +9,8 @@ The public API of the latent agent (all pure; none touches global state):
 - ``decode(state, latent)``: reconstructed camera / lidar / bird-eye mask
 - ``predict(state, latent, actions, key)``: open-loop prior rollout
 - ``elbo(params, config, batch, key) -> (loss, metrics)``: the model loss, usable in your own jit/grad
+- ``load_policy(run_dir, step=None) -> Policy``: a trained run's policy (any agent), with
+  ``predict(observation, state=None, episode_start=None, deterministic=False) -> (action, state)``
 
 Importing the package registers the gymnasium id ``jax_interp_drive/Urban-v0``.
 """
@@ -17,6 +19,7 @@ from jax_interp_drive import envs  # noqa: F401  (registers jax_interp_drive/Urb
 from jax_interp_drive.agent import (AgentState, FilterState, act, decode, default_config,
                                     init, initial_filter_state, predict, train_step)
 from jax_interp_drive.latent import elbo
+from jax_interp_drive.policy import Policy, PolicyState, load_policy
 
-__all__ = ["AgentState", "FilterState", "act", "decode", "default_config", "elbo", "init",
-           "initial_filter_state", "predict", "train_step"]
+__all__ = ["AgentState", "FilterState", "Policy", "PolicyState", "act", "decode", "default_config", "elbo",
+           "init", "initial_filter_state", "load_policy", "predict", "train_step"]

@@ -38,7 +38,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from jax_interp_drive import envs
+from jax_interp_drive import algorithms, envs
 from jax_interp_drive.replay import SequenceReplay
 
 BACKENDS = ("inline", "thread", "process", "ray")
@@ -59,14 +59,15 @@ def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 def policy_action(algo, state: Any, filter_state: Any, inputs: tuple[str, ...],
                   obs: Mapping[str, np.ndarray], prev_action: np.ndarray, is_first: bool,
-                  key: jax.Array) -> tuple[np.ndarray, Any]:
+                  key: jax.Array, deterministic: bool = False) -> tuple[np.ndarray, Any]:
     """One jitted ``algo.act`` from host values: the policy's input images, the previous action
     and ``is_first`` go to the device in one explicit ``device_put``, the action comes back in
     one ``device_get``; nothing else crosses (safe under ``jax.transfer_guard("disallow")``).
     Returns (action float32 (A,), new filter state)."""
     device_obs, device_prev, device_first = jax.device_put(
         ({name: obs[name] for name in inputs}, prev_action, np.bool_(is_first)))
-    action, filter_state = algo.act(state, filter_state, device_obs, device_prev, device_first, key)
+    action, filter_state = algo.act(state, filter_state, device_obs, device_prev, device_first, key,
+                                    deterministic=deterministic)
     return np.asarray(jax.device_get(action), np.float32), filter_state
 
 
@@ -265,8 +266,7 @@ class EnvActor:
 
 
 def _make_env_actor(config, index: int, seed_words: tuple, random_steps: int) -> EnvActor:
-    from jax_interp_drive.training import algorithm   # training imports this module
-    return EnvActor(algorithm(config.agent), config, index, seed_words, random_steps)
+    return EnvActor(algorithms.get(config.agent), config, index, seed_words, random_steps)
 
 
 class ActorPool:

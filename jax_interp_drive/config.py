@@ -1,17 +1,22 @@
-"""Typed configuration helpers shared by every module.
+"""Typed configuration helpers shared by every module, and a run's saved config.
 
 Each module owns a ``default_config()`` returning an ``ml_collections.ConfigDict`` with the
 paper's defaults; ``ConfigDict`` locks the type of each field. Constructors accept overrides as a
 ``ConfigDict``, a plain mapping or ``None`` and merge them with :func:`merge_config`, which refuses
-unknown keys by name instead of silently ignoring them.
+unknown keys by name instead of silently ignoring them. A run directory holds its resolved
+experiment config as JSON (:data:`CONFIG_FILE`, :func:`save_config`, :func:`load_config`).
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import ml_collections
+
+CONFIG_FILE = "config.json"
 
 
 def merge_config(
@@ -52,3 +57,25 @@ def _update(target: ml_collections.ConfigDict, overrides: Mapping[str, Any], pre
             target[key] = value
         except TypeError as error:
             raise ValueError(f"bad value for config key '{path}': {error}") from None
+
+
+def save_config(config: ml_collections.ConfigDict, run_dir: Path) -> None:
+    """Writes the resolved config as JSON into the run directory."""
+    (run_dir / CONFIG_FILE).write_text(config.to_json_best_effort(indent=2, sort_keys=True))
+
+
+def load_config(run_dir: Path) -> ml_collections.ConfigDict:
+    """Reads the resolved config saved with a run."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: is {run_dir} a run directory?")
+    return ml_collections.ConfigDict(lists_to_tuples(json.loads(path.read_text())))
+
+
+def lists_to_tuples(value):
+    """JSON has no tuples; the configs hold sequences as tuples (hashable, for jit)."""
+    if isinstance(value, dict):
+        return {k: lists_to_tuples(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return tuple(lists_to_tuples(v) for v in value)
+    return value

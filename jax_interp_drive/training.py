@@ -41,13 +41,12 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from jax_interp_drive import actors, agent, baselines, envs, evaluation, sac_state, sharding
+from jax_interp_drive import actors, algorithms, envs, evaluation, sharding
 from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
-from jax_interp_drive.config import merge_config
+from jax_interp_drive.config import CONFIG_FILE, load_config, lists_to_tuples, merge_config, save_config
 from jax_interp_drive.logger import MetricsLogger, Progress, make_run_dir
 from jax_interp_drive.replay import SequenceReplay
 
-CONFIG_FILE = "config.json"
 WAIT_S = 0.2                  # actor mode: longest wait for a message between fault checks
 TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_explicit")
 # Config fields (and groups) a resumed run may change; any other change is refused by name: the
@@ -73,24 +72,10 @@ class _StopRequested(Exception):
     """Raised at a safe point of the loop once a stop signal arrived."""
 
 
-def algorithm(name: str):
-    """The module implementing agent `name` with the agent API (default_config, init, train_step,
-    initial_filter_state, act; decode and predict where it has a latent model). Each agent's
-    hyperparameters live in the config group of the same name."""
-    if name == "latent_sac":
-        return agent
-    if name == "sac_state":
-        return sac_state
-    if name not in baselines.ALGORITHMS:
-        raise ValueError(f"unknown agent '{name}' (known: latent_sac, sac_state, "
-                         f"{', '.join(baselines.ALGORITHMS)})")
-    return baselines.ALGORITHMS[name]
-
-
 def validate_config(config: ml_collections.ConfigDict) -> None:
     """Cheap checks of a whole experiment config, before anything is built or written; raises
     ValueError naming the field (the environment's own checks included)."""
-    algorithm(config.agent)
+    algorithms.get(config.agent)
     if config.agent not in config:
         raise ValueError(f"config has no group '{config.agent}' for agent '{config.agent}'")
     for field in POSITIVE_INTS:
@@ -146,28 +131,6 @@ def _finite_parts(state) -> dict[str, jax.Array]:
     return {name: jnp.all(jnp.stack(flags)) for name, flags in parts.items()}
 
 
-def save_config(config: ml_collections.ConfigDict, run_dir: Path) -> None:
-    """Writes the resolved config as JSON (and YAML-like text for people) into the run directory."""
-    (run_dir / CONFIG_FILE).write_text(config.to_json_best_effort(indent=2, sort_keys=True))
-
-
-def load_config(run_dir: Path) -> ml_collections.ConfigDict:
-    """Reads the resolved config saved with a run."""
-    path = Path(run_dir) / CONFIG_FILE
-    if not path.exists():
-        raise FileNotFoundError(f"{path} not found: is {run_dir} a run directory?")
-    return ml_collections.ConfigDict(_lists_to_tuples(json.loads(path.read_text())))
-
-
-def _lists_to_tuples(value):
-    """JSON has no tuples; the configs hold sequences as tuples (hashable, for jit)."""
-    if isinstance(value, dict):
-        return {k: _lists_to_tuples(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return tuple(_lists_to_tuples(v) for v in value)
-    return value
-
-
 class Trainer:
     """Owns one run: its environment, agent state, replay, logger and checkpoints."""
 
@@ -177,7 +140,7 @@ class Trainer:
         if run_dir is not None and not resume and has_checkpoint(run_dir):
             raise ValueError(f"{run_dir} already holds a run with checkpoints: continue it with "
                              f"--resume {run_dir}, or pick another --run_dir")
-        self.algo = algorithm(config.agent)
+        self.algo = algorithms.get(config.agent)
         self.agent_config = config[config.agent]
         self.config = config
         self.actors_config = merge_config(actors.default_config(), config.train.get("actors"),
@@ -282,7 +245,7 @@ class Trainer:
 
     def _restore(self) -> None:
         step, agent_state, host = self.checkpointer.restore(self.state)
-        saved = ml_collections.ConfigDict(_lists_to_tuples(json.loads(str(host["config"]))))
+        saved = ml_collections.ConfigDict(lists_to_tuples(json.loads(str(host["config"]))))
         changes = config_changes(saved, self.config)
         refused = [field for field in changes if not _resumable(field)]
         if refused:

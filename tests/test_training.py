@@ -379,18 +379,25 @@ def test_state_oracle_trains_through_the_same_loop(tmp_path):
     assert int(trainer.state.step) > 0 and "q_bias" in summary and "mask_error_e" not in summary
 
 
-def test_evaluate_entry_point_under_another_protocol(finished_run):
+def _listing(directory):
+    return sorted((str(p), p.stat().st_mtime_ns) for p in directory.rglob("*"))
+
+
+def test_evaluate_entry_point_under_another_protocol(finished_run, tmp_path):
     from experiments import evaluate
 
     run_dir = finished_run.run_dir
+    before = _listing(run_dir)
+    out = tmp_path / "repeat1_stochastic"
     summary = evaluate.main(["--run", str(run_dir), "--episodes", "1", "--action_repeat", "1",
-                             "--no-deterministic"])
-    out = run_dir / "evaluate" / "00000040_repeat1_stochastic"
+                             "--no-deterministic", "--out", str(out)])
     assert json.loads((out / "summary.json").read_text()) == summary
     import imageio
     with imageio.get_reader(out / "episode.mp4") as video:          # one frame per action
         assert video.count_frames() == summary["length_ticks"]       # = one tick per action
     assert training.load_config(run_dir).eval.action_repeat == 4   # the run's config untouched
+    assert evaluate.main(["--run", str(run_dir), "--episodes", "1", "--step", "20"])["episodes"] == 1
+    assert _listing(run_dir) == before                              # nothing written into the run
 
 
 def test_plain_orbax_restores_the_runs_agent_with_its_names(finished_run):
@@ -457,6 +464,5 @@ def test_a_poisoned_checkpoint_is_refused_without_running_it(finished_run, tmp_p
     with pytest.raises(ValueError, match=r"checkpoint step 40 .*: bad environment state: an environment "
                                          r"state is a dict with a JSON 'rng' string"):
         training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
-    with pytest.raises(SystemExit, match="bad environment state"):
-        evaluate.main(["--run", str(run_dir), "--episodes", "1"])
+    assert evaluate.main(["--run", str(run_dir), "--episodes", "1"])["episodes"] == 1  # reads the agent alone
     assert not marker.exists()
