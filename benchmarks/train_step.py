@@ -37,15 +37,15 @@ def cpu_preset() -> dict:
     try:
         from experiments import urban_cpu
     except ImportError:  # run outside the repository root
-        return dict(image_size=32, sac_batch=32, model_batch=8, seq_len=8)
+        return dict(image_size=32, batch_size=32, model_batch=8, seq_len=8)
     group = urban_cpu.get_config().latent_sac
-    return dict(image_size=int(group.image_size), sac_batch=int(group.sac_batch),
+    return dict(image_size=int(group.image_size), batch_size=int(group.batch_size),
                 model_batch=int(group.model_batch), seq_len=int(group.seq_len))
 
 
 def random_batch(config, spec, action_dim: int, seed: int = 0) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
-    lead = (config.sac_batch, config.seq_len)
+    lead = (config.batch_size, config.seq_len)
     batch = {name: rng.integers(0, 256, lead + shape, dtype=np.uint8) for name, shape in spec.items()}
     batch.update(action=rng.uniform(-1, 1, lead + (action_dim,)).astype(np.float32),
                  reward=rng.normal(size=lead).astype(np.float32),

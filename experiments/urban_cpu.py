@@ -21,7 +21,7 @@ def get_config() -> ml_collections.ConfigDict:
     # the lane margin is 2 pixels and the latent agent learned to stand still (docs/learning.md).
     config.env.sensors.view_m = 16.0
     config.env.sensors.ego_offset_m = 4.0
-    config.latent_sac.sac_batch = 32
+    config.latent_sac.batch_size = 32
     config.latent_sac.model_batch = 8
     config.latent_sac.seq_len = 8
     for name in ("dqn", "ddpg", "td3", "sac"):

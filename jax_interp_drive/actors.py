@@ -244,9 +244,8 @@ class EnvActor:
                                                   act_key)
         if self.random_steps > 0:
             self.random_steps -= 1
-            random_action = getattr(self.algo, "random_action", None)   # e.g. DQN's table rows
-            action = (random_action(self.rng) if random_action else
-                      self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
+            action = (self.algo.random_action(self.rng) if "random_action" in self.algo.CAPABILITIES
+                      else self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
         acted = time.perf_counter()
         obs, reward, terminated, truncated, info = self.env.step(action)
         record = self._record(obs, action, float(reward), False, bool(terminated), bool(truncated))

@@ -1,6 +1,6 @@
 """The latent SAC agent: AgentState and init, train_step, act, decode, predict.
 
-``train_step`` is one ``jax.jit`` (state donated) doing, on a batch of ``sac_batch`` windows of
+``train_step`` is one ``jax.jit`` (state donated) doing, on a batch of ``batch_size`` windows of
 ``seq_len`` steps: an Adam step of the latent model on the ELBO of the first ``model_batch``
 windows; the posterior of all windows (stop-gradient) for SAC on each window's last transition
 ``(z[T-1], action[T], reward[T], z[T])`` with discount ``γ·(1 − is_terminal[T])`` (bootstrapping
@@ -21,11 +21,12 @@ import ml_collections
 import optax
 
 from jax_interp_drive import latent as latent_model
-from jax_interp_drive import sac
+from jax_interp_drive import sac, train_state
 from jax_interp_drive.config import merge_config
 from jax_interp_drive.networks import Actor, TwinCritic, compute_dtype, num_stride_layers
 
-FLAG_KEYS = ("is_first", "is_terminal")
+# The optional functions of the agent protocol (jax_interp_drive.algorithms) this agent has.
+CAPABILITIES = frozenset({"decode", "predict", "model_train_step", "q_value"})
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -36,7 +37,9 @@ def default_config() -> ml_collections.ConfigDict:
         gamma=0.99, tau=0.005, init_log_alpha=0.0,
         target_entropy=None,  # None: −action_dim
         log_std_min=-20.0, log_std_max=2.0,
-        sac_batch=256, model_batch=32, seq_len=11,
+        # SAC windows per train step; the ELBO uses the first model_batch of them (the paper's
+        # 256 and 32).
+        batch_size=256, model_batch=32, seq_len=11,
         # SAC transitions per window and return horizon. The paper: 1 and 1 (the last transition
         # of each window, one-step TD). k > 1 also trains SAC on the k − 1 transitions before it
         # (their posterior latents are computed anyway); n > 1 uses n-step returns.
@@ -105,8 +108,8 @@ def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
     config = merge_config(default_config(), config, "agent")
     latent_model.check_config(config)
     num_stride_layers(config.image_size)
-    if not 1 <= config.model_batch <= config.sac_batch:
-        raise ValueError(f"need 1 <= model_batch <= sac_batch, got {config.model_batch}, {config.sac_batch}")
+    if not 1 <= config.model_batch <= config.batch_size:
+        raise ValueError(f"need 1 <= model_batch <= batch_size, got {config.model_batch}, {config.batch_size}")
     if config.seq_len < 2:
         raise ValueError(f"seq_len must be >= 2 (a window needs one transition), got {config.seq_len}")
     if config.sac_transitions < 1 or config.n_step < 1 or (
@@ -218,7 +221,7 @@ def _model_update(state: AgentState, batch: dict[str, jax.Array], key: jax.Array
 def _model_train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) -> tuple[AgentState, dict]:
     """The latent model's part of the train step alone (model pre-training before SAC starts)."""
     model_params, model_opt_state, metrics, _ = _model_update(state, batch, key)
-    metrics["loss/finite"] = finite_flag(metrics, ("model/loss",))
+    metrics["loss/finite"] = sac.finite_flag(metrics, ("model/loss",))
     new_state = state.replace(model_params=model_params, model_opt_state=model_opt_state)
     return new_state, {name: value.astype(jnp.float32) for name, value in metrics.items()}
 
@@ -247,8 +250,8 @@ def sac_update(state: AgentState, transition: sac.Transition, key: jax.Array) ->
     log_alpha, alpha_opt_state = _apply_updates(optimizers["alpha"], alpha_grad, state.alpha_opt_state,
                                                 state.log_alpha)
     metrics = {**critic_metrics, **actor_metrics, **alpha_metrics}
-    metrics["sac/reward"] = sac.weighted_mean(transition.reward, transition.weight)
-    metrics["sac/valid_fraction"] = jnp.mean(transition.weight)
+    metrics["batch/reward"] = sac.weighted_mean(transition.reward, transition.weight)
+    metrics["batch/valid_fraction"] = jnp.mean(transition.weight)
     new_state = state.replace(
         actor_params=actor_params, critic_params=critic_params,
         target_critic_params=sac.polyak_update(state.target_critic_params, critic_params, config.tau),
@@ -257,19 +260,11 @@ def sac_update(state: AgentState, transition: sac.Transition, key: jax.Array) ->
     return new_state, metrics
 
 
-def finite_flag(metrics: Mapping[str, jax.Array], names: tuple[str, ...]) -> jax.Array:
-    """1.0 when every named loss is finite, else 0.0 (the ``loss/finite`` metric)."""
-    return jnp.all(jnp.isfinite(jnp.stack([metrics[name] for name in names]))).astype(jnp.float32)
-
-
-SAC_LOSSES = ("sac/critic_loss", "sac/actor_loss", "sac/alpha_loss")
-
-
 def _train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) -> tuple[AgentState, dict]:
     config = state.config
     key_model, key_rest, key_sac = jax.random.split(key, 3)
     model_params, model_opt_state, metrics, latents = _model_update(state, batch, key_model)
-    if config.sac_batch > config.model_batch:  # posterior of the other windows, forward only
+    if config.batch_size > config.model_batch:  # posterior of the other windows, forward only
         rest = jax.tree.map(lambda x: x[config.model_batch:], batch)
         features = latent_model.encode(state.model_params, config, rest)  # (B − M, T+1, F)
         rest_latents, _ = latent_model.posterior(
@@ -279,7 +274,7 @@ def _train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) 
     transition = sac_transition(latents, batch, config.gamma, config.sac_transitions, config.n_step)
     new_state, sac_metrics = sac_update(state, transition, key_sac)
     metrics = {**metrics, **sac_metrics}
-    metrics["loss/finite"] = finite_flag(metrics, ("model/loss", *SAC_LOSSES))
+    metrics["loss/finite"] = sac.finite_flag(metrics, ("model/loss", *sac.SAC_LOSSES))
     new_state = new_state.replace(model_params=model_params, model_opt_state=model_opt_state)
     return new_state, {name: value.astype(jnp.float32) for name, value in metrics.items()}
 
@@ -288,36 +283,19 @@ _train_step_jit = jax.jit(_train_step, donate_argnums=0)
 _model_train_step_jit = jax.jit(_model_train_step, donate_argnums=0)
 
 
-def _check_array(name: str, value: Any, shape: tuple, dtypes: tuple) -> None:
-    shape_now = tuple(getattr(value, "shape", ()))
-    if shape_now != shape:
-        raise ValueError(f"batch['{name}'] must have shape {shape}, got {shape_now}")
-    if jnp.dtype(value.dtype) not in [jnp.dtype(d) for d in dtypes]:
-        raise ValueError(f"batch['{name}'] must have dtype {'/'.join(map(str, dtypes))}, got {value.dtype}")
-
-
 def validate_batch(state: AgentState, batch: Mapping[str, Any]) -> dict[str, Any]:
     """Checks keys, shapes and dtypes (no device transfer); returns the entries train_step uses."""
     config = state.config
-    lead = (config.sac_batch, config.seq_len)
-    required = [name for name, _ in state.observation_spec] + ["action", "reward", *FLAG_KEYS]
-    missing = [name for name in required if name not in batch]
-    if missing:
-        raise ValueError(f"batch is missing {missing} (needs {required})")
-    for name, shape in state.observation_spec:
-        _check_array(name, batch[name], lead + tuple(shape), (jnp.uint8,))
-    _check_array("action", batch["action"], lead + (state.action_dim,), (jnp.float32,))
-    _check_array("reward", batch["reward"], lead, (jnp.float32,))
-    for name in FLAG_KEYS:
-        _check_array(name, batch[name], lead, (jnp.bool_,))
-    return {name: batch[name] for name in required}
+    images = {name: (shape, jnp.uint8) for name, shape in state.observation_spec}
+    return train_state.validate_batch(
+        batch, train_state.batch_spec(config.batch_size, config.seq_len, images, state.action_dim))
 
 
 def train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array) -> tuple[AgentState, dict]:
     """One jitted update of model, critic, actor and α; ``state`` is donated (do not reuse it).
 
-    batch: images uint8 (sac_batch, seq_len, S, S, C); action float32 (…, A); reward float32;
-    is_first / is_terminal bool (sac_batch, seq_len); extra keys (e.g. is_truncated) are ignored.
+    batch: images uint8 (batch_size, seq_len, S, S, C); action float32 (…, A); reward float32;
+    is_first / is_terminal bool (batch_size, seq_len); extra keys (e.g. is_truncated) are ignored.
     Returns the new state and f32 scalar metrics (``loss/finite`` is 0 when a loss is not finite).
     """
     return _train_step_jit(state, validate_batch(state, batch), key)

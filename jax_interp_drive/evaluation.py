@@ -87,13 +87,15 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
                 record: bool = False, keep_last: int = 8) -> Episode:
     """Runs one episode of `algo` (a module with the agent API) with online filtering.
 
-    Every frame is decoded when the algorithm has a decoder (`algo.decode`). With `record` every frame (true and decoded), latent and action is kept for figures and videos;
+    Every frame is decoded when the algorithm can (its capability "decode"), and the critic's Q
+    recorded when it has "q_value". With `record` every frame (true and decoded), latent and
+    action is kept for figures and videos;
     otherwise only the last `keep_last` frames are, so a collision can still be shown.
     """
     obs, _ = env.reset(seed=seed)
     filter_state = algo.initial_filter_state(state)
-    has_decoder = hasattr(algo, "decode")
-    q_value = getattr(algo, "q_value", None)
+    has_decoder = "decode" in algo.CAPABILITIES
+    q_value = algo.q_value if "q_value" in algo.CAPABILITIES else None
     prev_action = np.zeros(env.action_space.shape, np.float32)
     is_first = True
     ep = Episode(0.0, 0.0, 0, False, False, 0.0, [], {}, {}, [], [])

@@ -106,9 +106,15 @@ class Policy:
         repeat = self.config.eval.action_repeat if action_repeat is None else action_repeat
         return envs.make_env(self.config.env, action_repeat=repeat)
 
+    @property
+    def capabilities(self) -> frozenset[str]:
+        """The agent's optional functions (``algorithms.OPTIONAL``), e.g. "decode", "predict"."""
+        return self.algorithm.CAPABILITIES
+
     def _require(self, capability: str) -> None:
-        if not hasattr(self.algorithm, capability):
-            raise ValueError(f"agent '{self.agent}' has no latent model: it cannot {capability}")
+        if capability not in self.capabilities:
+            raise ValueError(f"agent '{self.agent}' cannot {capability} (it has no latent model; its "
+                             f"capabilities: {sorted(self.capabilities)})")
 
 
 def load_policy(run_dir: str | Path, step: int | None = None) -> Policy:

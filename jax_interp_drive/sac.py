@@ -2,11 +2,14 @@
 
 Pure functions of parameters and arrays; the agent composes them inside its one jitted step.
 Each loss averages over transitions with a per-transition ``weight`` (0 where a window has no
-valid last transition), so the losses are well defined for any mix of weights.
+valid last transition), so the losses are well defined for any mix of weights. Metric names follow
+the scheme every agent uses: ``critic/…``, ``actor/…``, ``alpha/…`` (and ``model/…``, ``batch/…``,
+``loss/finite``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import NamedTuple
 
 import jax
@@ -54,8 +57,8 @@ def critic_loss(critic_params: dict, target_critic_params: dict, actor_params: d
     target = jax.lax.stop_gradient(transition.reward + transition.discount * soft_value)  # (B,)
     q = networks.critic.apply(critic_params, transition.latent, transition.action)  # (num_critics, B)
     loss = sum(0.5 * weighted_mean((q_i - target) ** 2, transition.weight) for q_i in q)
-    return loss, {"sac/critic_loss": loss, "sac/q": weighted_mean(jnp.mean(q, axis=0), transition.weight),
-                  "sac/target_q": weighted_mean(target, transition.weight)}
+    return loss, {"critic/loss": loss, "critic/q": weighted_mean(jnp.mean(q, axis=0), transition.weight),
+                  "critic/target_q": weighted_mean(target, transition.weight)}
 
 
 def actor_loss(actor_params: dict, critic_params: dict, log_alpha: jax.Array, networks: Networks,
@@ -68,16 +71,24 @@ def actor_loss(actor_params: dict, critic_params: dict, log_alpha: jax.Array, ne
     q = jnp.min(networks.critic.apply(critic_params, latent, action), axis=0)  # (B,)
     loss = weighted_mean(jax.lax.stop_gradient(jnp.exp(log_alpha)) * log_prob - q, weight)
     entropy = -weighted_mean(log_prob, weight)
-    return loss, ({"sac/actor_loss": loss, "sac/entropy": entropy}, log_prob)
+    return loss, ({"actor/loss": loss, "actor/entropy": entropy}, log_prob)
 
 
 def alpha_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: float,
                weight: jax.Array) -> tuple[jax.Array, dict]:
     """−log α · weighted-mean (log π + target_entropy): raises α while entropy < target."""
     loss = -log_alpha * weighted_mean(jax.lax.stop_gradient(log_prob) + target_entropy, weight)
-    return loss, {"sac/alpha_loss": loss, "sac/alpha": jnp.exp(log_alpha)}
+    return loss, {"alpha/loss": loss, "alpha/value": jnp.exp(log_alpha)}
 
 
 def polyak_update(target_params, online_params, tau: float):
     """target ← (1 − τ)·target + τ·online, leaf by leaf."""
     return jax.tree.map(lambda target, online: (1.0 - tau) * target + tau * online, target_params, online_params)
+
+
+SAC_LOSSES = ("critic/loss", "actor/loss", "alpha/loss")
+
+
+def finite_flag(metrics: Mapping[str, jax.Array], names: tuple[str, ...]) -> jax.Array:
+    """1.0 when every named loss is finite, else 0.0 (the ``loss/finite`` metric of every agent)."""
+    return jnp.all(jnp.isfinite(jnp.stack([metrics[name] for name in names]))).astype(jnp.float32)

@@ -17,11 +17,12 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from jax_interp_drive import agent, sac
+from jax_interp_drive import agent, sac, train_state
 from jax_interp_drive.agent import AgentState, FilterState
 from jax_interp_drive.config import merge_config
 
 STATE = "state"
+CAPABILITIES = frozenset({"q_value"})   # no latent model: nothing to decode or predict
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -30,7 +31,7 @@ def default_config() -> ml_collections.ConfigDict:
         inputs=(STATE,), hidden_dim=256, compute_dtype="float32",
         actor_lr=3e-4, critic_lr=3e-4, alpha_lr=3e-4, gamma=0.99, tau=0.005, init_log_alpha=0.0,
         target_entropy=None, log_std_min=-20.0, log_std_max=2.0,
-        sac_batch=256, seq_len=2, sac_transitions=1, n_step=1,
+        batch_size=256, seq_len=2, sac_transitions=1, n_step=1,
     ))
 
 
@@ -55,7 +56,7 @@ def _train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) 
     transition = agent.sac_transition(batch[STATE], batch, config.gamma, config.sac_transitions,
                                       config.n_step)
     new_state, metrics = agent.sac_update(state, transition, key)
-    metrics["loss/finite"] = agent.finite_flag(metrics, agent.SAC_LOSSES)
+    metrics["loss/finite"] = sac.finite_flag(metrics, sac.SAC_LOSSES)
     return new_state, {name: value.astype(jnp.float32) for name, value in metrics.items()}
 
 
@@ -66,17 +67,9 @@ def train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array) -> t
     """One jitted critic, actor and α update (``state`` donated) on windows of (B, L) steps:
     ``state`` float32 (B, L, D), ``action`` (B, L, A), ``reward``, ``is_first``, ``is_terminal``."""
     config = state.config
-    lead = (config.sac_batch, config.seq_len)
-    dim = dict(state.observation_spec)[STATE]
-    expected = {STATE: (lead + tuple(dim), jnp.float32), "action": (lead + (state.action_dim,), jnp.float32),
-                "reward": (lead, jnp.float32), "is_first": (lead, jnp.bool_), "is_terminal": (lead, jnp.bool_)}
-    for name, (shape, dtype) in expected.items():
-        if name not in batch:
-            raise ValueError(f"batch is missing '{name}' (needs {sorted(expected)})")
-        if tuple(batch[name].shape) != shape or jnp.dtype(batch[name].dtype) != jnp.dtype(dtype):
-            raise ValueError(f"batch['{name}'] must be {jnp.dtype(dtype)} {shape}, got "
-                             f"{batch[name].dtype} {tuple(batch[name].shape)}")
-    return _train_step_jit(state, {name: batch[name] for name in expected}, key)
+    spec = train_state.batch_spec(config.batch_size, config.seq_len,
+                                  {STATE: (dict(state.observation_spec)[STATE], jnp.float32)}, state.action_dim)
+    return _train_step_jit(state, train_state.validate_batch(batch, spec), key)
 
 
 def initial_filter_state(state: AgentState, batch_shape: tuple[int, ...] = ()) -> FilterState:

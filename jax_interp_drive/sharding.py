@@ -2,7 +2,7 @@
 
 The batch's leading (window) axis is split along the mesh's data axis and the agent state is
 replicated, so k devices each process ``B / k`` windows of the global batch ``B`` and XLA's SPMD
-partitioner inserts the gradient all-reduces; ``B`` (``sac_batch`` / ``batch_size``) is global,
+partitioner inserts the gradient all-reduces; ``B`` (every agent's ``batch_size``) is global,
 so scale it with k to train k× the batch. For the latent agent keep ``model_batch`` a multiple
 of k too (its ELBO runs on the first ``model_batch`` windows).
 

@@ -324,9 +324,8 @@ class Trainer:
                 self.algo, self.state, self.filter_state, self.inputs, self.obs, self.prev_action,
                 self.is_first, act_key)
             if self.step < self.config.train.random_steps:
-                random_action = getattr(self.algo, "random_action", None)   # e.g. DQN's table rows
-                action = (random_action(self.rng) if random_action else
-                          self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
+                action = (self.algo.random_action(self.rng) if "random_action" in self.algo.CAPABILITIES
+                          else self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
         with self._timed("env"):
             obs, reward, terminated, truncated, info = self.env.step(action)
         with self._timed("replay_add"):
@@ -374,9 +373,8 @@ class Trainer:
     def train_iteration(self):
         """One jitted train step on a fresh replay batch; returns the (device) metrics. The new
         state is unchecked: `run` checks it (`_check_pending`) before using it."""
-        batch_size = self.agent_config.get("sac_batch", self.agent_config.get("batch_size"))
         with self._timed("sample"):
-            batch = self.replay.sample(self.learner.local_batch_size(batch_size))
+            batch = self.replay.sample(self.learner.local_batch_size(self.agent_config.batch_size))
             for name in actors.SIDE_FIELDS:              # bookkeeping, not a training input
                 batch.pop(name, None)
         with self._timed("train"), self._transfer_guard():   # the batch is the one transfer
@@ -396,18 +394,17 @@ class Trainer:
         total = int(self.agent_config.get("model_pretrain_steps", 0))
         if self.pretrain_updates >= total:
             return
-        model_train_step = getattr(self.algo, "model_train_step", None)
-        if model_train_step is None:
+        if "model_train_step" not in self.algo.CAPABILITIES:
             raise ValueError(f"{self.config.agent}.model_pretrain_steps={total} needs an agent "
                              f"with a latent model; '{self.config.agent}' has none")
-        batch_size = self.agent_config.sac_batch
+        batch_size = self.agent_config.batch_size
         log_every = max(1, total // 20)
         while self.pretrain_updates < total:
             with self._timed("sample"):
                 batch = self.replay.sample(batch_size)
             with self._timed("pretrain"), self._transfer_guard():
                 self.key, train_key = actors.split_key(self.key)
-                self.state, metrics = model_train_step(self.state, jax.device_put(
+                self.state, metrics = self.algo.model_train_step(self.state, jax.device_put(
                     {k: v for k, v in batch.items() if k not in actors.SIDE_FIELDS}), train_key)
             self.pretrain_updates += 1
             metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}

@@ -13,7 +13,7 @@ import toy_task
 from synthetic import random_batch as synthetic_batch
 
 SIZE, B, M, T1, A = 16, 6, 3, 4, 2
-TINY = dict(image_size=SIZE, z1_dim=4, z2_dim=8, feature_dim=16, hidden_dim=32, sac_batch=B, model_batch=M,
+TINY = dict(image_size=SIZE, z1_dim=4, z2_dim=8, feature_dim=16, hidden_dim=32, batch_size=B, model_batch=M,
             seq_len=T1)
 SPEC = {name: (SIZE, SIZE, 3) for name in latent.SENSORS}
 
@@ -32,7 +32,7 @@ def new_state(seed: int = 0) -> agent.AgentState:
 
 def test_default_config_is_the_paper():
     config = agent.default_config()
-    assert (config.z1_dim, config.z2_dim, config.sac_batch, config.model_batch, config.seq_len) == (32, 256, 256, 32, 11)
+    assert (config.z1_dim, config.z2_dim, config.batch_size, config.model_batch, config.seq_len) == (32, 256, 256, 32, 11)
     assert tuple(config.inputs) == ("camera", "lidar") and "birdeye" in config.reconstruct
     np.testing.assert_allclose(config.likelihood_std, np.sqrt(0.1))
 
@@ -50,7 +50,7 @@ def test_train_step_compiles_once_and_is_deterministic():
     for name, value in metrics_a[-1].items():
         assert value.shape == () and value.dtype == jnp.float32, name
     assert float(metrics_a[-1]["loss/finite"]) == 1.0
-    assert 0.0 < float(metrics_a[-1]["sac/valid_fraction"]) < 1.0  # window 2 has weight 0
+    assert 0.0 < float(metrics_a[-1]["batch/valid_fraction"]) < 1.0  # window 2 has weight 0
     for step in range(3):
         state_b, metrics = agent.train_step(state_b, make_batch(step), jax.random.PRNGKey(step))
     assert agent._train_step_jit._cache_size() - before <= 1
@@ -154,7 +154,7 @@ def test_act_decode_predict_batched_and_unbatched():
 
 
 TOY = dict(inputs=("camera",), reconstruct=("camera",), image_size=16, z1_dim=8, z2_dim=32, feature_dim=32,
-           hidden_dim=64, sac_batch=32, model_batch=8, seq_len=4, model_lr=1e-3, actor_lr=1e-3, critic_lr=1e-3,
+           hidden_dim=64, batch_size=32, model_batch=8, seq_len=4, model_lr=1e-3, actor_lr=1e-3, critic_lr=1e-3,
            alpha_lr=1e-3, gamma=0.8, tau=0.02, init_log_alpha=-2.3)
 
 
@@ -213,4 +213,4 @@ def test_model_train_step_changes_only_the_model_and_raises_the_elbo():
     jax.tree.map(np.testing.assert_array_equal, state.actor_params, actor)
     jax.tree.map(np.testing.assert_array_equal, state.critic_params, critic)
     assert np.mean(elbos[-3:]) > np.mean(elbos[:3]), elbos
-    assert not any(name.startswith("sac/") for name in metrics)
+    assert not any(name.split("/")[0] in ("critic", "actor", "alpha", "batch") for name in metrics)

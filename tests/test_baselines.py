@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jax_interp_drive import baselines
+from jax_interp_drive import algorithms
 from jax_interp_drive.baselines import ddpg, dqn, recurrent, sac_rnn, td3
 from jax_interp_drive.envs import DiscreteActions
 import toy_task
@@ -41,7 +41,7 @@ def discrete_sampler(rng, shape):
 
 
 def jitted_update(module):
-    return dqn._update if module is dqn else module.train_step
+    return dqn._update if module is dqn else ddpg._train_step_jit if module is td3 else module._train_step_jit
 
 
 def host(tree):
@@ -92,7 +92,7 @@ def test_td3_delays_actor_and_target_updates(runs):
     actor = [params["actor"] for params, _ in snapshots]
     critic = [params["critic"] for params, _ in snapshots]
     targets = [targets for _, targets in snapshots]
-    assert [m["policy_update"] for m in runs["td3"]["metrics"]] == [0.0, 1.0, 0.0]
+    assert [m["actor/updated"] for m in runs["td3"]["metrics"]] == [0.0, 1.0, 0.0]
     assert not changed(actor[0], actor[1]) and not changed(targets[0], targets[1])  # off-step
     assert changed(actor[1], actor[2]) and changed(targets[1], targets[2])  # on-step
     assert not changed(actor[2], actor[3]) and not changed(targets[2], targets[3])  # off-step
@@ -100,7 +100,7 @@ def test_td3_delays_actor_and_target_updates(runs):
 
 
 def test_ddpg_updates_actor_every_step(runs):
-    assert [m["policy_update"] for m in runs["ddpg"]["metrics"]] == [1.0, 1.0, 1.0]
+    assert [m["actor/updated"] for m in runs["ddpg"]["metrics"]] == [1.0, 1.0, 1.0]
 
 
 def test_configs_hold_the_papers_settings():
@@ -112,9 +112,9 @@ def test_configs_hold_the_papers_settings():
     for module in (dqn, ddpg, td3, sac_rnn):
         c = module.default_config()
         assert (c.batch_size, c.seq_len, c.gamma, c.tau, c.lstm_size, c.output_dim) == (256, 11, 0.99, 0.005, 40, 100)
-    assert baselines.get("sac") is sac_rnn
-    with pytest.raises(ValueError, match="unknown baseline 'ppo'"):
-        baselines.get("ppo")
+    assert algorithms.get("sac") is sac_rnn
+    with pytest.raises(ValueError, match="unknown agent 'ppo'"):
+        algorithms.get("ppo")
 
 
 class _BoxEnv(gym.Env):
@@ -153,7 +153,7 @@ def test_bad_inputs_are_named():
         ddpg.init(jax.random.key(0), {**TINY, "td_loss": "l1"}, SPEC, 2)
     batch = random_batch(0)
     del batch["is_terminal"]
-    with pytest.raises(ValueError, match="batch is missing 'is_terminal'"):
+    with pytest.raises(ValueError, match=r"batch is missing \['is_terminal'\]"):
         ddpg.train_step(ddpg.init(jax.random.key(0), TINY, SPEC, 2), batch, jax.random.key(0))
 
 
@@ -161,7 +161,7 @@ def test_window_features_reset_where_is_first():
     """Features after an episode start do not depend on the steps before it."""
     config = recurrent.make_config(ddpg.default_config(), TINY)
     params = recurrent.init_encoder(jax.random.key(1), config, 2)
-    features_of = jax.jit(lambda batch: recurrent.window_features(config, params, batch))
+    features_of = jax.jit(lambda batch: recurrent.window_features(params, config, batch))
     batch = random_batch(3)
     batch["is_first"][:] = False
     batch["is_first"][:, 2] = True
@@ -170,7 +170,7 @@ def test_window_features_reset_where_is_first():
     np.testing.assert_allclose(features[:, 2:], tail, atol=1e-5)
     other = {**batch, "camera": batch["camera"][::-1].copy()}
     other["camera"][:, 2:] = batch["camera"][:, 2:]
-    np.testing.assert_allclose(jax.jit(lambda b: recurrent.features_at(config, params, b, 1))(batch),
+    np.testing.assert_allclose(jax.jit(lambda b: recurrent.features_at(params, config, b, 1))(batch),
                                features[:, -2], atol=1e-5)  # h[T-1] without encoding step T
     other_features = features_of(other)
     np.testing.assert_allclose(other_features[:, 2:], tail, atol=1e-5)

@@ -14,12 +14,12 @@ SPEC = {"camera": (16, 16, 3), "lidar": (16, 16, 3), "birdeye": (16, 16, 3)}
 def tiny_config():
     config = jid.default_config()
     config.update(dict(image_size=16, z1_dim=4, z2_dim=8, feature_dim=16, hidden_dim=16,
-                       sac_batch=4, model_batch=2, seq_len=4))
+                       batch_size=4, model_batch=2, seq_len=4))
     return config
 
 
 def random_batch(config, seed=0):
-    return synthetic_batch(SPEC, (config.sac_batch, config.seq_len), seed)
+    return synthetic_batch(SPEC, (config.batch_size, config.seq_len), seed)
 
 
 def test_vmap_init_over_seeds_gives_distinct_independent_agents():

@@ -42,11 +42,11 @@ def test_critic_target_by_hand(setup):
     q = networks.critic.apply(critic_params, transition.latent, transition.action)
     expected = 0.5 * np.mean((q[0] - target) ** 2) + 0.5 * np.mean((q[1] - target) ** 2)
     np.testing.assert_allclose(loss, expected, rtol=1e-5)
-    np.testing.assert_allclose(metrics["sac/target_q"], np.mean(target), rtol=1e-5)
+    np.testing.assert_allclose(metrics["critic/target_q"], np.mean(target), rtol=1e-5)
     # At a terminal (discount 0) the target is the reward alone.
     terminal = transition._replace(discount=jnp.zeros((N,)))
     _, metrics = sac.critic_loss(critic_params, target_params, actor_params, log_alpha, networks, terminal, key)
-    np.testing.assert_allclose(metrics["sac/target_q"], np.mean(transition.reward), rtol=1e-5)
+    np.testing.assert_allclose(metrics["critic/target_q"], np.mean(transition.reward), rtol=1e-5)
 
 
 def test_zero_weight_transitions_do_not_count(setup):

@@ -8,7 +8,7 @@ import pytest
 from jax_interp_drive import envs, sac_state
 from jax_interp_drive.envs import urban
 
-TINY = dict(hidden_dim=32, sac_batch=16, seq_len=2)
+TINY = dict(hidden_dim=32, batch_size=16, seq_len=2)
 
 
 def make_env(**overrides):
@@ -127,7 +127,7 @@ def episode_return(env, act, episodes=10):
 
 
 def test_oracle_beats_random_on_a_state_task():
-    config = dict(TINY, sac_batch=64, actor_lr=1e-3, critic_lr=1e-3)
+    config = dict(TINY, batch_size=64, actor_lr=1e-3, critic_lr=1e-3)
     env, rng, key = PointMass(0), np.random.default_rng(0), jax.random.key(0)
     state = sac_state.init(key, config, spec(), 2)
     # Transitions as two-step windows (o_t, a_{t+1}, r_{t+1}, o_{t+1}) of the step convention.

@@ -28,7 +28,7 @@ SCRIPT = textwrap.dedent("""
     assert len(jax.devices()) == 2, jax.devices()
     config = tiny_config("unused").latent_sac
     spec = {name: (16, 16, 3) for name in ("camera", "lidar", "birdeye")}
-    lead = (config.sac_batch, config.seq_len)                        # (4, 4)
+    lead = (config.batch_size, config.seq_len)                        # (4, 4)
     batches = [random_batch(spec, lead, seed) for seed in (0, 1)]
     keys = [jax.random.key(1), jax.random.key(2)]
     initial = jax.device_get(agent.init(jax.random.key(0), config, spec, 2))

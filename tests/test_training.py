@@ -320,8 +320,9 @@ def test_acting_and_training_make_no_implicit_device_transfers(tmp_path, agent):
     assert all(np.isfinite(v) for v in metrics.values())
     # The guard is live: an act handed host values (here the observation) is refused.
     act = trainer.algo.act
-    trainer.algo = type("Leaky", (), {"act": staticmethod(
-        lambda state, fs, obs, prev, first, key: act(state, fs, jax.device_get(obs), prev, first, key))})
+    trainer.algo = type("Leaky", (), {"CAPABILITIES": trainer.algo.CAPABILITIES, "act": staticmethod(
+        lambda state, fs, obs, prev, first, key, deterministic: act(state, fs, jax.device_get(obs), prev,
+                                                                     first, key, deterministic))})
     with pytest.raises(Exception, match="Disallowed host-to-device transfer"):
         trainer.collect_step()
 

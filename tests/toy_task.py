@@ -112,5 +112,5 @@ def train(config: dict, env_steps: int, random_steps: int, seed: int = 0):
             store.add(observation, prev_action, store_reward, False)
             observation, prev_action, is_first = env.reset(), np.zeros(2, np.float32), True
         if step >= random_steps:
-            state, _ = agent.train_step(state, store.sample(rng, config["sac_batch"], config["seq_len"]), train_key)
+            state, _ = agent.train_step(state, store.sample(rng, config["batch_size"], config["seq_len"]), train_key)
     return state

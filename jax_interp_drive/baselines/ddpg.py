@@ -27,11 +27,12 @@ import ml_collections
 import optax
 
 from jax_interp_drive.baselines import recurrent
-from jax_interp_drive.baselines.recurrent import FilterState, State, initial_filter_state
+from jax_interp_drive.baselines.recurrent import CAPABILITIES, FilterState, State, initial_filter_state
 from jax_interp_drive.networks import TwinCritic
-from jax_interp_drive.sac import polyak_update, weighted_mean
+from jax_interp_drive.sac import finite_flag, polyak_update, weighted_mean
 
-__all__ = ["default_config", "init", "train_step", "initial_filter_state", "act", "DeterministicActor"]
+__all__ = ["default_config", "init", "train_step", "initial_filter_state", "act", "CAPABILITIES",
+           "DeterministicActor"]
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -102,15 +103,18 @@ def init_with_defaults(key: jax.Array, defaults: ml_collections.ConfigDict, conf
     return State(params, jax.tree.map(jnp.copy, params), opt_state, jnp.zeros((), jnp.int32), config, action_dim)
 
 
-@partial(jax.jit, donate_argnums=0)
-def train_step(state: State, batch: Mapping[str, jax.Array], key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
-    """One critic update, and on every ``policy_delay``-th step an actor and target update."""
+def train_step(state: State, batch: Mapping[str, Any], key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
+    """One jitted critic update, and on every ``policy_delay``-th step an actor and target update
+    (``state`` donated); the batch is validated on the host first."""
+    return _train_step_jit(state, recurrent.validate_batch(state, batch), key)
+
+
+def _train_step(state: State, batch: Mapping[str, jax.Array], key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
     config, params, targets = state.config, state.params, state.target_params
-    recurrent.check_batch(batch, config)
     critic, actor = _networks(config, state.action_dim)
     transition = recurrent.last_transition(batch, config.gamma)
 
-    next_features = recurrent.features_at(config, targets["encoder"], batch, 0)  # (B, H)
+    next_features = recurrent.features_at(targets["encoder"], config, batch, 0)  # (B, H)
     next_action = actor.apply(targets["actor"], next_features)  # (B, A)
     smoothing = jnp.clip(config.target_noise * jax.random.normal(key, next_action.shape),
                          -config.target_noise_clip, config.target_noise_clip)
@@ -119,7 +123,7 @@ def train_step(state: State, batch: Mapping[str, jax.Array], key: jax.Array) -> 
     target = transition.reward + transition.discount * next_q  # (B,)
 
     def critic_loss(trained: dict) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
-        features = recurrent.features_at(config, trained["encoder"], batch, 1)  # (B, H)
+        features = recurrent.features_at(trained["encoder"], config, batch, 1)  # (B, H)
         q = critic.apply(trained["critic"], features, transition.action)  # (num_critics, B)
         return recurrent.td_loss(q, target, transition.weight, config.td_loss), (features, q)
 
@@ -140,25 +144,29 @@ def train_step(state: State, batch: Mapping[str, jax.Array], key: jax.Array) -> 
                                                (params["actor"], state.opt_state["actor"]))
     new_params = {**trained, "actor": actor_params}
     new_targets = recurrent.select(is_policy_step, polyak_update(targets, new_params, config.tau), targets)
-    metrics = {"critic_loss": loss, "actor_loss": policy_loss,
-               "q": weighted_mean(jnp.mean(q, axis=0), transition.weight),
-               "target_q": weighted_mean(target, transition.weight),
-               "policy_update": is_policy_step.astype(jnp.float32)}
+    metrics = {"critic/loss": loss, "actor/loss": policy_loss,
+               "critic/q": weighted_mean(jnp.mean(q, axis=0), transition.weight),
+               "critic/target_q": weighted_mean(target, transition.weight),
+               "actor/updated": is_policy_step.astype(jnp.float32)}
+    metrics["loss/finite"] = finite_flag(metrics, ("critic/loss", "actor/loss"))
     new_state = state.replace(params=new_params, target_params=new_targets,
                               opt_state={"critic": critic_opt, "actor": actor_opt}, step=state.step + 1)
     return new_state, metrics
 
 
+_train_step_jit = jax.jit(_train_step, donate_argnums=0)
+
+
 @partial(jax.jit, static_argnames="deterministic")
 def act(state: State, filter_state: FilterState, observation: Mapping[str, jax.Array], prev_action: jax.Array,
         is_first: jax.Array, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
-    """π(h_t) plus the exploration noise (none when ``deterministic``) -> action (A,) in [−1, 1]."""
+    """π(h_t) plus the exploration noise (none when ``deterministic``) -> action (..., A) in [−1, 1]."""
     config = state.config
-    features, carry = recurrent.filter_step(config, state.params["encoder"], filter_state.carry, observation,
+    features, carry = recurrent.filter_step(state.params["encoder"], config, filter_state.carry, observation,
                                             prev_action, is_first)
     _, actor = _networks(config, state.action_dim)
-    action = actor.apply(state.params["actor"], features)  # (A,)
-    noise = jnp.where(is_first, 0.0, filter_state.noise)  # (A,)
+    action = actor.apply(state.params["actor"], features)  # (..., A)
+    noise = jnp.where(jnp.asarray(is_first)[..., None], 0.0, filter_state.noise)  # (..., A)
     if not deterministic:
         noise = (1.0 - config.noise_damping) * noise + config.exploration_noise * jax.random.normal(key, noise.shape)
         action = jnp.clip(action + noise, -1.0, 1.0)

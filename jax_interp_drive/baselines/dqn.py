@@ -25,10 +25,12 @@ from jax_interp_drive.baselines import recurrent
 from jax_interp_drive.baselines.recurrent import FilterState, State, initial_filter_state
 from jax_interp_drive.envs import DiscreteActions
 from jax_interp_drive.envs import default_config as env_default_config
-from jax_interp_drive.sac import polyak_update, weighted_mean
+from jax_interp_drive.sac import finite_flag, polyak_update, weighted_mean
 
 __all__ = ["default_config", "init", "train_step", "initial_filter_state", "act", "ACTIONS",
-           "index_to_action", "action_to_index", "random_action"]
+           "index_to_action", "action_to_index", "random_action", "CAPABILITIES"]
+
+CAPABILITIES = frozenset({"random_action"})   # the random phase draws rows of the action table
 
 _ENV = env_default_config()
 # (9, 2) normalised [acc, steer], row i = DiscreteActions' action i (acc index i // 3, steer i % 3).
@@ -93,8 +95,9 @@ _last_action = jax.jit(lambda action: action[:, -1])   # (B, T, A) -> (B, A) on 
 
 
 def train_step(state: State, batch: Mapping[str, Any], key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
-    """Maps ``batch["action"][:, -1]`` to table indices on the host (ValueError on an action not in
-    the table), then runs the jitted TD update."""
+    """Validates the batch and maps ``batch["action"][:, -1]`` to table indices on the host
+    (ValueError on an action not in the table), then runs the jitted TD update."""
+    batch = recurrent.validate_batch(state, batch)
     last_action = jax.device_get(_last_action(batch["action"]))   # (B, A), one explicit copy
     action_index = action_to_index(last_action, state.config.action_tolerance)  # (B,)
     return _update(state, batch, jax.device_put(action_index), key)
@@ -105,14 +108,13 @@ def _update(state: State, batch: Mapping[str, jax.Array], action_index: jax.Arra
             key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
     del key  # the update is deterministic
     config = state.config
-    recurrent.check_batch(batch, config)
     last = recurrent.last_transition(batch, config.gamma)
-    next_features = recurrent.features_at(config, state.target_params["encoder"], batch, 0)  # (B, H)
+    next_features = recurrent.features_at(state.target_params["encoder"], config, batch, 0)  # (B, H)
     next_q = jnp.max(Q_HEAD.apply(state.target_params["q"], next_features), axis=-1)  # (B,)
     target = last.reward + last.discount * next_q  # (B,)
 
     def loss_fn(params: dict) -> tuple[jax.Array, jax.Array]:
-        features = recurrent.features_at(config, params["encoder"], batch, 1)  # (B, H)
+        features = recurrent.features_at(params["encoder"], config, batch, 1)  # (B, H)
         q_all = Q_HEAD.apply(params["q"], features)  # (B, 9)
         q = jnp.take_along_axis(q_all, action_index[:, None], axis=-1)[:, 0]  # (B,)
         return recurrent.td_loss(q, target, last.weight, config.td_loss), q
@@ -121,20 +123,21 @@ def _update(state: State, batch: Mapping[str, jax.Array], action_index: jax.Arra
     params, opt_state = recurrent.adam_step(state.params, state.opt_state["q"], grads, config.lr)
     new_state = state.replace(params=params, target_params=polyak_update(state.target_params, params, config.tau),
                               opt_state={"q": opt_state}, step=state.step + 1)
-    return new_state, {"dqn/loss": loss, "dqn/q": weighted_mean(q, last.weight),
-                       "dqn/target_q": weighted_mean(target, last.weight)}
+    metrics = {"critic/loss": loss, "critic/q": weighted_mean(q, last.weight),
+               "critic/target_q": weighted_mean(target, last.weight)}
+    return new_state, {**metrics, "loss/finite": finite_flag(metrics, ("critic/loss",))}
 
 
 @partial(jax.jit, static_argnames="deterministic")
 def act(state: State, filter_state: FilterState, observation: Mapping[str, jax.Array], prev_action: jax.Array,
         is_first: jax.Array, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
-    """ε-greedy (greedy when ``deterministic``) index -> its continuous action (2,) in [−1, 1]."""
+    """ε-greedy (greedy when ``deterministic``) index -> its continuous action (..., 2) in [−1, 1]."""
     config = state.config
-    features, carry = recurrent.filter_step(config, state.params["encoder"], filter_state.carry, observation,
+    features, carry = recurrent.filter_step(state.params["encoder"], config, filter_state.carry, observation,
                                             prev_action, is_first)
-    index = jnp.argmax(Q_HEAD.apply(state.params["q"], features))
+    index = jnp.argmax(Q_HEAD.apply(state.params["q"], features), axis=-1)  # (...)
     if not deterministic:
         explore_key, index_key = jax.random.split(key)
-        random_index = jax.random.randint(index_key, (), 0, NUM_ACTIONS)
-        index = jnp.where(jax.random.uniform(explore_key) < config.epsilon, random_index, index)
+        random_index = jax.random.randint(index_key, index.shape, 0, NUM_ACTIONS)
+        index = jnp.where(jax.random.uniform(explore_key, index.shape) < config.epsilon, random_index, index)
     return index_to_action(index), filter_state.replace(carry=carry)

@@ -25,11 +25,12 @@ import ml_collections
 import optax
 from flax import struct
 
+from jax_interp_drive import train_state
 from jax_interp_drive.config import merge_config
 from jax_interp_drive.networks import Encoder64, check_conv_backend, compute_dtype
 from jax_interp_drive.sac import weighted_mean
 
-BATCH_KEYS = ("action", "reward", "is_first", "is_terminal")  # is_truncated: bootstrapped, unused
+CAPABILITIES: frozenset[str] = frozenset()  # acting and training only: no decoder, no model
 TD_LOSSES = ("huber", "squared")
 
 Carry = tuple[jax.Array, jax.Array]  # LSTM (c, h), each (..., lstm_size)
@@ -158,9 +159,11 @@ class FilterState(struct.PyTreeNode):
     noise: jax.Array  # (A,) DDPG's OU / TD3's Gaussian noise; stays zero for DQN and SAC
 
 
-def initial_filter_state(state: State) -> FilterState:
-    """Zero LSTM carry and zero noise (``act`` also resets both where ``is_first``)."""
-    return FilterState(zero_carry(state.config), jnp.zeros((state.action_dim,), jnp.float32))
+def initial_filter_state(state: State, batch_shape: tuple[int, ...] = ()) -> FilterState:
+    """Zero LSTM carry and zero noise of shape batch_shape + (…,) (``act`` also resets both where
+    ``is_first``)."""
+    batch_shape = tuple(batch_shape)
+    return FilterState(zero_carry(state.config, batch_shape), jnp.zeros(batch_shape + (state.action_dim,), jnp.float32))
 
 
 class Transition(NamedTuple):
@@ -172,17 +175,13 @@ class Transition(NamedTuple):
     weight: jax.Array  # (B,) 0 where is_first[T]
 
 
-def check_batch(batch: Mapping[str, jax.Array], config: ml_collections.FrozenConfigDict) -> None:
-    """Raises ValueError on a missing key or a shape that breaks the (B, T+1, ...) convention."""
-    for key in (*config.inputs, *BATCH_KEYS):
-        if key not in batch:
-            raise ValueError(f"batch is missing '{key}' (has: {sorted(batch)})")
-    if batch["action"].ndim != 3 or batch["action"].shape[1] < 2:
-        raise ValueError(f"batch['action'] must be (B, T+1 >= 2, A), got {batch['action'].shape}")
-    lead = batch["action"].shape[:2]
-    for key in (*BATCH_KEYS[1:], *config.inputs):
-        if batch[key].shape[:2] != lead:
-            raise ValueError(f"batch['{key}'] has leading shape {batch[key].shape[:2]}, expected {lead}")
+def validate_batch(state: State, batch: Mapping[str, Any]) -> dict[str, Any]:
+    """Checks keys, shapes and dtypes on the host (no device transfer) against the config's
+    (batch_size, seq_len) windows of its input images; returns the entries the update reads."""
+    config, size = state.config, state.config.image_size
+    images = {name: ((size, size, 3), jnp.uint8) for name in config.inputs}
+    return train_state.validate_batch(
+        batch, train_state.batch_spec(config.batch_size, config.seq_len, images, state.action_dim))
 
 
 def last_transition(batch: Mapping[str, jax.Array], gamma: float) -> Transition:
@@ -193,7 +192,7 @@ def last_transition(batch: Mapping[str, jax.Array], gamma: float) -> Transition:
         weight=1.0 - batch["is_first"][:, -1].astype(jnp.float32))
 
 
-def window_features(config: ml_collections.FrozenConfigDict, encoder_params: dict,
+def window_features(encoder_params: dict, config: ml_collections.FrozenConfigDict,
                     batch: Mapping[str, jax.Array]) -> jax.Array:
     """Runs the encoder over each window from a zero carry -> features (B, T+1, output_dim)."""
     observations = {name: batch[name] for name in config.inputs}
@@ -203,26 +202,34 @@ def window_features(config: ml_collections.FrozenConfigDict, encoder_params: dic
     return features
 
 
-def features_at(config: ml_collections.FrozenConfigDict, encoder_params: dict,
+def features_at(encoder_params: dict, config: ml_collections.FrozenConfigDict,
                 batch: Mapping[str, jax.Array], steps_before_end: int) -> jax.Array:
     """h[T − steps_before_end] (B, output_dim), encoding only the steps up to it: 0 gives h[T],
     1 gives h[T−1] (the last step's images are then never encoded)."""
     length = batch["action"].shape[1] - steps_before_end
     window = {key: batch[key][:, :length] for key in (*config.inputs, "action", "is_first")}
-    return window_features(config, encoder_params, window)[:, -1]
+    return window_features(encoder_params, config, window)[:, -1]
 
 
-def filter_step(config: ml_collections.FrozenConfigDict, encoder_params: dict, carry: Carry,
+def filter_step(encoder_params: dict, config: ml_collections.FrozenConfigDict, carry: Carry,
                 observation: Mapping[str, jax.Array], prev_action: jax.Array,
                 is_first: jax.Array) -> tuple[jax.Array, Carry]:
-    """One acting step: observation name -> uint8 (S, S, 3), prev_action (A,), is_first () ->
-    (features (output_dim,), carry); the carry is reset where ``is_first``."""
-    observations = {name: jnp.asarray(observation[name])[None, None] for name in config.inputs}
-    batched_carry = jax.tree.map(lambda c: c[None], carry)
-    batched_carry, features = make_encoder(config).apply(
-        encoder_params, batched_carry, observations, jnp.asarray(prev_action, jnp.float32)[None, None],
-        jnp.asarray(is_first, bool).reshape(1, 1))
-    return features[0, 0], jax.tree.map(lambda c: c[0], batched_carry)
+    """One acting step over any leading batch shape N (() for one environment): observation
+    name -> uint8 (*N, S, S, 3), prev_action (*N, A), is_first (*N) -> (features (*N, output_dim),
+    carry); the carry is reset where ``is_first``."""
+    lead = jnp.shape(prev_action)[:-1]
+
+    def flat(x):                                              # (*N, ...) -> (N, 1, ...)
+        x = jnp.asarray(x)
+        return x.reshape((-1, 1) + x.shape[len(lead):])
+
+    observations = {name: flat(observation[name]) for name in config.inputs}
+    flat_carry = jax.tree.map(lambda c: c.reshape(-1, c.shape[-1]), carry)  # (N, L)
+    first = flat(jnp.broadcast_to(jnp.asarray(is_first, bool), lead))       # (N, 1)
+    flat_carry, features = make_encoder(config).apply(
+        encoder_params, flat_carry, observations, flat(jnp.asarray(prev_action, jnp.float32)), first)
+    unflat = lambda x: x.reshape(lead + x.shape[-1:])
+    return unflat(features[:, 0]), jax.tree.map(unflat, flat_carry)
 
 
 def td_loss(prediction: jax.Array, target: jax.Array, weight: jax.Array, kind: str) -> jax.Array:

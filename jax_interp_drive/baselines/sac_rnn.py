@@ -20,10 +20,10 @@ import optax
 
 from jax_interp_drive import sac
 from jax_interp_drive.baselines import recurrent
-from jax_interp_drive.baselines.recurrent import FilterState, State, initial_filter_state
+from jax_interp_drive.baselines.recurrent import CAPABILITIES, FilterState, State, initial_filter_state
 from jax_interp_drive.networks import Actor, TwinCritic, tanh_gaussian
 
-__all__ = ["default_config", "init", "train_step", "initial_filter_state", "act"]
+__all__ = ["default_config", "init", "train_step", "initial_filter_state", "act", "CAPABILITIES"]
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -56,19 +56,22 @@ def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, 
     return State(params, targets, opt_state, jnp.zeros((), jnp.int32), config, action_dim)
 
 
-@partial(jax.jit, donate_argnums=0)
-def train_step(state: State, batch: Mapping[str, jax.Array], key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
-    """Critic (with encoder), actor and temperature updates, then the Polyak target update."""
+def train_step(state: State, batch: Mapping[str, Any], key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
+    """One jitted critic (with encoder), actor and temperature update, then the Polyak target
+    update (``state`` donated); the batch is validated on the host first."""
+    return _train_step_jit(state, recurrent.validate_batch(state, batch), key)
+
+
+def _train_step(state: State, batch: Mapping[str, jax.Array], key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
     config, params = state.config, state.params
-    recurrent.check_batch(batch, config)
     networks = _networks(config, state.action_dim)
     last = recurrent.last_transition(batch, config.gamma)
     critic_key, actor_key = jax.random.split(key)
     next_features = jax.lax.stop_gradient(
-        recurrent.features_at(config, state.target_params["encoder"], batch, 0))  # (B, H)
+        recurrent.features_at(state.target_params["encoder"], config, batch, 0))  # (B, H)
 
     def critic_loss(trained: dict) -> tuple[jax.Array, tuple[dict, jax.Array]]:
-        features = recurrent.features_at(config, trained["encoder"], batch, 1)  # (B, H)
+        features = recurrent.features_at(trained["encoder"], config, batch, 1)  # (B, H)
         transition = sac.Transition(features, last.action, last.reward, next_features, last.discount, last.weight)
         loss, metrics = sac.critic_loss(trained["critic"], state.target_params["critic"], params["actor"],
                                         params["log_alpha"], networks, transition, critic_key)
@@ -94,15 +97,19 @@ def train_step(state: State, batch: Mapping[str, jax.Array], key: jax.Array) -> 
     new_state = state.replace(params=new_params, target_params=new_targets,
                               opt_state={"critic": critic_opt, "actor": actor_opt, "alpha": alpha_opt},
                               step=state.step + 1)
-    return new_state, {**critic_metrics, **actor_metrics, **alpha_metrics}
+    metrics = {**critic_metrics, **actor_metrics, **alpha_metrics}
+    return new_state, {**metrics, "loss/finite": sac.finite_flag(metrics, sac.SAC_LOSSES)}
+
+
+_train_step_jit = jax.jit(_train_step, donate_argnums=0)
 
 
 @partial(jax.jit, static_argnames="deterministic")
 def act(state: State, filter_state: FilterState, observation: Mapping[str, jax.Array], prev_action: jax.Array,
         is_first: jax.Array, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
-    """a ~ π(·|h_t) (tanh of the mean when ``deterministic``) -> action (A,) in (−1, 1)."""
+    """a ~ π(·|h_t) (tanh of the mean when ``deterministic``) -> action (..., A) in (−1, 1)."""
     config = state.config
-    features, carry = recurrent.filter_step(config, state.params["encoder"], filter_state.carry, observation,
+    features, carry = recurrent.filter_step(state.params["encoder"], config, filter_state.carry, observation,
                                             prev_action, is_first)
     mean, log_std = _networks(config, state.action_dim).actor.apply(state.params["actor"], features)
     action = jnp.tanh(mean) if deterministic else tanh_gaussian(mean, log_std).sample(seed=key)

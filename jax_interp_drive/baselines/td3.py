@@ -15,9 +15,9 @@ import ml_collections
 
 from jax_interp_drive.baselines import ddpg
 from jax_interp_drive.baselines.ddpg import act, train_step
-from jax_interp_drive.baselines.recurrent import State, initial_filter_state
+from jax_interp_drive.baselines.recurrent import CAPABILITIES, State, initial_filter_state
 
-__all__ = ["default_config", "init", "train_step", "initial_filter_state", "act"]
+__all__ = ["default_config", "init", "train_step", "initial_filter_state", "act", "CAPABILITIES"]
 
 
 def default_config() -> ml_collections.ConfigDict:
