@@ -3,9 +3,10 @@
 The replay lives on the host; `agent.train_step` is the one jitted function (optionally compiled
 over a device mesh, `train.sharding`). Collection follows `train.actors.backend`:
   inline   the loop steps its own environment between train steps. Every piece of state it owns
-           (agent state, filter state, keys, replay, the pickled environment mid-episode, numpy
+           (agent state, filter state, keys, replay, the environment's episode as plain data: its
+           reset seed and generator state and the actions since, replayed on restore; numpy
            generators, counters) goes into each checkpoint, so an interrupted run resumed with
-           `resume=True` continues exactly where it stopped.
+           `resume=True` continues exactly where it stopped. Nothing read back is unpickled.
   thread / process / ray
            `actors.py`: N actors step their own environments concurrently with training and
            stream steps into one replay shard each; the loop counts the environment steps it
@@ -27,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import pickle
 import signal
 import sys
 import threading
@@ -35,18 +35,18 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import flax.serialization
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from jax_interp_drive import actors, agent, baselines, envs, evaluation, sac_state, sharding
-from jax_interp_drive.checkpoint import Checkpointer
-from jax_interp_drive.config import merge_config
+from jax_interp_drive import actors, algorithms, envs, evaluation, sharding
+from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
+from jax_interp_drive.config import CONFIG_FILE, load_config, lists_to_tuples, merge_config, save_config
 from jax_interp_drive.logger import MetricsLogger, Progress, make_run_dir
 from jax_interp_drive.replay import SequenceReplay
 
-CONFIG_FILE = "config.json"
 WAIT_S = 0.2                  # actor mode: longest wait for a message between fault checks
 TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_explicit")
 # Config fields (and groups) a resumed run may change; any other change is refused by name: the
@@ -72,24 +72,10 @@ class _StopRequested(Exception):
     """Raised at a safe point of the loop once a stop signal arrived."""
 
 
-def algorithm(name: str):
-    """The module implementing agent `name` with the agent API (default_config, init, train_step,
-    initial_filter_state, act; decode and predict where it has a latent model). Each agent's
-    hyperparameters live in the config group of the same name."""
-    if name == "latent_sac":
-        return agent
-    if name == "sac_state":
-        return sac_state
-    if name not in baselines.ALGORITHMS:
-        raise ValueError(f"unknown agent '{name}' (known: latent_sac, sac_state, "
-                         f"{', '.join(baselines.ALGORITHMS)})")
-    return baselines.ALGORITHMS[name]
-
-
 def validate_config(config: ml_collections.ConfigDict) -> None:
     """Cheap checks of a whole experiment config, before anything is built or written; raises
     ValueError naming the field (the environment's own checks included)."""
-    algorithm(config.agent)
+    algorithms.get(config.agent)
     if config.agent not in config:
         raise ValueError(f"config has no group '{config.agent}' for agent '{config.agent}'")
     for field in POSITIVE_INTS:
@@ -145,28 +131,6 @@ def _finite_parts(state) -> dict[str, jax.Array]:
     return {name: jnp.all(jnp.stack(flags)) for name, flags in parts.items()}
 
 
-def save_config(config: ml_collections.ConfigDict, run_dir: Path) -> None:
-    """Writes the resolved config as JSON (and YAML-like text for people) into the run directory."""
-    (run_dir / CONFIG_FILE).write_text(config.to_json_best_effort(indent=2, sort_keys=True))
-
-
-def load_config(run_dir: Path) -> ml_collections.ConfigDict:
-    """Reads the resolved config saved with a run."""
-    path = Path(run_dir) / CONFIG_FILE
-    if not path.exists():
-        raise FileNotFoundError(f"{path} not found: is {run_dir} a run directory?")
-    return ml_collections.ConfigDict(_lists_to_tuples(json.loads(path.read_text())))
-
-
-def _lists_to_tuples(value):
-    """JSON has no tuples; the configs hold sequences as tuples (hashable, for jit)."""
-    if isinstance(value, dict):
-        return {k: _lists_to_tuples(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return tuple(_lists_to_tuples(v) for v in value)
-    return value
-
-
 class Trainer:
     """Owns one run: its environment, agent state, replay, logger and checkpoints."""
 
@@ -176,7 +140,7 @@ class Trainer:
         if run_dir is not None and not resume and has_checkpoint(run_dir):
             raise ValueError(f"{run_dir} already holds a run with checkpoints: continue it with "
                              f"--resume {run_dir}, or pick another --run_dir")
-        self.algo = algorithm(config.agent)
+        self.algo = algorithms.get(config.agent)
         self.agent_config = config[config.agent]
         self.config = config
         self.actors_config = merge_config(actors.default_config(), config.train.get("actors"),
@@ -199,12 +163,16 @@ class Trainer:
         # The step whose later metric lines a resumed (or restarted) run drops: see logger.py.
         self.resumed_step = 0 if (self.run_dir / "metrics.jsonl").exists() else None
         # Actors own their environments; inline, the loop steps its own.
-        self.env = (envs.make_env(config.env, action_repeat=config.train.action_repeat)
+        self.env = (envs.EpisodeRecord(envs.make_env(config.env, action_repeat=config.train.action_repeat))
                     if self.inline else None)
         self.eval_env = envs.make_env(config.env, action_repeat=config.eval.action_repeat)
         spaces = self.eval_env.observation_space.spaces
         spec = {name: space.shape for name, space in spaces.items()}
         dtypes = {name: space.dtype for name, space in spaces.items() if space.dtype != np.uint8}
+        # What the agent observes, in every checkpoint: a policy loads without an environment.
+        self.checkpoint_info = {"agent": config.agent, "action_dim": int(self.eval_env.action_space.shape[0]),
+                                "observation_spec": {name: [list(space.shape), space.dtype.name]
+                                                     for name, space in spaces.items()}}
         self.action_dim = int(self.eval_env.action_space.shape[0])
 
         root = jax.random.key(config.seed)
@@ -253,10 +221,6 @@ class Trainer:
         self.logger: MetricsLogger | None = None                # opened by the first line logged
 
     # ----------------------------------------------------------------------------------- state
-    def _checkpoint_trees(self):
-        return {"agent": self.state, "filter": self.filter_state,
-                "key": jax.random.key_data(self.key)}
-
     def _host_state(self) -> dict:
         counters = {"step": self.step, "updates": self.updates, "episodes": self.episodes,
                     "pretrain_updates": self.pretrain_updates,
@@ -264,11 +228,13 @@ class Trainer:
                     "episode_length": self.episode_length, "rng": self.rng.bit_generator.state,
                     "latest": self.latest, "backend": self.actors_config.backend}
         host = {"replay": self.replay.state_dict(),
+                "filter": flax.serialization.to_state_dict(jax.device_get(self.filter_state)),
+                "key": np.asarray(jax.device_get(jax.random.key_data(self.key))),
                 "prev_action": self.prev_action,
                 "counters": json.dumps(counters),
                 "config": self.config.to_json_best_effort(sort_keys=True)}
         if self.inline:
-            host["env"] = np.frombuffer(pickle.dumps(self.env), np.uint8)
+            host["env"] = self.env.state_dict()
         if self.obs is not None:
             host["obs"] = dict(self.obs)
         return host
@@ -278,11 +244,11 @@ class Trainer:
         if self.checkpointer.latest_step() == self.step:
             return
         with self._timed("checkpoint"):
-            self.checkpointer.save(self.step, self._checkpoint_trees(), self._host_state())
+            self.checkpointer.save(self.step, self.state, self._host_state(), self.checkpoint_info)
 
     def _restore(self) -> None:
-        step, trees, host = self.checkpointer.restore(self._checkpoint_trees())
-        saved = ml_collections.ConfigDict(_lists_to_tuples(json.loads(str(host["config"]))))
+        step, agent_state, host = self.checkpointer.restore(self.state)
+        saved = ml_collections.ConfigDict(lists_to_tuples(json.loads(str(host["config"]))))
         changes = config_changes(saved, self.config)
         refused = [field for field in changes if not _resumable(field)]
         if refused:
@@ -302,12 +268,11 @@ class Trainer:
             raise ValueError(f"checkpoint in {self.run_dir} was written with train.actors.backend="
                              f"'{counters['backend']}'; inline and actor runs store different "
                              f"replays: resume with that backend")
-        self.state = self.learner.place_state(trees["agent"])
-        self.filter_state = trees["filter"]
-        self.key = jax.random.wrap_key_data(trees["key"])
+        self.state = self.learner.place_state(agent_state)
+        self.filter_state = jax.device_put(
+            flax.serialization.from_state_dict(self.filter_state, host["filter"]))
+        self.key = jax.random.wrap_key_data(jax.device_put(host["key"]))
         self.replay.load_state_dict(host["replay"])
-        if self.inline:
-            self.env = pickle.loads(np.asarray(host["env"]).tobytes())
         self.prev_action = np.asarray(host["prev_action"], np.float32)
         self.step, self.episodes = counters["step"], counters["episodes"]
         self.updates = counters["updates"]
@@ -318,7 +283,24 @@ class Trainer:
         self.rng.bit_generator.state = counters["rng"]
         self.latest = counters["latest"]
         self.obs = {k: np.asarray(v) for k, v in host["obs"].items()} if "obs" in host else None
+        if self.inline:
+            self._restore_env(host["env"], step)
         assert step == self.step, (step, self.step)
+
+    def _restore_env(self, env_state, step: int) -> None:
+        """Replays the checkpoint's episode record (plain data) in the fresh environment; the
+        observation it ends on must be the one saved beside it."""
+        try:
+            replayed = self.env.load_state_dict(env_state)
+        except ValueError as error:
+            raise CheckpointError(f"checkpoint step {step} in {self.checkpointer.directory}: bad "
+                                  f"environment state: {error}") from None
+        if self.obs is not None and (replayed is None or any(
+                not np.array_equal(replayed[name], self.obs[name]) for name in self.obs)):
+            raise CheckpointError(
+                f"checkpoint step {step} in {self.checkpointer.directory}: replaying its episode "
+                f"({len(env_state['actions'])} actions) did not reproduce its saved observation: "
+                f"the environment code differs from the one that wrote it")
 
     # ------------------------------------------------------------------------------ collection
     def _reset_episode(self) -> None:
@@ -345,9 +327,8 @@ class Trainer:
                 self.algo, self.state, self.filter_state, self.inputs, self.obs, self.prev_action,
                 self.is_first, act_key)
             if self.step < self.config.train.random_steps:
-                random_action = getattr(self.algo, "random_action", None)   # e.g. DQN's table rows
-                action = (random_action(self.rng) if random_action else
-                          self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
+                action = (self.algo.random_action(self.rng) if "random_action" in self.algo.CAPABILITIES
+                          else self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
         with self._timed("env"):
             obs, reward, terminated, truncated, info = self.env.step(action)
         with self._timed("replay_add"):
@@ -395,9 +376,8 @@ class Trainer:
     def train_iteration(self):
         """One jitted train step on a fresh replay batch; returns the (device) metrics. The new
         state is unchecked: `run` checks it (`_check_pending`) before using it."""
-        batch_size = self.agent_config.get("sac_batch", self.agent_config.get("batch_size"))
         with self._timed("sample"):
-            batch = self.replay.sample(self.learner.local_batch_size(batch_size))
+            batch = self.replay.sample(self.learner.local_batch_size(self.agent_config.batch_size))
             for name in actors.SIDE_FIELDS:              # bookkeeping, not a training input
                 batch.pop(name, None)
         with self._timed("train"), self._transfer_guard():   # the batch is the one transfer
@@ -417,18 +397,17 @@ class Trainer:
         total = int(self.agent_config.get("model_pretrain_steps", 0))
         if self.pretrain_updates >= total:
             return
-        model_train_step = getattr(self.algo, "model_train_step", None)
-        if model_train_step is None:
+        if "model_train_step" not in self.algo.CAPABILITIES:
             raise ValueError(f"{self.config.agent}.model_pretrain_steps={total} needs an agent "
                              f"with a latent model; '{self.config.agent}' has none")
-        batch_size = self.agent_config.sac_batch
+        batch_size = self.agent_config.batch_size
         log_every = max(1, total // 20)
         while self.pretrain_updates < total:
             with self._timed("sample"):
                 batch = self.replay.sample(batch_size)
             with self._timed("pretrain"), self._transfer_guard():
                 self.key, train_key = actors.split_key(self.key)
-                self.state, metrics = model_train_step(self.state, jax.device_put(
+                self.state, metrics = self.algo.model_train_step(self.state, jax.device_put(
                     {k: v for k, v in batch.items() if k not in actors.SIDE_FIELDS}), train_key)
             self.pretrain_updates += 1
             metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
