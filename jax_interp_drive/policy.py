@@ -55,7 +55,7 @@ class Policy:
         self.config, self.step, self.agent_state = config, step, agent_state
         self.agent = config.agent
         self.algorithm = algorithms.get(config.agent)
-        self.inputs = tuple(config[config.agent].inputs)
+        self.inputs = actors.policy_inputs(config[config.agent])
         self.action_dim = int(agent_state.action_dim)
 
     def initial_state(self, seed: int = 0) -> PolicyState:

@@ -17,7 +17,7 @@ def _listing(directory):
 def test_load_policy_drives_an_episode_and_writes_nothing(finished_run):
     before = _listing(finished_run.run_dir)
     policy = jid.load_policy(finished_run.run_dir)
-    assert (policy.step, policy.agent, policy.inputs) == (40, "latent_sac", ("camera", "lidar"))
+    assert (policy.step, policy.agent, policy.inputs) == (40, "latent_sac", ("camera", "lidar", "speed"))
     jax.tree.map(np.testing.assert_array_equal, policy.agent_state, finished_run.state)
     env = policy.make_env()
     obs, info = env.reset(seed=0)
