@@ -3,13 +3,13 @@
 ``train.actors.backend`` picks one: ``inline`` (the Trainer steps its own environment; no actors),
 ``thread`` (actor threads in the learner process), ``process`` (spawned local subprocesses) or
 ``ray`` (Ray actors, on a local instance or a cluster). Each of the ``num_actors`` actors owns an
-environment seeded from the root seed and its index, a copy of the policy (host numpy arrays put
-on its own device, never the learner's donated buffers) and its own filter state. It sends one
-message per replay record (the reset observation or one environment step) together with the
-policy version that chose the action, its episode statistics when an episode ends, and its own
-env / act seconds.
+environment seeded from the root seed and its index, stepped by its own ``acting.EpisodeStepper``
+(the one episode loop), and a copy of the policy (host numpy arrays put on its own device, never
+the learner's donated buffers). It sends one message per replay record (the reset observation or
+one environment step) together with the policy version that chose the action, its episode
+statistics when an episode ends, and its own env / act seconds.
 
-The learner keeps one replay shard per actor (:class:`ActorReplay`), so a window never mixes two
+The learner keeps one replay shard per actor (``replay.ActorReplay``), so a window never mixes two
 actors; a restarted actor begins a new episode (``is_first``) in its own shard, after every step
 its previous incarnation delivered. A pool (:func:`make_pool`) feeds one bounded message queue,
 detects actors that died or sent nothing for ``actor_timeout_s`` (``startup_timeout_s`` before
@@ -19,7 +19,6 @@ them, and on ``close`` stops every thread, process or Ray actor it started.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import multiprocessing
@@ -38,47 +37,12 @@ import jax
 import ml_collections
 import numpy as np
 
-from jax_interp_drive import algorithms, envs
-from jax_interp_drive.replay import SequenceReplay
+from jax_interp_drive import acting, algorithms, envs
 
 BACKENDS = ("inline", "thread", "process", "ray")
-# Per-step side fields of the actor replay: the policy version (train steps done when the acting
-# parameters were copied) and the actor that produced the step.
-SIDE_FIELDS = {"policy_version": np.int32, "actor": np.int16}
 POLL_S = 0.05                      # how often waiting threads look at their stop flags
 
 log = logging.getLogger(__name__)
-
-
-@jax.jit
-def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(carried key, key to use now), split on the device: no host scalar crosses to it."""
-    carried, now = jax.random.split(key)
-    return carried, now
-
-
-def policy_action(algo, state: Any, filter_state: Any, inputs: tuple[str, ...],
-                  obs: Mapping[str, np.ndarray], prev_action: np.ndarray, is_first: bool,
-                  key: jax.Array, deterministic: bool = False) -> tuple[np.ndarray, Any]:
-    """One jitted ``algo.act`` from host values: the policy's input images, the previous action
-    and ``is_first`` go to the device in one explicit ``device_put``, the action comes back in
-    one ``device_get``; nothing else crosses (safe under ``jax.transfer_guard("disallow")``).
-    Returns (action float32 (A,), new filter state)."""
-    device_obs, device_prev, device_first = jax.device_put(
-        ({name: obs[name] for name in inputs}, prev_action, np.bool_(is_first)))
-    action, filter_state = algo.act(state, filter_state, device_obs, device_prev, device_first, key,
-                                    deterministic=deterministic)
-    return np.asarray(jax.device_get(action), np.float32), filter_state
-
-
-def episode_summary(episode_return: float, ticks: int, info: Mapping[str, Any]) -> dict[str, float]:
-    """The statistics logged for a finished episode (its length in simulator ticks)."""
-    return {"return": episode_return, "length_ticks": float(ticks),
-            "collision": float(info.get("collision", False)),
-            "route_completed": float(info.get("route_completed", False)),
-            "route_progress": float(info.get("route_progress", 0.0)),
-            "out_of_lane": float(info.get("out_of_lane", False)),
-            "final_lateral_offset": float(info.get("lateral_offset", 0.0))}
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -122,100 +86,30 @@ def policy_snapshot(state: Any) -> Any:
     return jax.tree_util.tree_map_with_path(copy, state)
 
 
-class ActorReplay:
-    """One :class:`SequenceReplay` shard per actor behind one uniform window sampler.
-
-    ``capacity`` is split evenly. ``sample`` draws each row's shard with probability proportional
-    to the shard's window count (``len − seq_len + 1``; once a shard wraps this overcounts by at
-    most ``seq_len − 1`` windows, the same for every full shard), then the window inside it.
-    """
-
-    def __init__(self, num_actors: int, capacity: int, seq_len: int,
-                 observation_spec: Mapping[str, tuple[int, ...]], action_dim: int,
-                 seed: np.random.Generator, observation_dtypes: Mapping[str, Any] | None = None):
-        if capacity // num_actors < seq_len:
-            raise ValueError(f"replay.capacity={capacity} split over {num_actors} actors leaves "
-                             f"{capacity // num_actors} steps per shard, fewer than seq_len={seq_len}")
-        self.seq_len = seq_len
-        self._rng = seed
-        self.shards = [SequenceReplay(capacity // num_actors, seq_len, observation_spec, action_dim,
-                                      seed=np.random.default_rng(seed.integers(2**63)),
-                                      side_fields=SIDE_FIELDS, observation_dtypes=observation_dtypes)
-                       for _ in range(num_actors)]
-
-    def __len__(self) -> int:
-        return sum(len(shard) for shard in self.shards)
-
-    def add(self, actor: int, step: Mapping[str, Any]) -> None:
-        """Stores one step of ``actor`` (its ``actor`` field must match)."""
-        if int(step["actor"]) != actor:
-            raise ValueError(f"step of actor {int(step['actor'])} added to shard {actor}")
-        self.shards[actor].add(step)
-
-    def can_sample(self) -> bool:
-        return any(shard.can_sample() for shard in self.shards)
-
-    def sample(self, batch_size: int) -> dict[str, np.ndarray]:
-        """``batch_size`` windows (B, seq_len, ...), each from one actor's shard, rows in random order."""
-        eligible = [i for i, shard in enumerate(self.shards) if shard.can_sample()]
-        if not eligible:
-            raise ValueError(f"cannot sample: no shard holds a window of {self.seq_len} steps")
-        weights = np.array([len(self.shards[i]) - self.seq_len + 1 for i in eligible], np.float64)
-        owners = self._rng.choice(len(eligible), size=batch_size, p=weights / weights.sum())  # (B,)
-        batch = None
-        for position, shard_index in enumerate(eligible):
-            rows = np.flatnonzero(owners == position)
-            if rows.size == 0:
-                continue
-            part = self.shards[shard_index].sample(int(rows.size))
-            if batch is None:
-                batch = {key: np.empty((batch_size, *value.shape[1:]), value.dtype)
-                         for key, value in part.items()}
-            for key, value in part.items():
-                batch[key][rows] = value
-        return batch
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"rng_state": json.dumps(self._rng.bit_generator.state),
-                "shards": {str(i): shard.state_dict() for i, shard in enumerate(self.shards)}}
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        shards = state["shards"]
-        if len(shards) != len(self.shards):
-            raise ValueError(f"replay state has {len(shards)} actor shards, this run has "
-                             f"{len(self.shards)} actors (train.actors.num_actors)")
-        for i, shard in enumerate(self.shards):
-            shard.load_state_dict(shards[str(i)])
-        self._rng.bit_generator.state = json.loads(str(state["rng_state"]))
-
-
 class EnvActor:
-    """One actor: its environment, policy copy, filter state and random phase; ``step`` produces
-    the next replay record."""
+    """One actor: its environment and episode stepper, policy copy, key stream and random phase;
+    ``step`` produces the next replay records."""
 
     def __init__(self, algo, config: ml_collections.ConfigDict, index: int, seed_words: tuple,
                  random_steps: int):
-        self.algo, self.index = algo, index
-        self.inputs = tuple(config[config.agent].inputs)
-        self.env = envs.make_env(config.env, action_repeat=config.train.action_repeat)
-        self.action_dim = int(self.env.action_space.shape[0])
+        self.algo, self.index, self.config = algo, index, config
         self.rng = np.random.default_rng([config.seed, 3, index, *seed_words])
         self.key = jax.random.key(int(self.rng.integers(2**31)))
         self.first_seed = int(self.rng.integers(2**31))
         self.random_steps = random_steps       # remaining uniform-random steps of this actor
-        self.state = self.filter_state = None
+        self.env = envs.make_env(config.env, action_repeat=config.train.action_repeat)
+        self.state = self.stepper = None
         self.version = -1
-        self.obs = None
-        self.prev_action = np.zeros(self.action_dim, np.float32)
-        self.episode_return, self.episode_length = 0.0, 0
 
     def set_policy(self, snapshot: Any, version: int) -> None:
         """Acts from now on with ``snapshot`` (a host copy of the agent state), put on this actor's device."""
         if version <= self.version:
             return
         self.state = jax.device_put(snapshot)
-        if self.filter_state is None:
-            self.filter_state = self.algo.initial_filter_state(self.state)
+        if self.stepper is None:
+            self.stepper = acting.EpisodeStepper(
+                self.algo, self.env, self.algo.initial_filter_state(self.state), rng=self.rng,
+                first_seed=self.first_seed, transfer_guard=self.config.train.get("transfer_guard", "disallow"))
             self._compile_act()
         self.version = version
 
@@ -223,45 +117,21 @@ class EnvActor:
         """Compiles ``act`` before the first step, so that the hang clock never counts compiling."""
         blank = {name: np.zeros(space.shape, space.dtype)
                  for name, space in self.env.observation_space.spaces.items()}
-        policy_action(self.algo, self.state, self.filter_state, self.inputs, blank,
-                      np.zeros(self.action_dim, np.float32), True, jax.random.key(0))
+        acting.policy_action(self.algo, self.state, self.stepper.filter_state, blank,
+                             np.zeros(self.stepper.action_dim, np.float32), True, jax.random.key(0))
 
-    def step(self) -> tuple[dict, dict | None, dict[str, float]]:
-        """(replay record, episode stats when one ended, {"env": s, "act": s})."""
+    def step(self) -> list[tuple[dict, dict | None, dict[str, float]]]:
+        """One environment step (after a reset when an episode ended): a message per replay
+        record, ``(record, episode stats when one ended, {"env": s, "act": s})``."""
         if self.state is None:
             raise RuntimeError(f"actor {self.index} has no policy yet: call set_policy first")
-        start = time.perf_counter()
-        if self.obs is None:
-            self.obs, _ = self.env.reset(seed=self.first_seed)
-            self.first_seed = None
-            self.prev_action = np.zeros(self.action_dim, np.float32)
-            self.episode_return, self.episode_length = 0.0, 0
-            record = self._record(self.obs, self.prev_action, 0.0, True, False, False)
-            return record, None, {"env": time.perf_counter() - start, "act": 0.0}
-        self.key, act_key = split_key(self.key)
-        action, self.filter_state = policy_action(self.algo, self.state, self.filter_state, self.inputs,
-                                                  self.obs, self.prev_action, self.episode_length == 0,
-                                                  act_key)
-        if self.random_steps > 0:
-            self.random_steps -= 1
-            action = (self.algo.random_action(self.rng) if "random_action" in self.algo.CAPABILITIES
-                      else self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
-        acted = time.perf_counter()
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        record = self._record(obs, action, float(reward), False, bool(terminated), bool(truncated))
-        self.obs, self.prev_action = obs, action
-        self.episode_return += float(reward)
-        self.episode_length += 1
-        episode = None
-        if terminated or truncated:
-            self.obs = None
-            episode = episode_summary(self.episode_return, self.env.unwrapped.ticks, info)
-        return record, episode, {"env": time.perf_counter() - acted, "act": acted - start}
-
-    def _record(self, obs, action, reward, is_first, is_terminal, is_truncated) -> dict:
-        return {**obs, "action": action, "reward": np.float32(reward), "is_first": is_first,
-                "is_terminal": is_terminal, "is_truncated": is_truncated,
-                "policy_version": np.int32(self.version), "actor": np.int16(self.index)}
+        self.key, act_key = acting.split_key(self.key)
+        step = self.stepper.step(self.state, act_key, explore=self.random_steps > 0,
+                                 side={"policy_version": np.int32(self.version), "actor": np.int16(self.index)})
+        self.random_steps = max(0, self.random_steps - 1)
+        *reset, record = step.records
+        messages = [(first, None, {"env": step.seconds["reset"], "act": 0.0}) for first in reset]
+        return messages + [(record, step.episode, {"env": step.seconds["env"], "act": step.seconds["act"]})]
 
 
 def _make_env_actor(config, index: int, seed_words: tuple, random_steps: int) -> EnvActor:
@@ -442,7 +312,7 @@ class ThreadActors(ActorPool):
                 if self.policy[1] != version:
                     snapshot, version = self.policy
                     actor.set_policy(snapshot, version)
-                if not self._deliver(index, incarnation, ("step", *actor.step())):
+                if not all([self._deliver(index, incarnation, ("step", *message)) for message in actor.step()]):
                     break
         except Exception:   # reported to the learner, which restarts the actor
             self._deliver(index, incarnation, ("error", traceback.format_exc(limit=5)))
@@ -482,7 +352,8 @@ def _process_main(config, index, seed_words, random_steps, step_conn, policy_con
                 latest = policy_conn.recv_bytes()
             if latest is not None:
                 actor.set_policy(*pickle.loads(latest))
-            step_conn.send(("step", *actor.step()))
+            for message in actor.step():
+                step_conn.send(("step", *message))
     except (EOFError, BrokenPipeError):
         return                                     # the learner went away
     except Exception:
@@ -709,7 +580,7 @@ class _RayEnvActor:
     def collect(self, num_steps: int, policy: tuple | None) -> list:
         if policy is not None:
             self.actor.set_policy(*policy)
-        return [self.actor.step() for _ in range(num_steps)]
+        return [message for _ in range(num_steps) for message in self.actor.step()]
 
 
 POOLS: dict[str, Callable[..., ActorPool]] = {

@@ -17,7 +17,7 @@ from collections.abc import Mapping
 import jax
 import numpy as np
 
-from jax_interp_drive import viz
+from jax_interp_drive import acting, viz
 from jax_interp_drive.envs.wrappers import REWARD_TERMS
 
 FIGURE_PANEL_PX = 128   # frames are enlarged to at least this many pixels across in figures
@@ -85,29 +85,27 @@ class Episode:
 def run_episode(algo, state, env, key: jax.Array, seed: int, *,
                 deterministic: bool = False, gamma: float = 0.99,
                 record: bool = False, keep_last: int = 8) -> Episode:
-    """Runs one episode of `algo` (a module with the agent API) with online filtering.
+    """Runs one episode of `algo` (a module with the agent protocol) with online filtering,
+    stepped by the episode stepper (``acting.EpisodeStepper``) from a reset with `seed`.
 
     Every frame is decoded when the algorithm can (its capability "decode"), and the critic's Q
     recorded when it has "q_value". With `record` every frame (true and decoded), latent and
-    action is kept for figures and videos;
-    otherwise only the last `keep_last` frames are, so a collision can still be shown.
+    action is kept for figures and videos; otherwise only the last `keep_last` frames are, so a
+    collision can still be shown.
     """
-    obs, _ = env.reset(seed=seed)
-    filter_state = algo.initial_filter_state(state)
+    stepper = acting.EpisodeStepper(algo, env, algo.initial_filter_state(state))
+    stepper.reset(seed)
     has_decoder = "decode" in algo.CAPABILITIES
     q_value = algo.q_value if "q_value" in algo.CAPABILITIES else None
-    prev_action = np.zeros(env.action_space.shape, np.float32)
-    is_first = True
     ep = Episode(0.0, 0.0, 0, False, False, 0.0, [], {}, {}, [], [])
     discount = 1.0
     while True:
         key, act_key = jax.random.split(key)
-        action, filter_state = algo.act(state, filter_state, obs, prev_action, is_first,
-                                        act_key, deterministic=deterministic)
-        action = np.asarray(action)
+        step = stepper.step(state, act_key, deterministic=deterministic)
+        obs, action, info, reward = step.observation, step.action, step.info, step.reward
         decoded = {}
         if has_decoder:
-            decoded = jax.device_get(algo.decode(state, filter_state.latent))
+            decoded = jax.device_get(algo.decode(state, step.filter_state.latent))
             decoded = {name: np.asarray(image) for name, image in decoded.items()}
         if MASK in decoded:
             ep.mask_errors.append(float(mask_error(decoded[MASK], obs[MASK])))
@@ -118,12 +116,11 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
                 if not record and len(kept) > keep_last:
                     kept.pop(0)
         if record and has_decoder:
-            ep.latents.append(np.asarray(filter_state.latent))
+            ep.latents.append(np.asarray(step.filter_state.latent))
             ep.actions.append(action)
         if q_value is not None:
-            ep.q_values.append(float(q_value(state, filter_state, action)))
-        obs, reward, terminated, truncated, info = env.step(action)
-        ep.rewards.append(float(reward))
+            ep.q_values.append(float(q_value(state, step.filter_state, action)))
+        ep.rewards.append(reward)
         ep.acceleration.append(float(action[0]))
         ep.steering.append(float(action[-1]))
         ep.speeds.append(float(info.get("speed", 0.0)))
@@ -132,15 +129,14 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
         for name in REWARD_TERMS:    # summed over the step's ticks by ActionRepeat
             ep.reward_terms[name] = ep.reward_terms.get(name, 0.0) + float(info.get(name, 0.0))
         ep.out_of_lane |= bool(info.get("out_of_lane", False))
-        ep.ret += float(reward)
-        ep.discounted_return += discount * float(reward)
+        ep.ret += reward
+        ep.discounted_return += discount * reward
         discount *= gamma
         ep.length += 1
         ep.collision |= bool(info.get("collision", False))
         ep.route_completed |= bool(info.get("route_completed", False))
         ep.route_progress = float(info.get("route_progress", 0.0))
-        prev_action, is_first = action, False
-        if terminated or truncated:
+        if step.episode is not None:
             return ep
 
 

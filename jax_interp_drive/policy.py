@@ -30,7 +30,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from jax_interp_drive import actors, algorithms, envs
+from jax_interp_drive import acting, algorithms, envs
 from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
 from jax_interp_drive.config import load_config
 
@@ -76,10 +76,9 @@ class Policy:
         if state is None:
             state = self.initial_state()
         prev_action = np.zeros(self.action_dim, np.float32) if is_first else state.prev_action
-        key, act_key = actors.split_key(state.key)
-        action, filter_state = actors.policy_action(
-            self.algorithm, self.agent_state, state.filter, self.inputs, observation, prev_action,
-            is_first, act_key, deterministic=deterministic)
+        key, act_key = acting.split_key(state.key)
+        action, filter_state = acting.policy_action(self.algorithm, self.agent_state, state.filter, observation,
+                                                    prev_action, is_first, act_key, deterministic=deterministic)
         return action, PolicyState(filter_state, action, key)
 
     def decode(self, state: PolicyState) -> dict[str, np.ndarray]:

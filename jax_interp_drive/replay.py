@@ -18,7 +18,8 @@ step after a terminal or truncated step has ``is_first`` set, so ``is_first`` al
 a window changes episode.
 
 Optional scalar side fields (``side_fields``, e.g. ``{"policy_version": np.int32}``) are stored
-and sampled like the reward: one value per step, ``(B, L)`` in a batch.
+and sampled like the reward: one value per step, ``(B, L)`` in a batch. An actor run keeps one
+replay shard per actor behind one sampler (:class:`ActorReplay`).
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ import numpy as np
 
 FLAG_KEYS = ("is_first", "is_terminal", "is_truncated")
 RESERVED_KEYS = ("action", "reward", *FLAG_KEYS)
+# Per-step side fields of the replay (bookkeeping, not training inputs): the policy version (train
+# steps done when the acting parameters were copied) and, in an actor run, the actor of the step.
+SIDE_FIELDS = {"policy_version": np.int32, "actor": np.int16}
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -304,6 +308,73 @@ class SequenceReplay:
         excluded_end = min(self._head - 1, last_start)  # windows [s, s+L) containing head-1 and head
         num_excluded = max(0, excluded_end - excluded_start + 1)
         return last_start + 1 - num_excluded, excluded_start, num_excluded
+
+
+class ActorReplay:
+    """One :class:`SequenceReplay` shard per actor behind one uniform window sampler.
+
+    ``capacity`` is split evenly. ``sample`` draws each row's shard with probability proportional
+    to the shard's window count (``len − seq_len + 1``; once a shard wraps this overcounts by at
+    most ``seq_len − 1`` windows, the same for every full shard), then the window inside it.
+    """
+
+    def __init__(self, num_actors: int, capacity: int, seq_len: int,
+                 observation_spec: Mapping[str, tuple[int, ...]], action_dim: int,
+                 seed: np.random.Generator, observation_dtypes: Mapping[str, Any] | None = None):
+        if capacity // num_actors < seq_len:
+            raise ValueError(f"replay.capacity={capacity} split over {num_actors} actors leaves "
+                             f"{capacity // num_actors} steps per shard, fewer than seq_len={seq_len}")
+        self.seq_len = seq_len
+        self._rng = seed
+        self.shards = [SequenceReplay(capacity // num_actors, seq_len, observation_spec, action_dim,
+                                      seed=np.random.default_rng(seed.integers(2**63)),
+                                      side_fields=SIDE_FIELDS, observation_dtypes=observation_dtypes)
+                       for _ in range(num_actors)]
+
+    def __len__(self) -> int:
+        return sum(len(shard) for shard in self.shards)
+
+    def add(self, actor: int, step: Mapping[str, Any]) -> None:
+        """Stores one step of ``actor`` (its ``actor`` field must match)."""
+        if int(step["actor"]) != actor:
+            raise ValueError(f"step of actor {int(step['actor'])} added to shard {actor}")
+        self.shards[actor].add(step)
+
+    def can_sample(self) -> bool:
+        return any(shard.can_sample() for shard in self.shards)
+
+    def sample(self, batch_size: int) -> dict[str, np.ndarray]:
+        """``batch_size`` windows (B, seq_len, ...), each from one actor's shard, rows in random order."""
+        eligible = [i for i, shard in enumerate(self.shards) if shard.can_sample()]
+        if not eligible:
+            raise ValueError(f"cannot sample: no shard holds a window of {self.seq_len} steps")
+        weights = np.array([len(self.shards[i]) - self.seq_len + 1 for i in eligible], np.float64)
+        owners = self._rng.choice(len(eligible), size=batch_size, p=weights / weights.sum())  # (B,)
+        batch = None
+        for position, shard_index in enumerate(eligible):
+            rows = np.flatnonzero(owners == position)
+            if rows.size == 0:
+                continue
+            part = self.shards[shard_index].sample(int(rows.size))
+            if batch is None:
+                batch = {key: np.empty((batch_size, *value.shape[1:]), value.dtype)
+                         for key, value in part.items()}
+            for key, value in part.items():
+                batch[key][rows] = value
+        return batch
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"rng_state": json.dumps(self._rng.bit_generator.state),
+                "shards": {str(i): shard.state_dict() for i, shard in enumerate(self.shards)}}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        shards = state["shards"]
+        if len(shards) != len(self.shards):
+            raise ValueError(f"replay state has {len(shards)} actor shards, this run has "
+                             f"{len(self.shards)} actors (train.actors.num_actors)")
+        for i, shard in enumerate(self.shards):
+            shard.load_state_dict(shards[str(i)])
+        self._rng.bit_generator.state = json.loads(str(state["rng_state"]))
 
 
 def _image_shape(name: str, shape: Any) -> tuple[int, ...]:

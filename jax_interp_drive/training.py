@@ -1,7 +1,8 @@
 """The host training loop: collect with the filtered latent policy, train, evaluate, checkpoint, log.
 
-The replay lives on the host; `agent.train_step` is the one jitted function (optionally compiled
-over a device mesh, `train.sharding`). Collection follows `train.actors.backend`:
+The replay lives on the host; the agent's `train_step` is the one jitted function (optionally
+compiled over a device mesh, `train.sharding`). Episodes are stepped by `acting.EpisodeStepper`,
+the one episode loop of training, actors and evaluation. Collection follows `train.actors.backend`:
   inline   the loop steps its own environment between train steps. Every piece of state it owns
            (agent state, filter state, keys, replay, the environment's episode as plain data: its
            reset seed and generator state and the actions since, replayed on restore; numpy
@@ -35,17 +36,16 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import flax.serialization
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from jax_interp_drive import actors, algorithms, envs, evaluation, sharding
+from jax_interp_drive import acting, actors, algorithms, envs, evaluation, sharding
 from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
 from jax_interp_drive.config import CONFIG_FILE, load_config, lists_to_tuples, merge_config, save_config
 from jax_interp_drive.logger import MetricsLogger, Progress, make_run_dir
-from jax_interp_drive.replay import SequenceReplay
+from jax_interp_drive.replay import SIDE_FIELDS, ActorReplay, SequenceReplay
 
 WAIT_S = 0.2                  # actor mode: longest wait for a message between fault checks
 TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_explicit")
@@ -146,8 +146,7 @@ class Trainer:
         self.actors_config = merge_config(actors.default_config(), config.train.get("actors"),
                                           "train.actors")
         self.inline = self.actors_config.backend == "inline"
-        self.inputs = tuple(self.agent_config.inputs)     # the observations the policy reads
-        if "state" in self.inputs:      # an oracle (sac_state): the env adds its privileged vector
+        if "state" in self.agent_config.inputs:   # an oracle (sac_state): the env adds its privileged vector
             config.env.observe_state = True
         self.transfer_guard = config.train.get("transfer_guard", "disallow")  # absent in old runs
         # First, before any computation: it may join a multi-host job (jax.distributed).
@@ -159,9 +158,6 @@ class Trainer:
             save_config(config, self.run_dir)
         # The step whose later metric lines a resumed (or restarted) run drops: see logger.py.
         self.resumed_step = 0 if (self.run_dir / "metrics.jsonl").exists() else None
-        # Actors own their environments; inline, the loop steps its own.
-        self.env = (envs.EpisodeRecord(envs.make_env(config.env, action_repeat=config.train.action_repeat))
-                    if self.inline else None)
         self.eval_env = envs.make_env(config.env, action_repeat=config.eval.action_repeat)
         spaces = self.eval_env.observation_space.spaces
         spec = {name: space.shape for name, space in spaces.items()}
@@ -176,27 +172,26 @@ class Trainer:
         init_key, self.key = jax.random.split(root)
         self.state = self.learner.place_state(
             self.algo.init(init_key, self.agent_config, spec, self.action_dim))
-        self.filter_state = self.algo.initial_filter_state(self.state)
         replay_rng = np.random.default_rng([config.seed, 1])
+        self.stepper: acting.EpisodeStepper | None = None      # inline: the loop's own episodes
         if self.inline:
             self.replay = SequenceReplay(config.replay.capacity, self.agent_config.seq_len, spec,
                                          self.action_dim, seed=replay_rng,
                                          side_fields={"policy_version": np.int32},
                                          observation_dtypes=dtypes)
-        else:
-            self.replay = actors.ActorReplay(self.actors_config.num_actors, config.replay.capacity,
-                                             self.agent_config.seq_len, spec, self.action_dim,
-                                             seed=replay_rng, observation_dtypes=dtypes)
-        self.rng = np.random.default_rng([config.seed, 2])   # random-phase actions
+            env = envs.EpisodeRecord(envs.make_env(config.env, action_repeat=config.train.action_repeat))
+            self.stepper = acting.EpisodeStepper(
+                self.algo, env, self.algo.initial_filter_state(self.state),
+                rng=np.random.default_rng([config.seed, 2]),              # random-phase actions
+                first_seed=config.seed * 1_000_003, transfer_guard=self.transfer_guard)
+        else:                        # actors own their environments, one replay shard each
+            self.replay = ActorReplay(self.actors_config.num_actors, config.replay.capacity,
+                                      self.agent_config.seq_len, spec, self.action_dim,
+                                      seed=replay_rng, observation_dtypes=dtypes)
         self.step = 0                                           # environment steps stored
         self.updates = 0                                        # train steps done
         self.pretrain_updates = 0                               # model-only steps done
         self.episodes = 0
-        self.obs: dict[str, np.ndarray] | None = None          # None: the next step resets
-        self.prev_action = np.zeros(self.action_dim, np.float32)
-        self.is_first = True
-        self.episode_return = 0.0
-        self.episode_length = 0
         self.latest = {}                                        # latest returns for the progress bar
         self.timings: dict[str, float] = defaultdict(float)     # seconds per loop phase
         self.pool: actors.ActorPool | None = None               # actor mode, while run() runs
@@ -221,19 +216,13 @@ class Trainer:
     def _host_state(self) -> dict:
         counters = {"step": self.step, "updates": self.updates, "episodes": self.episodes,
                     "pretrain_updates": self.pretrain_updates,
-                    "is_first": self.is_first, "episode_return": self.episode_return,
-                    "episode_length": self.episode_length, "rng": self.rng.bit_generator.state,
                     "latest": self.latest, "backend": self.actors_config.backend}
         host = {"replay": self.replay.state_dict(),
-                "filter": flax.serialization.to_state_dict(jax.device_get(self.filter_state)),
                 "key": np.asarray(jax.device_get(jax.random.key_data(self.key))),
-                "prev_action": self.prev_action,
                 "counters": json.dumps(counters),
                 "config": self.config.to_json_best_effort(sort_keys=True)}
         if self.inline:
-            host["env"] = self.env.state_dict()
-        if self.obs is not None:
-            host["obs"] = dict(self.obs)
+            host["stepper"] = self.stepper.state_dict()
         return host
 
     def save(self) -> None:
@@ -266,81 +255,40 @@ class Trainer:
                              f"'{counters['backend']}'; inline and actor runs store different "
                              f"replays: resume with that backend")
         self.state = self.learner.place_state(agent_state)
-        self.filter_state = jax.device_put(
-            flax.serialization.from_state_dict(self.filter_state, host["filter"]))
         self.key = jax.random.wrap_key_data(jax.device_put(host["key"]))
         self.replay.load_state_dict(host["replay"])
-        self.prev_action = np.asarray(host["prev_action"], np.float32)
         self.step, self.episodes = counters["step"], counters["episodes"]
         self.updates = counters["updates"]
-        self.pretrain_updates = counters.get("pretrain_updates", 0)   # absent in older runs
-        self.is_first = counters["is_first"]
-        self.episode_return = counters["episode_return"]
-        self.episode_length = counters["episode_length"]
-        self.rng.bit_generator.state = counters["rng"]
+        self.pretrain_updates = counters["pretrain_updates"]
         self.latest = counters["latest"]
-        self.obs = {k: np.asarray(v) for k, v in host["obs"].items()} if "obs" in host else None
-        if self.inline:
-            self._restore_env(host["env"], step)
+        if self.inline:          # the episode under way: replayed from plain data, then checked
+            try:
+                self.stepper.load_state_dict(host["stepper"])
+            except (ValueError, KeyError, TypeError) as error:
+                raise CheckpointError(f"checkpoint step {step} in {self.checkpointer.directory}: bad "
+                                      f"environment state: {error}") from None
         assert step == self.step, (step, self.step)
 
-    def _restore_env(self, env_state, step: int) -> None:
-        """Replays the checkpoint's episode record (plain data) in the fresh environment; the
-        observation it ends on must be the one saved beside it."""
-        try:
-            replayed = self.env.load_state_dict(env_state)
-        except ValueError as error:
-            raise CheckpointError(f"checkpoint step {step} in {self.checkpointer.directory}: bad "
-                                  f"environment state: {error}") from None
-        if self.obs is not None and (replayed is None or any(
-                not np.array_equal(replayed[name], self.obs[name]) for name in self.obs)):
-            raise CheckpointError(
-                f"checkpoint step {step} in {self.checkpointer.directory}: replaying its episode "
-                f"({len(env_state['actions'])} actions) did not reproduce its saved observation: "
-                f"the environment code differs from the one that wrote it")
-
     # ------------------------------------------------------------------------------ collection
-    def _reset_episode(self) -> None:
-        seed = self.config.seed * 1_000_003 + self.episodes if self.episodes == 0 else None
-        self.obs, _ = self.env.reset(seed=seed)
-        self.prev_action = np.zeros(self.action_dim, np.float32)
-        self.is_first = True
-        self.episode_return, self.episode_length = 0.0, 0
-        self.replay.add({**self.obs, "action": self.prev_action, "reward": np.float32(0.0),
-                         "is_first": True, "is_terminal": False, "is_truncated": False,
-                         "policy_version": self.updates})
-
     def collect_step(self) -> dict[str, float] | None:
-        """One environment step (action_repeat ticks); returns episode stats when one ends."""
+        """One environment step (action_repeat ticks) of the inline stepper, its records stored;
+        returns episode stats when one ends."""
         if not self.inline:
             raise RuntimeError(f"collect_step steps the inline environment; with train.actors."
                                f"backend='{self.actors_config.backend}' the actors collect")
-        if self.obs is None:
-            with self._timed("env"):
-                self._reset_episode()
-        with self._timed("act"), self._transfer_guard():
-            self.key, act_key = actors.split_key(self.key)
-            action, self.filter_state = actors.policy_action(
-                self.algo, self.state, self.filter_state, self.inputs, self.obs, self.prev_action,
-                self.is_first, act_key)
-            if self.step < self.config.train.random_steps:
-                action = (self.algo.random_action(self.rng) if "random_action" in self.algo.CAPABILITIES
-                          else self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32))
-        with self._timed("env"):
-            obs, reward, terminated, truncated, info = self.env.step(action)
+        with self._transfer_guard():
+            self.key, act_key = acting.split_key(self.key)
+        step = self.stepper.step(self.state, act_key, explore=self.step < self.config.train.random_steps,
+                                 side={"policy_version": self.updates})
+        self.timings["env"] += step.seconds["reset"] + step.seconds["env"]
+        self.timings["act"] += step.seconds["act"]
         with self._timed("replay_add"):
-            self.replay.add({**obs, "action": action, "reward": np.float32(reward),
-                             "is_first": False, "is_terminal": bool(terminated),
-                             "is_truncated": bool(truncated), "policy_version": self.updates})
-        self.obs, self.prev_action, self.is_first = obs, action, False
-        self.episode_return += float(reward)
-        self.episode_length += 1
+            for record in step.records:
+                self.replay.add(record)
         self.step += 1
-        if not (terminated or truncated):
-            return None
-        self.episodes += 1
-        self.obs = None
-        return actors.episode_summary(self.episode_return, self.env.unwrapped.ticks, info)
+        if step.episode is not None:
+            self.episodes += 1
+        return step.episode
 
     def _receive_step(self) -> dict[str, float] | None:
         """Actor mode: stores actor messages until one environment step arrived (restarting dead
@@ -375,10 +323,10 @@ class Trainer:
         state is unchecked: `run` checks it (`_check_pending`) before using it."""
         with self._timed("sample"):
             batch = self.replay.sample(self.learner.local_batch_size(self.agent_config.batch_size))
-            for name in actors.SIDE_FIELDS:              # bookkeeping, not a training input
+            for name in SIDE_FIELDS:                     # bookkeeping, not a training input
                 batch.pop(name, None)
         with self._timed("train"), self._transfer_guard():   # the batch is the one transfer
-            self.key, train_key = actors.split_key(self.key)
+            self.key, train_key = acting.split_key(self.key)
             self.state, metrics = self.learner.train_step(self.state, batch, train_key)
             if self.inline:            # the next act waits for it anyway: time it as training
                 jax.block_until_ready(self.state)
@@ -403,9 +351,9 @@ class Trainer:
             with self._timed("sample"):
                 batch = self.replay.sample(batch_size)
             with self._timed("pretrain"), self._transfer_guard():
-                self.key, train_key = actors.split_key(self.key)
+                self.key, train_key = acting.split_key(self.key)
                 self.state, metrics = self.algo.model_train_step(self.state, jax.device_put(
-                    {k: v for k, v in batch.items() if k not in actors.SIDE_FIELDS}), train_key)
+                    {k: v for k, v in batch.items() if k not in SIDE_FIELDS}), train_key)
             self.pretrain_updates += 1
             metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
             bad = sorted(k for k, v in metrics.items() if not np.isfinite(v))

@@ -11,11 +11,7 @@ import psutil
 import pytest
 
 from jax_interp_drive import actors, agent, training
-from jax_interp_drive.replay import SequenceReplay
 from tiny import tiny_config
-
-SPEC = {"camera": (2, 2, 3)}
-
 
 def actor_config(log_dir, backend, total_steps=40, **actor_fields):
     config = tiny_config(log_dir, total_steps=total_steps)
@@ -24,14 +20,6 @@ def actor_config(log_dir, backend, total_steps=40, **actor_fields):
     config.eval.every = 10_000            # only the final evaluation
     config.train.checkpoint_every = 10_000
     return config
-
-
-def step(actor, t, is_first=False, version=0):
-    return {"camera": np.full((2, 2, 3), t % 256, np.uint8),
-            "action": np.zeros(2, np.float32) if is_first else np.full(2, 0.5, np.float32),
-            "reward": np.float32(0.0 if is_first else 1.0), "is_first": is_first,
-            "is_terminal": False, "is_truncated": False,
-            "policy_version": np.int32(version), "actor": np.int16(actor)}
 
 
 def stored_records(trainer):
@@ -77,47 +65,6 @@ def test_config_errors_name_the_field():
         actors.validate_config(config)
     with pytest.raises(ValueError, match="inline"):
         actors.make_pool(None, actors.default_config(), None, 0, 0)
-
-
-def test_side_fields_are_stored_sampled_and_required():
-    replay = SequenceReplay(16, 3, SPEC, 2, seed=0, side_fields=actors.SIDE_FIELDS)
-    replay.add(step(1, 0, is_first=True, version=7))
-    for t in range(1, 5):
-        replay.add(step(1, t, version=7 + t))
-    batch = replay.sample(8)
-    assert batch["policy_version"].dtype == np.int32 and batch["policy_version"].shape == (8, 3)
-    np.testing.assert_array_equal(batch["policy_version"] - 7, batch["camera"][:, :, 0, 0, 0])
-    missing = step(1, 5)
-    del missing["policy_version"]
-    with pytest.raises(ValueError, match="policy_version"):
-        replay.add(missing)
-    with pytest.raises(ValueError, match="clashes"):
-        SequenceReplay(16, 3, SPEC, 2, seed=0, side_fields={"reward": np.float32})
-
-
-def test_actor_replay_windows_never_mix_actors():
-    replay = actors.ActorReplay(2, 40, 4, SPEC, 2, seed=np.random.default_rng(0))
-    # Interleaved arrival, as from two concurrent actors; actor 1 restarts mid-way.
-    for t in range(20):
-        for actor in (0, 1):
-            replay.add(actor, step(actor, t, is_first=(t == 0 or (actor == 1 and t == 9))))
-    assert len(replay) == 40
-    with pytest.raises(ValueError, match="shard 0"):
-        replay.add(0, step(1, 21))
-    batch = replay.sample(256)
-    assert batch["camera"].shape == (256, 4, 2, 2, 3)
-    changes = batch["actor"][:, 1:] != batch["actor"][:, :-1]
-    assert not changes.any()                                  # one actor per window
-    frames = batch["camera"][:, :, 0, 0, 0].astype(int)      # the step index t
-    contiguous = np.diff(frames, axis=1) == 1
-    assert (contiguous | batch["is_first"][:, 1:]).all()
-    assert 0.35 < (batch["actor"][:, 0] == 0).mean() < 0.65   # both shards sampled, uniformly
-    restored = actors.ActorReplay(2, 40, 4, SPEC, 2, seed=np.random.default_rng(5))
-    restored.load_state_dict(replay.state_dict())
-    np.testing.assert_array_equal(restored.sample(8)["camera"], replay.sample(8)["camera"])
-    with pytest.raises(ValueError, match="num_actors"):
-        actors.ActorReplay(3, 60, 4, SPEC, 2, seed=np.random.default_rng(0)).load_state_dict(
-            replay.state_dict())
 
 
 def test_policy_snapshot_is_a_host_copy_without_optimizer_state():

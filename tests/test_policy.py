@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jax_interp_drive as jid
-from jax_interp_drive import actors, training
+from jax_interp_drive import evaluation, training
 
 
 def _listing(directory):
@@ -45,34 +45,34 @@ def _resumed(finished_run, tmp_path):
 
 def test_predict_equals_the_trainers_collection_step(finished_run, tmp_path):
     trainer, policy = _resumed(finished_run, tmp_path)
-    trainer.filter_state = trainer.algo.initial_filter_state(trainer.state)
-    trainer._reset_episode()                       # a new episode, as collect_step starts one
+    stepper = trainer.stepper
+    stepper.filter_state = trainer.algo.initial_filter_state(trainer.state)
+    trainer.replay.add({**stepper.reset(), "policy_version": trainer.updates})   # as collect_step starts one
     state, actions = policy.initial_state()._replace(key=trainer.key), 0
-    while trainer.obs is not None and actions < 6:         # step 40 > random_steps: the policy acts
-        obs, is_first = dict(trainer.obs), trainer.is_first
+    while stepper.obs is not None and actions < 6:         # step 40 > random_steps: the policy acts
+        obs, is_first = dict(stepper.obs), stepper.is_first
         trainer.collect_step()
         action, state = policy.predict(obs, state, episode_start=is_first)
-        np.testing.assert_array_equal(action, trainer.prev_action)
+        np.testing.assert_array_equal(action, stepper.prev_action)
+        jax.tree.map(np.testing.assert_array_equal, state.filter, stepper.filter_state)
         actions += 1
     trainer.close()
     assert actions >= 2
 
 
-def test_deterministic_predict_equals_the_trainers_acting_function(finished_run, tmp_path):
+def test_deterministic_predict_equals_the_trainers_evaluation_episode(finished_run, tmp_path):
     trainer, policy = _resumed(finished_run, tmp_path)
-    env = policy.make_env()
-    obs, _ = env.reset(seed=0)
-    state, filter_state = None, trainer.algo.initial_filter_state(trainer.state)
-    prev_action, key = np.zeros(2, np.float32), jax.random.key(0)      # initial_state()'s key
-    for t in range(6):
-        key, act_key = actors.split_key(key)
-        expected, filter_state = actors.policy_action(trainer.algo, trainer.state, filter_state,
-                                                      trainer.inputs, obs, prev_action, t == 0, act_key,
-                                                      deterministic=True)
-        action, state = policy.predict(obs, state, deterministic=True)
-        np.testing.assert_array_equal(action, expected)
-        obs, _, terminated, truncated, _ = env.step(action)
-        prev_action = action
-        if terminated or truncated:
-            break
+    key = jax.random.key(7)
+    episode = evaluation.run_episode(trainer.algo, trainer.state, trainer.eval_env, key, seed=3,
+                                     deterministic=True, record=True)
     trainer.close()
+    env, state, actions = policy.make_env(), policy.initial_state()._replace(key=key), []
+    obs, _ = env.reset(seed=3)
+    done = False
+    while not done:
+        action, state = policy.predict(obs, state, episode_start=not actions, deterministic=True)
+        actions.append(action)
+        obs, _, terminated, truncated, _ = env.step(action)
+        done = terminated or truncated
+    assert len(actions) == episode.length >= 1
+    np.testing.assert_array_equal(np.stack(actions), np.stack(episode.actions))

@@ -320,7 +320,7 @@ def test_acting_and_training_make_no_implicit_device_transfers(tmp_path, agent):
     assert all(np.isfinite(v) for v in metrics.values())
     # The guard is live: an act handed host values (here the observation) is refused.
     act = trainer.algo.act
-    trainer.algo = type("Leaky", (), {"CAPABILITIES": trainer.algo.CAPABILITIES, "act": staticmethod(
+    trainer.stepper.algo = type("Leaky", (), {"CAPABILITIES": trainer.algo.CAPABILITIES, "act": staticmethod(
         lambda state, fs, obs, prev, first, key, deterministic: act(state, fs, jax.device_get(obs), prev,
                                                                      first, key, deterministic))})
     with pytest.raises(Exception, match="Disallowed host-to-device transfer"):
@@ -428,7 +428,8 @@ class _Payload:
 
 def _poisoned_copy(finished_run, tmp_path, format_version, monkeypatch):
     """A copy of the finished run whose only checkpoint keeps a live pickle where format 1 kept
-    the pickled environment (host_state['env']), written as format ``format_version``."""
+    the pickled environment (host_state['env']) and, for format 2, in place of the environment's
+    episode record too (host_state['stepper']['env']), written as format ``format_version``."""
     import pickle
 
     from jax_interp_drive import checkpoint
@@ -441,6 +442,7 @@ def _poisoned_copy(finished_run, tmp_path, format_version, monkeypatch):
     shutil.copytree(finished_run.run_dir, run_dir)
     trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
     host = {**trainer._host_state(), "env": payload}
+    host["stepper"]["env"] = payload
     trainer.close()
     shutil.rmtree(run_dir / "checkpoints")
     monkeypatch.setattr(checkpoint, "FORMAT_VERSION", format_version)
