@@ -69,6 +69,7 @@ def test_config_errors_name_the_field():
 
 def test_policy_snapshot_is_a_host_copy_without_optimizer_state():
     config = tiny_config("unused").latent_sac
+    config.measurements = ()                                          # images only
     state = agent.init(jax.random.key(0), config, {"camera": (16, 16, 3), "lidar": (16, 16, 3),
                                                    "birdeye": (16, 16, 3)}, 2)
     snapshot = actors.policy_snapshot(state)

@@ -27,6 +27,7 @@ SCRIPT = textwrap.dedent("""
 
     assert len(jax.devices()) == 2, jax.devices()
     config = tiny_config("unused").latent_sac
+    config.measurements = ()                                          # images only
     spec = {name: (16, 16, 3) for name in ("camera", "lidar", "birdeye")}
     lead = (config.batch_size, config.seq_len)                        # (4, 4)
     batches = [random_batch(spec, lead, seed) for seed in (0, 1)]
