@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_interp_drive import agent
+from jax_interp_drive import agent, train_state
 from jax_interp_drive.networks import CONV_BACKENDS
 from jax_interp_drive.ops import onednn
 
@@ -80,7 +80,7 @@ def bench_step(overrides: dict, backend: str, dtype: str, steps: int) -> dict:
     size = config.image_size
     spec = {image: (size, size, 3) for image in ("camera", "lidar", "birdeye")}
     state = agent.init(jax.random.PRNGKey(0), config, spec, 2)
-    batch = jax.device_put(agent.validate_batch(state, random_batch(state.config, spec, 2)))
+    batch = jax.device_put(train_state.validate_batch(state, random_batch(state.config, spec, 2)))
     key = jax.random.PRNGKey(1)
     start = time.perf_counter()
     compiled = agent._train_step_jit.lower(state, batch, key).compile()

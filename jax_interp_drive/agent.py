@@ -1,12 +1,13 @@
-"""The latent SAC agent: AgentState and init, train_step, act, decode, predict.
+"""The latent SAC agent: init, train_step, act, decode, predict (on the shared AgentState).
 
 ``train_step`` is one ``jax.jit`` (state donated) doing, on a batch of ``batch_size`` windows of
 ``seq_len`` steps: an Adam step of the latent model on the ELBO of the first ``model_batch``
 windows; the posterior of all windows (stop-gradient) for SAC on each window's last transition
 ``(z[T-1], action[T], reward[T], z[T])`` with discount ``γ·(1 − is_terminal[T])`` (bootstrapping
 through time-limit truncation) and weight 0 where ``is_first[T]``; critic, actor and α steps;
-Polyak update of the target critic. The public functions validate their inputs on the host and
-call jitted cores that compile once per shape.
+Polyak update of the target critic. Each network (model, critic, actor, α) is a
+``train_state.TrainState`` whose update is one ``apply_gradients`` call. The public functions
+validate their inputs on the host and call jitted cores that compile once per shape.
 """
 
 from __future__ import annotations
@@ -18,11 +19,11 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import ml_collections
-import optax
 
 from jax_interp_drive import latent as latent_model
 from jax_interp_drive import sac, train_state
 from jax_interp_drive.config import merge_config
+from jax_interp_drive.train_state import AgentState, TrainState
 from jax_interp_drive.networks import Actor, TwinCritic, compute_dtype, num_stride_layers
 
 # The optional functions of the agent protocol (jax_interp_drive.algorithms) this agent has.
@@ -51,37 +52,10 @@ def default_config() -> ml_collections.ConfigDict:
     return config
 
 
-class AgentState(flax.struct.PyTreeNode):
-    """Everything the train step changes, plus static settings (part of the tree structure)."""
-
-    model_params: dict
-    actor_params: dict
-    critic_params: dict
-    target_critic_params: dict
-    log_alpha: jax.Array  # () float32
-    model_opt_state: Any
-    actor_opt_state: Any
-    critic_opt_state: Any
-    alpha_opt_state: Any
-    step: jax.Array  # () int32, number of train steps done
-    config: ml_collections.FrozenConfigDict = flax.struct.field(pytree_node=False)
-    observation_spec: tuple = flax.struct.field(pytree_node=False)  # ((name, (H, W, C)), ...)
-    action_dim: int = flax.struct.field(pytree_node=False)
-
-
 class FilterState(flax.struct.PyTreeNode):
     """Online filtering state: the last posterior latent sample (..., z1 + z2)."""
 
     latent: jax.Array
-
-
-def _optimizers(config) -> dict[str, optax.GradientTransformation]:
-    """Adam per trained part: actor, critic, α, and the latent model where the config has one."""
-    optimizers = {"actor": optax.adam(config.actor_lr), "critic": optax.adam(config.critic_lr),
-                  "alpha": optax.adam(config.alpha_lr)}
-    if "model_lr" in config:
-        optimizers["model"] = optax.adam(config.model_lr)
-    return optimizers
 
 
 def _sac_networks(config, action_dim: int) -> sac.Networks:
@@ -130,31 +104,25 @@ def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
     spec = {name: spec[name] for name in sorted(set(config.inputs) | set(config.reconstruct))}
 
     key_model, key_sac = jax.random.split(key)
-    model_params = latent_model.init_params(key_model, config, spec, action_dim)
-    return new_agent_state(key_sac, config, spec, action_dim, latent_model.latent_dim(config), model_params)
+    model = TrainState.create(latent_model.init_params(key_model, config, spec, action_dim), config.model_lr)
+    images = {name: (shape, jnp.uint8) for name, shape in spec.items()}
+    return new_sac_state(key_sac, config, images, action_dim, latent_model.latent_dim(config), model)
 
 
-def new_agent_state(key: jax.Array, config: ml_collections.ConfigDict, spec: Mapping[str, tuple],
-                    action_dim: int, input_dim: int, model_params: dict) -> AgentState:
-    """Fresh actor, twin critic (and its target copy), α and optimizer states for SAC on
-    ``input_dim``-vectors, beside ``model_params`` (``{}`` for an agent without a latent model)."""
+def new_sac_state(key: jax.Array, config: ml_collections.ConfigDict,
+                  observations: Mapping[str, tuple[tuple[int, ...], Any]], action_dim: int,
+                  input_dim: int, model: TrainState | None) -> AgentState:
+    """Fresh actor, twin critic (and its target copy) and α train states for SAC on
+    ``input_dim``-vectors, beside ``model`` (None for an agent without a latent model)."""
     key_actor, key_critic = jax.random.split(key)
     networks = _sac_networks(config, action_dim)
     inputs = jnp.zeros((1, input_dim))
-    actor_params = networks.actor.init(key_actor, inputs)
-    critic_params = networks.critic.init(key_critic, inputs, jnp.zeros((1, action_dim)))
-    log_alpha = jnp.asarray(config.init_log_alpha, jnp.float32)
-    optimizers = _optimizers(config)
-    return AgentState(
-        model_params=model_params, actor_params=actor_params, critic_params=critic_params,
-        target_critic_params=jax.tree.map(jnp.copy, critic_params), log_alpha=log_alpha,
-        model_opt_state=optimizers["model"].init(model_params) if "model" in optimizers else (),
-        actor_opt_state=optimizers["actor"].init(actor_params),
-        critic_opt_state=optimizers["critic"].init(critic_params),
-        alpha_opt_state=optimizers["alpha"].init(log_alpha),
-        step=jnp.zeros((), jnp.int32),
-        config=ml_collections.FrozenConfigDict(config),
-        observation_spec=tuple(spec.items()), action_dim=int(action_dim))
+    actor = TrainState.create(networks.actor.init(key_actor, inputs), config.actor_lr)
+    critic = TrainState.create(networks.critic.init(key_critic, inputs, jnp.zeros((1, action_dim))),
+                               config.critic_lr)
+    alpha = TrainState.create(jnp.asarray(config.init_log_alpha, jnp.float32), config.alpha_lr)
+    return AgentState.create(config, observations, action_dim, critic=critic, actor=actor, alpha=alpha,
+                             model=model)
 
 
 def sac_transition(latents: jax.Array, batch: Mapping[str, jax.Array], gamma: float,
@@ -195,16 +163,11 @@ def sac_transition(latents: jax.Array, batch: Mapping[str, jax.Array], gamma: fl
         weight=flat(1.0 - is_first[:, starts]))
 
 
-def _apply_updates(optimizer, grads, opt_state, params):
-    updates, opt_state = optimizer.update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state
-
-
 def _model_update(state: AgentState, batch: dict[str, jax.Array], key: jax.Array):
     """An Adam step of the latent model on the ELBO of the first ``model_batch`` windows.
 
-    Returns (model params, model optimizer state, metrics, posterior latents (M, L, z) under the
-    old params, model gradients' global norm)."""
+    Returns (the model's new train state, metrics, posterior latents (M, L, z) under the old
+    params)."""
     config = state.config
     model_batch = jax.tree.map(lambda x: x[: config.model_batch], batch)
 
@@ -212,17 +175,15 @@ def _model_update(state: AgentState, batch: dict[str, jax.Array], key: jax.Array
         loss, metrics, latents = latent_model.elbo_terms(params, config, model_batch, key)
         return loss, (metrics, latents)
 
-    (_, (metrics, latents)), model_grads = jax.value_and_grad(model_loss, has_aux=True)(state.model_params)
-    model_params, model_opt_state = _apply_updates(
-        _optimizers(config)["model"], model_grads, state.model_opt_state, state.model_params)
-    return model_params, model_opt_state, metrics, latents
+    (_, (metrics, latents)), model_grads = jax.value_and_grad(model_loss, has_aux=True)(state.model.params)
+    return state.model.apply_gradients(model_grads), metrics, latents
 
 
 def _model_train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) -> tuple[AgentState, dict]:
     """The latent model's part of the train step alone (model pre-training before SAC starts)."""
-    model_params, model_opt_state, metrics, _ = _model_update(state, batch, key)
+    model, metrics, _ = _model_update(state, batch, key)
     metrics["loss/finite"] = sac.finite_flag(metrics, ("model/loss",))
-    new_state = state.replace(model_params=model_params, model_opt_state=model_opt_state)
+    new_state = state.replace(model=model)
     return new_state, {name: value.astype(jnp.float32) for name, value in metrics.items()}
 
 
@@ -230,65 +191,51 @@ def sac_update(state: AgentState, transition: sac.Transition, key: jax.Array) ->
     """Critic, actor and α Adam steps on ``transition`` and the Polyak update of the target
     critic; ``state.step`` + 1. Shared by latent SAC and the state-based oracle (``sac_state``)."""
     config = state.config
-    optimizers = _optimizers(config)
     networks = _sac_networks(config, state.action_dim)
     key_critic, key_actor = jax.random.split(key)
+    log_alpha = state.alpha.params
     (_, critic_metrics), critic_grads = jax.value_and_grad(sac.critic_loss, has_aux=True)(
-        state.critic_params, state.target_critic_params, state.actor_params, state.log_alpha, networks,
+        state.critic.params, state.target["critic"], state.actor.params, log_alpha, networks,
         transition, key_critic)
-    critic_params, critic_opt_state = _apply_updates(
-        optimizers["critic"], critic_grads, state.critic_opt_state, state.critic_params)
+    critic = state.critic.apply_gradients(critic_grads)
 
     (_, (actor_metrics, log_prob)), actor_grads = jax.value_and_grad(sac.actor_loss, has_aux=True)(
-        state.actor_params, critic_params, state.log_alpha, networks, transition.latent, transition.weight,
+        state.actor.params, critic.params, log_alpha, networks, transition.latent, transition.weight,
         key_actor)
-    actor_params, actor_opt_state = _apply_updates(
-        optimizers["actor"], actor_grads, state.actor_opt_state, state.actor_params)
+    actor = state.actor.apply_gradients(actor_grads)
 
     (_, alpha_metrics), alpha_grad = jax.value_and_grad(sac.alpha_loss, has_aux=True)(
-        state.log_alpha, log_prob, _target_entropy(config, state.action_dim), transition.weight)
-    log_alpha, alpha_opt_state = _apply_updates(optimizers["alpha"], alpha_grad, state.alpha_opt_state,
-                                                state.log_alpha)
+        log_alpha, log_prob, _target_entropy(config, state.action_dim), transition.weight)
     metrics = {**critic_metrics, **actor_metrics, **alpha_metrics}
     metrics["batch/reward"] = sac.weighted_mean(transition.reward, transition.weight)
     metrics["batch/valid_fraction"] = jnp.mean(transition.weight)
     new_state = state.replace(
-        actor_params=actor_params, critic_params=critic_params,
-        target_critic_params=sac.polyak_update(state.target_critic_params, critic_params, config.tau),
-        log_alpha=log_alpha, actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,
-        alpha_opt_state=alpha_opt_state, step=state.step + 1)
+        critic=critic, actor=actor, alpha=state.alpha.apply_gradients(alpha_grad),
+        target={"critic": sac.polyak_update(state.target["critic"], critic.params, config.tau)},
+        step=state.step + 1)
     return new_state, metrics
 
 
 def _train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) -> tuple[AgentState, dict]:
     config = state.config
     key_model, key_rest, key_sac = jax.random.split(key, 3)
-    model_params, model_opt_state, metrics, latents = _model_update(state, batch, key_model)
+    model, metrics, latents = _model_update(state, batch, key_model)
     if config.batch_size > config.model_batch:  # posterior of the other windows, forward only
         rest = jax.tree.map(lambda x: x[config.model_batch:], batch)
-        features = latent_model.encode(state.model_params, config, rest)  # (B − M, T+1, F)
+        features = latent_model.encode(state.model.params, config, rest)  # (B − M, T+1, F)
         rest_latents, _ = latent_model.posterior(
-            state.model_params, config, features, rest["action"], rest["is_first"], key_rest)
+            state.model.params, config, features, rest["action"], rest["is_first"], key_rest)
         latents = jnp.concatenate([latents, rest_latents], axis=0)  # (B, T+1, z)
 
     transition = sac_transition(latents, batch, config.gamma, config.sac_transitions, config.n_step)
     new_state, sac_metrics = sac_update(state, transition, key_sac)
     metrics = {**metrics, **sac_metrics}
     metrics["loss/finite"] = sac.finite_flag(metrics, ("model/loss", *sac.SAC_LOSSES))
-    new_state = new_state.replace(model_params=model_params, model_opt_state=model_opt_state)
-    return new_state, {name: value.astype(jnp.float32) for name, value in metrics.items()}
+    return new_state.replace(model=model), {name: value.astype(jnp.float32) for name, value in metrics.items()}
 
 
 _train_step_jit = jax.jit(_train_step, donate_argnums=0)
 _model_train_step_jit = jax.jit(_model_train_step, donate_argnums=0)
-
-
-def validate_batch(state: AgentState, batch: Mapping[str, Any]) -> dict[str, Any]:
-    """Checks keys, shapes and dtypes (no device transfer); returns the entries train_step uses."""
-    config = state.config
-    images = {name: (shape, jnp.uint8) for name, shape in state.observation_spec}
-    return train_state.validate_batch(
-        batch, train_state.batch_spec(config.batch_size, config.seq_len, images, state.action_dim))
 
 
 def train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array) -> tuple[AgentState, dict]:
@@ -298,14 +245,14 @@ def train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array) -> t
     is_first / is_terminal bool (batch_size, seq_len); extra keys (e.g. is_truncated) are ignored.
     Returns the new state and f32 scalar metrics (``loss/finite`` is 0 when a loss is not finite).
     """
-    return _train_step_jit(state, validate_batch(state, batch), key)
+    return _train_step_jit(state, train_state.validate_batch(state, batch), key)
 
 
 def model_train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array) -> tuple[AgentState, dict]:
     """One jitted update of the latent model alone (``state`` donated); same batch as
     :func:`train_step`. Used to pre-train the model on random-phase data before SAC starts
     (``model_pretrain_steps``, SLAC's ``initial_learning_steps``)."""
-    return _model_train_step_jit(state, validate_batch(state, batch), key)
+    return _model_train_step_jit(state, train_state.validate_batch(state, batch), key)
 
 
 def initial_filter_state(state: AgentState, batch_shape: tuple[int, ...] = ()) -> FilterState:
@@ -315,15 +262,15 @@ def initial_filter_state(state: AgentState, batch_shape: tuple[int, ...] = ()) -
 
 def _act(state, filter_state, observation, prev_action, is_first, key, deterministic):
     key_filter, key_action = jax.random.split(key)
-    feature = latent_model.encode(state.model_params, state.config, observation)  # (..., F)
-    latent, _ = latent_model.filter_step(state.model_params, state.config, filter_state.latent,
+    feature = latent_model.encode(state.model.params, state.config, observation)  # (..., F)
+    latent, _ = latent_model.filter_step(state.model.params, state.config, filter_state.latent,
                                          prev_action, feature, is_first, key_filter)
     networks = _sac_networks(state.config, state.action_dim)
     if deterministic:
-        mean, _ = networks.actor.apply(state.actor_params, latent)
+        mean, _ = networks.actor.apply(state.actor.params, latent)
         action = jnp.tanh(mean)
     else:
-        action, _ = sac.sample_action(networks, state.actor_params, latent, key_action)
+        action, _ = sac.sample_action(networks, state.actor.params, latent, key_action)
     return action, FilterState(latent=latent)
 
 
@@ -343,7 +290,7 @@ def act(state: AgentState, filter_state: FilterState, observation: Mapping[str, 
     for name in state.config.inputs:
         if name not in observation:
             raise ValueError(f"observation is missing '{name}'")
-        expected = lead + dict(state.observation_spec)[name]
+        expected = lead + state.observations[name][0]
         if tuple(observation[name].shape) != expected or observation[name].dtype != jnp.uint8:
             raise ValueError(f"observation['{name}'] must be uint8 {expected}, got "
                              f"{observation[name].dtype} {tuple(observation[name].shape)}")
@@ -358,18 +305,18 @@ def act(state: AgentState, filter_state: FilterState, observation: Mapping[str, 
 @jax.jit
 def decode(state: AgentState, latent: jax.Array) -> dict[str, jax.Array]:
     """latent (..., z) -> {name: float32 image in [0, 1] (..., H, W, 3)} for config.reconstruct."""
-    images = latent_model.decode(state.model_params, state.config, latent)
+    images = latent_model.decode(state.model.params, state.config, latent)
     return {name: jnp.clip(image, 0.0, 1.0) for name, image in images.items()}
 
 
 @jax.jit
 def predict(state: AgentState, latent: jax.Array, actions: jax.Array, key: jax.Array) -> jax.Array:
     """Open-loop prior rollout: latent (..., z), actions (..., H, A) -> latents (..., H, z)."""
-    return latent_model.prior_rollout(state.model_params, state.config, latent, actions, key)
+    return latent_model.prior_rollout(state.model.params, state.config, latent, actions, key)
 
 
 @jax.jit
 def q_value(state: AgentState, filter_state: FilterState, action: jax.Array) -> jax.Array:
     """min_i Q_i(z, a) at the filter state's latent z (the one the last ``act`` acted on): (…,)."""
     networks = _sac_networks(state.config, state.action_dim)
-    return jnp.min(networks.critic.apply(state.critic_params, filter_state.latent, action), axis=0)
+    return jnp.min(networks.critic.apply(state.critic.params, filter_state.latent, action), axis=0)

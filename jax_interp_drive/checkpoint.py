@@ -65,7 +65,8 @@ class Checkpointer:
         if read_only and not self.directory.is_dir():
             raise CheckpointError(f"no checkpoint directory {self.directory}")
         options = ocp.CheckpointManagerOptions(
-            max_to_keep=max_to_keep,
+            max_to_keep=None if read_only else max_to_keep,     # read-only: orbax's own settings
+            save_interval_steps=0 if read_only else 1,
             enable_async_checkpointing=False,
             cleanup_tmp_directories=not read_only,
             create=not read_only,

@@ -3,7 +3,8 @@
 Not a method of the paper: it reads the simulator's ground truth (``env.observe_state``, see
 ``envs.urban.STATE_FIELDS``: speed, lateral offset, heading error, route points ahead, nearest
 vehicles, the next signal) instead of images, so the gap between it and the pixel learners is
-what perception costs. It reuses latent SAC's state, losses and update (``agent.sac_update``)
+what perception costs. It reuses latent SAC's networks, losses and update (``agent.sac_update``,
+on the shared ``train_state.AgentState`` without a model)
 with the state vector in place of the latent, and trains on the same replay windows: SAC on the
 last ``sac_transitions`` transitions of each window with ``n_step`` returns.
 """
@@ -18,8 +19,9 @@ import jax.numpy as jnp
 import ml_collections
 
 from jax_interp_drive import agent, sac, train_state
-from jax_interp_drive.agent import AgentState, FilterState
+from jax_interp_drive.agent import FilterState
 from jax_interp_drive.config import merge_config
+from jax_interp_drive.train_state import AgentState
 
 STATE = "state"
 CAPABILITIES = frozenset({"q_value"})   # no latent model: nothing to decode or predict
@@ -48,7 +50,8 @@ def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
     if STATE not in spec or len(spec[STATE]) != 1:
         raise ValueError(f"sac_state needs a '{STATE}' observation of shape (D,) (env.observe_state"
                          f"=True); observation_spec has {spec}")
-    return agent.new_agent_state(key, config, {STATE: spec[STATE]}, action_dim, spec[STATE][0], {})
+    return agent.new_sac_state(key, config, {STATE: (spec[STATE], jnp.float32)}, action_dim, spec[STATE][0],
+                               model=None)
 
 
 def _train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) -> tuple[AgentState, dict]:
@@ -66,25 +69,21 @@ _train_step_jit = jax.jit(_train_step, donate_argnums=0)
 def train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array) -> tuple[AgentState, dict]:
     """One jitted critic, actor and α update (``state`` donated) on windows of (B, L) steps:
     ``state`` float32 (B, L, D), ``action`` (B, L, A), ``reward``, ``is_first``, ``is_terminal``."""
-    config = state.config
-    spec = train_state.batch_spec(config.batch_size, config.seq_len,
-                                  {STATE: (dict(state.observation_spec)[STATE], jnp.float32)}, state.action_dim)
-    return _train_step_jit(state, train_state.validate_batch(batch, spec), key)
+    return _train_step_jit(state, train_state.validate_batch(state, batch), key)
 
 
 def initial_filter_state(state: AgentState, batch_shape: tuple[int, ...] = ()) -> FilterState:
     """The oracle keeps no memory: a (…, D) zero vector, unused by ``act``."""
-    return FilterState(latent=jnp.zeros(tuple(batch_shape) + tuple(dict(state.observation_spec)[STATE]),
-                                        jnp.float32))
+    return FilterState(latent=jnp.zeros(tuple(batch_shape) + state.observations[STATE][0], jnp.float32))
 
 
 def _act(state, observation, key, deterministic):
     latent = observation[STATE]
     networks = agent._sac_networks(state.config, state.action_dim)
     if deterministic:
-        mean, _ = networks.actor.apply(state.actor_params, latent)
+        mean, _ = networks.actor.apply(state.actor.params, latent)
         return jnp.tanh(mean), FilterState(latent=latent)
-    action, _ = sac.sample_action(networks, state.actor_params, latent, key)
+    action, _ = sac.sample_action(networks, state.actor.params, latent, key)
     return action, FilterState(latent=latent)
 
 
@@ -95,7 +94,7 @@ def act(state: AgentState, filter_state: FilterState, observation: Mapping[str, 
         is_first: Any, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
     """π(·|state) (tanh of the mean if deterministic); ``prev_action``/``is_first`` unused."""
     lead = filter_state.latent.shape[:-1]
-    expected = lead + tuple(dict(state.observation_spec)[STATE])
+    expected = lead + state.observations[STATE][0]
     if STATE not in observation or tuple(observation[STATE].shape) != expected:
         raise ValueError(f"observation['{STATE}'] must have shape {expected}, got "
                          f"{getattr(observation.get(STATE), 'shape', None)}")

@@ -75,8 +75,8 @@ def test_policy_snapshot_is_a_host_copy_without_optimizer_state():
     leaves = jax.tree_util.tree_leaves_with_path(snapshot)
     assert all(isinstance(leaf, np.ndarray) for _, leaf in leaves)
     assert all(leaf.shape == () for path, leaf in leaves if "opt_state" in jax.tree_util.keystr(path))
-    np.testing.assert_array_equal(jax.tree.leaves(snapshot.actor_params)[0],
-                                  np.asarray(jax.tree.leaves(state.actor_params)[0]))
+    np.testing.assert_array_equal(jax.tree.leaves(snapshot.actor.params)[0],
+                                  np.asarray(jax.tree.leaves(state.actor.params)[0]))
 
 
 def test_thread_backend_collects_exactly_and_trains(tmp_path):

@@ -56,14 +56,16 @@ def test_train_step_compiles_once_and_is_deterministic():
     assert agent._train_step_jit._cache_size() - before <= 1
     for name in metrics:
         assert float(metrics[name]) == float(metrics_a[-1][name]), name
-    jax.tree.map(np.testing.assert_array_equal, state_a.model_params, state_b.model_params)
+    jax.tree.map(np.testing.assert_array_equal, state_a.model.params, state_b.model.params)
     # Every parameter group moved; the target critic moved by Polyak averaging only.
     fresh = new_state()
-    for group in ("model_params", "actor_params", "critic_params", "target_critic_params"):
-        delta = jax.tree.map(lambda a, b: a - b, getattr(state_a, group), getattr(fresh, group))
+    groups = lambda s: {"model": s.model.params, "actor": s.actor.params, "critic": s.critic.params,
+                        "alpha": s.alpha.params, "target_critic": s.target["critic"]}
+    for group, (moved, initial) in {g: (groups(state_a)[g], groups(fresh)[g]) for g in groups(fresh)}.items():
+        delta = jax.tree.map(lambda a, b: a - b, moved, initial)
         assert float(optax.tree.norm(delta)) > 0.0, group
-    target_delta = optax.tree.norm(jax.tree.map(jnp.subtract, state_a.target_critic_params, fresh.critic_params))
-    online_delta = optax.tree.norm(jax.tree.map(jnp.subtract, state_a.critic_params, fresh.critic_params))
+    target_delta = optax.tree.norm(jax.tree.map(jnp.subtract, state_a.target["critic"], fresh.critic.params))
+    online_delta = optax.tree.norm(jax.tree.map(jnp.subtract, state_a.critic.params, fresh.critic.params))
     assert float(target_delta) < 0.1 * float(online_delta)
     del batch
 
@@ -88,13 +90,13 @@ def test_sac_losses_do_not_reach_the_model():
     def sac_losses(model_params):
         _, _, latents = latent.elbo_terms(model_params, state.config, batch, jax.random.PRNGKey(0))
         transition = agent.sac_transition(latents, batch, 0.99)
-        critic, _ = sac.critic_loss(state.critic_params, state.target_critic_params, state.actor_params,
-                                    state.log_alpha, networks, transition, jax.random.PRNGKey(1))
-        actor, _ = sac.actor_loss(state.actor_params, state.critic_params, state.log_alpha, networks,
+        critic, _ = sac.critic_loss(state.critic.params, state.target["critic"], state.actor.params,
+                                    state.alpha.params, networks, transition, jax.random.PRNGKey(1))
+        actor, _ = sac.actor_loss(state.actor.params, state.critic.params, state.alpha.params, networks,
                                   transition.latent, transition.weight, jax.random.PRNGKey(2))
         return critic + actor
 
-    grads = jax.jit(jax.grad(sac_losses))(state.model_params)
+    grads = jax.jit(jax.grad(sac_losses))(state.model.params)
     assert float(optax.tree.norm(grads)) == 0.0
 
 
@@ -203,14 +205,14 @@ def test_sac_transitions_and_n_step_must_fit_the_window():
 
 def test_model_train_step_changes_only_the_model_and_raises_the_elbo():
     state = new_state()
-    actor, critic = jax.tree.map(np.asarray, (state.actor_params, state.critic_params))  # donated
+    actor, critic = jax.tree.map(np.asarray, (state.actor.params, state.critic.params))  # donated
     batch = make_batch()
     elbos = []
     for step in range(15):
         state, metrics = agent.model_train_step(state, batch, jax.random.PRNGKey(step))
         elbos.append(float(metrics["model/elbo"]))
     assert int(state.step) == 0                       # SAC updates counted apart
-    jax.tree.map(np.testing.assert_array_equal, state.actor_params, actor)
-    jax.tree.map(np.testing.assert_array_equal, state.critic_params, critic)
+    jax.tree.map(np.testing.assert_array_equal, state.actor.params, actor)
+    jax.tree.map(np.testing.assert_array_equal, state.critic.params, critic)
     assert np.mean(elbos[-3:]) > np.mean(elbos[:3]), elbos
     assert not any(name.split("/")[0] in ("critic", "actor", "alpha", "batch") for name in metrics)

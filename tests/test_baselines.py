@@ -51,6 +51,16 @@ def host(tree):
 CASES = {"dqn": (dqn, DQN_TINY), "ddpg": (ddpg, TINY), "td3": (td3, TINY), "sac": (sac_rnn, TINY)}
 
 
+def groups(state):
+    """Every parameter group (the critic's encoder and heads, the actor, log α) and the targets."""
+    networks = dict(state.critic.params)
+    if state.actor is not None:
+        networks["actor"] = state.actor.params
+    if state.alpha is not None:
+        networks["log_alpha"] = state.alpha.params
+    return host((networks, state.target))
+
+
 @pytest.fixture(scope="module")
 def runs():
     """Per algorithm: parameter snapshots before and after each of 3 updates, metrics, compiles."""
@@ -58,11 +68,11 @@ def runs():
     for name, (module, config) in CASES.items():
         state = module.init(jax.random.key(0), config, SPEC, 2)
         sampler = discrete_sampler if module is dqn else None
-        snapshots, metrics = [host((state.params, state.target_params))], []
+        snapshots, metrics = [groups(state)], []
         compiled_before = jitted_update(module)._cache_size()
         for step in range(3):
             state, step_metrics = module.train_step(state, random_batch(step, sampler), jax.random.key(step))
-            snapshots.append(host((state.params, state.target_params)))
+            snapshots.append(groups(state))
             metrics.append(host(step_metrics))
         results[name] = {"state": state, "snapshots": snapshots, "metrics": metrics,
                          "compiles": jitted_update(module)._cache_size() - compiled_before}

@@ -27,7 +27,7 @@ def test_vmap_init_over_seeds_gives_distinct_independent_agents():
     keys = jax.random.split(jax.random.key(0), 3)
     states = jax.vmap(lambda k: jid.init(k, config, SPEC, 2))(keys)
     single = jid.init(keys[1], config, SPEC, 2)
-    batched, alone = jax.tree.leaves(states.model_params), jax.tree.leaves(single.model_params)
+    batched, alone = jax.tree.leaves(states.model.params), jax.tree.leaves(single.model.params)
     for leaf_batched, leaf_single in zip(batched, alone, strict=True):
         assert leaf_batched.shape == (3,) + leaf_single.shape
         np.testing.assert_allclose(leaf_batched[1], leaf_single, rtol=1e-5, atol=1e-6)
@@ -49,7 +49,7 @@ def test_elbo_inside_callers_jit_and_grad():
         updates, opt_state = optimizer.update(grads, opt_state)
         return optax.apply_updates(params, updates), opt_state, loss
 
-    params, key = state.model_params, jax.random.key(1)
+    params, key = state.model.params, jax.random.key(1)
     opt_state = optimizer.init(params)
     losses = []
     for _ in range(15):

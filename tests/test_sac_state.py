@@ -94,7 +94,7 @@ def test_train_step_compiles_once_is_deterministic_and_validates():
         results.append((state, metrics))
     assert sac_state._train_step_jit._cache_size() - before <= 1
     assert int(results[0][0].step) == 3 and float(results[0][1]["loss/finite"]) == 1.0
-    jax.tree.map(np.testing.assert_array_equal, results[0][0].actor_params, results[1][0].actor_params)
+    jax.tree.map(np.testing.assert_array_equal, results[0][0].actor.params, results[1][0].actor.params)
     bad = dict(batches[0], state=batches[0]["state"].astype(np.float64))
     with pytest.raises(ValueError, match=r"batch\['state'\] must be float32"):
         sac_state.train_step(results[0][0], bad, jax.random.key(0))

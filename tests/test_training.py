@@ -413,7 +413,8 @@ def test_plain_orbax_restores_the_runs_agent_with_its_names(finished_run):
         for part in leaf_name(path).split("/"):
             node = node[part]
         np.testing.assert_array_equal(node, np.asarray(leaf))
-    assert {"actor_params", "critic_params", "model_params"} <= set(named)
+    assert {"actor", "critic", "alpha", "model", "target", "step"} == set(named)
+    assert set(named["critic"]) == {"params", "opt_state"} and "kernel" in str(named["actor"]["params"])
 
 
 class _Payload:

@@ -24,12 +24,13 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
-import optax
 
+from jax_interp_drive import train_state
 from jax_interp_drive.baselines import recurrent
-from jax_interp_drive.baselines.recurrent import CAPABILITIES, FilterState, State, initial_filter_state
+from jax_interp_drive.baselines.recurrent import CAPABILITIES, FilterState, initial_filter_state
 from jax_interp_drive.networks import TwinCritic
 from jax_interp_drive.sac import finite_flag, polyak_update, weighted_mean
+from jax_interp_drive.train_state import AgentState, TrainState
 
 __all__ = ["default_config", "init", "train_step", "initial_filter_state", "act", "CAPABILITIES",
            "DeterministicActor"]
@@ -81,45 +82,47 @@ def _check_config(config: ml_collections.FrozenConfigDict) -> None:
 
 
 def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, int, int]],
-         action_dim: int) -> State:
+         action_dim: int) -> AgentState:
     """Fresh DDPG parameters (``config`` overrides :func:`default_config`)."""
     return init_with_defaults(key, default_config(), config, observation_spec, action_dim)
 
 
 def init_with_defaults(key: jax.Array, defaults: ml_collections.ConfigDict, config: Any,
-                       observation_spec: Mapping[str, tuple[int, int, int]], action_dim: int) -> State:
-    """Fresh parameters, targets equal to them, Adam states; ``config`` overrides ``defaults``."""
+                       observation_spec: Mapping[str, tuple[int, int, int]], action_dim: int) -> AgentState:
+    """Fresh critic (encoder and critic heads) and actor train states, targets equal to them;
+    ``config`` overrides ``defaults``."""
     config = recurrent.make_config(defaults, config)
     _check_config(config)
-    recurrent.check_observation_spec(config, observation_spec)
+    images = recurrent.input_images(config, observation_spec)
     critic, actor = _networks(config, action_dim)
     encoder_key, critic_key, actor_key = jax.random.split(key, 3)
     features = jnp.zeros((1, config.output_dim))
-    params = {"encoder": recurrent.init_encoder(encoder_key, config, action_dim),
-              "critic": critic.init(critic_key, features, jnp.zeros((1, action_dim))),
-              "actor": actor.init(actor_key, features)}
-    opt_state = {"critic": optax.adam(config.critic_lr).init({k: params[k] for k in ("encoder", "critic")}),
-                 "actor": optax.adam(config.actor_lr).init(params["actor"])}
-    return State(params, jax.tree.map(jnp.copy, params), opt_state, jnp.zeros((), jnp.int32), config, action_dim)
+    critic_params = {"encoder": recurrent.init_encoder(encoder_key, config, action_dim),
+                     "critic": critic.init(critic_key, features, jnp.zeros((1, action_dim)))}
+    return AgentState.create(config, images, action_dim, critic=TrainState.create(critic_params, config.critic_lr),
+                             actor=TrainState.create(actor.init(actor_key, features), config.actor_lr),
+                             targets=("critic", "actor"))
 
 
-def train_step(state: State, batch: Mapping[str, Any], key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
+def train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array
+               ) -> tuple[AgentState, dict[str, jax.Array]]:
     """One jitted critic update, and on every ``policy_delay``-th step an actor and target update
     (``state`` donated); the batch is validated on the host first."""
-    return _train_step_jit(state, recurrent.validate_batch(state, batch), key)
+    return _train_step_jit(state, train_state.validate_batch(state, batch), key)
 
 
-def _train_step(state: State, batch: Mapping[str, jax.Array], key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
-    config, params, targets = state.config, state.params, state.target_params
+def _train_step(state: AgentState, batch: Mapping[str, jax.Array], key: jax.Array
+                ) -> tuple[AgentState, dict[str, jax.Array]]:
+    config, targets = state.config, state.target
     critic, actor = _networks(config, state.action_dim)
     transition = recurrent.last_transition(batch, config.gamma)
 
-    next_features = recurrent.features_at(targets["encoder"], config, batch, 0)  # (B, H)
+    next_features = recurrent.features_at(targets["critic"]["encoder"], config, batch, 0)  # (B, H)
     next_action = actor.apply(targets["actor"], next_features)  # (B, A)
     smoothing = jnp.clip(config.target_noise * jax.random.normal(key, next_action.shape),
                          -config.target_noise_clip, config.target_noise_clip)
     next_action = jnp.clip(next_action + smoothing, -1.0, 1.0)
-    next_q = jnp.min(critic.apply(targets["critic"], next_features, next_action), axis=0)  # (B,)
+    next_q = jnp.min(critic.apply(targets["critic"]["critic"], next_features, next_action), axis=0)  # (B,)
     target = transition.reward + transition.discount * next_q  # (B,)
 
     def critic_loss(trained: dict) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
@@ -127,30 +130,25 @@ def _train_step(state: State, batch: Mapping[str, jax.Array], key: jax.Array) ->
         q = critic.apply(trained["critic"], features, transition.action)  # (num_critics, B)
         return recurrent.td_loss(q, target, transition.weight, config.td_loss), (features, q)
 
-    trained = {k: params[k] for k in ("encoder", "critic")}
-    (loss, (features, q)), grads = jax.value_and_grad(critic_loss, has_aux=True)(trained)
-    trained, critic_opt = recurrent.adam_step(trained, state.opt_state["critic"], grads, config.critic_lr)
+    (loss, (features, q)), grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic.params)
+    trained = state.critic.apply_gradients(grads)
     features = jax.lax.stop_gradient(features)
 
     def actor_loss(actor_params: dict) -> jax.Array:
-        q_policy = critic.apply(trained["critic"], features, actor.apply(actor_params, features))[0]  # (B,)
+        q_policy = critic.apply(trained.params["critic"], features, actor.apply(actor_params, features))[0]  # (B,)
         return -weighted_mean(q_policy, transition.weight)
 
-    policy_loss, actor_grads = jax.value_and_grad(actor_loss)(params["actor"])
-    new_actor, new_actor_opt = recurrent.adam_step(params["actor"], state.opt_state["actor"], actor_grads,
-                                                   config.actor_lr)
+    policy_loss, actor_grads = jax.value_and_grad(actor_loss)(state.actor.params)
     is_policy_step = (state.step + 1) % config.policy_delay == 0
-    actor_params, actor_opt = recurrent.select(is_policy_step, (new_actor, new_actor_opt),
-                                               (params["actor"], state.opt_state["actor"]))
-    new_params = {**trained, "actor": actor_params}
-    new_targets = recurrent.select(is_policy_step, polyak_update(targets, new_params, config.tau), targets)
+    new_actor = recurrent.select(is_policy_step, state.actor.apply_gradients(actor_grads), state.actor)
+    online = {"critic": trained.params, "actor": new_actor.params}
+    new_targets = recurrent.select(is_policy_step, polyak_update(targets, online, config.tau), targets)
     metrics = {"critic/loss": loss, "actor/loss": policy_loss,
                "critic/q": weighted_mean(jnp.mean(q, axis=0), transition.weight),
                "critic/target_q": weighted_mean(target, transition.weight),
                "actor/updated": is_policy_step.astype(jnp.float32)}
     metrics["loss/finite"] = finite_flag(metrics, ("critic/loss", "actor/loss"))
-    new_state = state.replace(params=new_params, target_params=new_targets,
-                              opt_state={"critic": critic_opt, "actor": actor_opt}, step=state.step + 1)
+    new_state = state.replace(critic=trained, actor=new_actor, target=new_targets, step=state.step + 1)
     return new_state, metrics
 
 
@@ -158,14 +156,14 @@ _train_step_jit = jax.jit(_train_step, donate_argnums=0)
 
 
 @partial(jax.jit, static_argnames="deterministic")
-def act(state: State, filter_state: FilterState, observation: Mapping[str, jax.Array], prev_action: jax.Array,
+def act(state: AgentState, filter_state: FilterState, observation: Mapping[str, jax.Array], prev_action: jax.Array,
         is_first: jax.Array, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
     """π(h_t) plus the exploration noise (none when ``deterministic``) -> action (..., A) in [−1, 1]."""
     config = state.config
-    features, carry = recurrent.filter_step(state.params["encoder"], config, filter_state.carry, observation,
-                                            prev_action, is_first)
+    features, carry = recurrent.filter_step(state.critic.params["encoder"], config, filter_state.carry,
+                                            observation, prev_action, is_first)
     _, actor = _networks(config, state.action_dim)
-    action = actor.apply(state.params["actor"], features)  # (..., A)
+    action = actor.apply(state.actor.params, features)  # (..., A)
     noise = jnp.where(jnp.asarray(is_first)[..., None], 0.0, filter_state.noise)  # (..., A)
     if not deterministic:
         noise = (1.0 - config.noise_damping) * noise + config.exploration_noise * jax.random.normal(key, noise.shape)

@@ -19,13 +19,14 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
-import optax
 
+from jax_interp_drive import train_state
 from jax_interp_drive.baselines import recurrent
-from jax_interp_drive.baselines.recurrent import FilterState, State, initial_filter_state
+from jax_interp_drive.baselines.recurrent import FilterState, initial_filter_state
 from jax_interp_drive.envs import DiscreteActions
 from jax_interp_drive.envs import default_config as env_default_config
 from jax_interp_drive.sac import finite_flag, polyak_update, weighted_mean
+from jax_interp_drive.train_state import AgentState, TrainState
 
 __all__ = ["default_config", "init", "train_step", "initial_filter_state", "act", "ACTIONS",
            "index_to_action", "action_to_index", "random_action", "CAPABILITIES"]
@@ -76,41 +77,42 @@ def action_to_index(action: np.ndarray, tolerance: float = 1e-4) -> np.ndarray:
 
 
 def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, int, int]],
-         action_dim: int) -> State:
-    """Fresh parameters (``config`` overrides :func:`default_config`), target equal to them."""
+         action_dim: int) -> AgentState:
+    """Fresh parameters (``config`` overrides :func:`default_config`), target equal to them: the
+    Q-network (encoder and Q head) is the state's critic; there is no actor or α."""
     if action_dim != ACTIONS.shape[1]:
         raise ValueError(f"DQN's discrete table is for action_dim {ACTIONS.shape[1]}, got {action_dim}")
     config = recurrent.make_config(default_config(), config)
     if not 0.0 <= config.epsilon <= 1.0:
         raise ValueError(f"config.epsilon must be in [0, 1], got {config.epsilon}")
-    recurrent.check_observation_spec(config, observation_spec)
+    images = recurrent.input_images(config, observation_spec)
     encoder_key, q_key = jax.random.split(key)
     params = {"encoder": recurrent.init_encoder(encoder_key, config, action_dim),
               "q": Q_HEAD.init(q_key, jnp.zeros((1, config.output_dim)))}
-    opt_state = {"q": optax.adam(config.lr).init(params)}
-    return State(params, jax.tree.map(jnp.copy, params), opt_state, jnp.zeros((), jnp.int32), config, action_dim)
+    return AgentState.create(config, images, action_dim, critic=TrainState.create(params, config.lr))
 
 
 _last_action = jax.jit(lambda action: action[:, -1])   # (B, T, A) -> (B, A) on the device
 
 
-def train_step(state: State, batch: Mapping[str, Any], key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
+def train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array
+               ) -> tuple[AgentState, dict[str, jax.Array]]:
     """Validates the batch and maps ``batch["action"][:, -1]`` to table indices on the host
     (ValueError on an action not in the table), then runs the jitted TD update."""
-    batch = recurrent.validate_batch(state, batch)
+    batch = train_state.validate_batch(state, batch)
     last_action = jax.device_get(_last_action(batch["action"]))   # (B, A), one explicit copy
     action_index = action_to_index(last_action, state.config.action_tolerance)  # (B,)
     return _update(state, batch, jax.device_put(action_index), key)
 
 
 @partial(jax.jit, donate_argnums=0)
-def _update(state: State, batch: Mapping[str, jax.Array], action_index: jax.Array,
-            key: jax.Array) -> tuple[State, dict[str, jax.Array]]:
+def _update(state: AgentState, batch: Mapping[str, jax.Array], action_index: jax.Array,
+            key: jax.Array) -> tuple[AgentState, dict[str, jax.Array]]:
     del key  # the update is deterministic
-    config = state.config
+    config, targets = state.config, state.target["critic"]
     last = recurrent.last_transition(batch, config.gamma)
-    next_features = recurrent.features_at(state.target_params["encoder"], config, batch, 0)  # (B, H)
-    next_q = jnp.max(Q_HEAD.apply(state.target_params["q"], next_features), axis=-1)  # (B,)
+    next_features = recurrent.features_at(targets["encoder"], config, batch, 0)  # (B, H)
+    next_q = jnp.max(Q_HEAD.apply(targets["q"], next_features), axis=-1)  # (B,)
     target = last.reward + last.discount * next_q  # (B,)
 
     def loss_fn(params: dict) -> tuple[jax.Array, jax.Array]:
@@ -119,23 +121,24 @@ def _update(state: State, batch: Mapping[str, jax.Array], action_index: jax.Arra
         q = jnp.take_along_axis(q_all, action_index[:, None], axis=-1)[:, 0]  # (B,)
         return recurrent.td_loss(q, target, last.weight, config.td_loss), q
 
-    (loss, q), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    params, opt_state = recurrent.adam_step(state.params, state.opt_state["q"], grads, config.lr)
-    new_state = state.replace(params=params, target_params=polyak_update(state.target_params, params, config.tau),
-                              opt_state={"q": opt_state}, step=state.step + 1)
+    (loss, q), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.critic.params)
+    critic = state.critic.apply_gradients(grads)
+    new_state = state.replace(critic=critic, target={"critic": polyak_update(targets, critic.params, config.tau)},
+                              step=state.step + 1)
     metrics = {"critic/loss": loss, "critic/q": weighted_mean(q, last.weight),
                "critic/target_q": weighted_mean(target, last.weight)}
     return new_state, {**metrics, "loss/finite": finite_flag(metrics, ("critic/loss",))}
 
 
 @partial(jax.jit, static_argnames="deterministic")
-def act(state: State, filter_state: FilterState, observation: Mapping[str, jax.Array], prev_action: jax.Array,
+def act(state: AgentState, filter_state: FilterState, observation: Mapping[str, jax.Array], prev_action: jax.Array,
         is_first: jax.Array, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
     """ε-greedy (greedy when ``deterministic``) index -> its continuous action (..., 2) in [−1, 1]."""
     config = state.config
-    features, carry = recurrent.filter_step(state.params["encoder"], config, filter_state.carry, observation,
+    params = state.critic.params
+    features, carry = recurrent.filter_step(params["encoder"], config, filter_state.carry, observation,
                                             prev_action, is_first)
-    index = jnp.argmax(Q_HEAD.apply(state.params["q"], features), axis=-1)  # (...)
+    index = jnp.argmax(Q_HEAD.apply(params["q"], features), axis=-1)  # (...)
     if not deterministic:
         explore_key, index_key = jax.random.split(key)
         random_index = jax.random.randint(index_key, index.shape, 0, NUM_ACTIONS)

@@ -4,7 +4,9 @@ Every baseline has one recurrent encoder — a per-sensor ``Encoder64`` for each
 summed, concatenated with the previous action, then an LSTM (40) and a Dense (100, relu) — and
 small heads on its output. The encoder is trained by the TD loss of the critic (Q-network); actor
 heads read its features through ``stop_gradient`` (as in SAC-AE / DrQ-v2 and as the latent SAC
-agent reads its latent). Target networks are Polyak copies of the encoder and the heads.
+agent reads its latent). Target networks are Polyak copies of the encoder and the heads. The state
+is the shared ``train_state.AgentState``: the encoder lives in the critic's train state
+(``critic.params["encoder"]``), trained with its heads by one optimizer.
 
 Training follows the step convention of CONTRIBUTING.md: the encoder runs over a window
 (B, T+1) with ``jax.lax.scan`` (``nn.scan``), from a zero carry that is reset where ``is_first``;
@@ -25,10 +27,10 @@ import ml_collections
 import optax
 from flax import struct
 
-from jax_interp_drive import train_state
 from jax_interp_drive.config import merge_config
 from jax_interp_drive.networks import Encoder64, check_conv_backend, compute_dtype
 from jax_interp_drive.sac import weighted_mean
+from jax_interp_drive.train_state import AgentState
 
 CAPABILITIES: frozenset[str] = frozenset()  # acting and training only: no decoder, no model
 TD_LOSSES = ("huber", "squared")
@@ -73,15 +75,17 @@ def make_config(defaults: ml_collections.ConfigDict, overrides: Any) -> ml_colle
     return ml_collections.FrozenConfigDict(config)
 
 
-def check_observation_spec(config: ml_collections.FrozenConfigDict,
-                           observation_spec: Mapping[str, tuple[int, int, int]]) -> None:
-    """Raises ValueError when an input sensor is missing or not an (S, S, 3) image, S = image_size."""
+def input_images(config: ml_collections.FrozenConfigDict,
+                 observation_spec: Mapping[str, tuple[int, int, int]]) -> dict[str, tuple[tuple[int, ...], Any]]:
+    """name -> ((S, S, 3), uint8) of the input sensors, S = image_size; ValueError when one is
+    missing from ``observation_spec`` or has another shape."""
     expected = (config.image_size, config.image_size, 3)
     for name in config.inputs:
         if name not in observation_spec:
             raise ValueError(f"input '{name}' is not in the observation spec (has: {sorted(observation_spec)})")
         if tuple(observation_spec[name]) != expected:
             raise ValueError(f"observation '{name}' has shape {tuple(observation_spec[name])}, expected {expected}")
+    return {name: (expected, jnp.uint8) for name in config.inputs}
 
 
 class _ResettingLSTM(nn.Module):
@@ -141,17 +145,6 @@ def init_encoder(key: jax.Array, config: ml_collections.FrozenConfigDict, action
                                      jnp.zeros((1, 1, action_dim)), jnp.zeros((1, 1), bool))
 
 
-class State(struct.PyTreeNode):
-    """A baseline's training state: online and target parameters, optimiser states, step count."""
-
-    params: dict  # {"encoder": ..., head name: ..., ...}
-    target_params: dict  # Polyak copies of the networks that have targets
-    opt_state: dict  # optimiser name -> optax state
-    step: jax.Array  # int32 scalar: train steps done
-    config: ml_collections.FrozenConfigDict = struct.field(pytree_node=False)
-    action_dim: int = struct.field(pytree_node=False)
-
-
 class FilterState(struct.PyTreeNode):
     """What acting carries between steps: the LSTM carry and the exploration-noise state."""
 
@@ -159,7 +152,7 @@ class FilterState(struct.PyTreeNode):
     noise: jax.Array  # (A,) DDPG's OU / TD3's Gaussian noise; stays zero for DQN and SAC
 
 
-def initial_filter_state(state: State, batch_shape: tuple[int, ...] = ()) -> FilterState:
+def initial_filter_state(state: AgentState, batch_shape: tuple[int, ...] = ()) -> FilterState:
     """Zero LSTM carry and zero noise of shape batch_shape + (…,) (``act`` also resets both where
     ``is_first``)."""
     batch_shape = tuple(batch_shape)
@@ -173,15 +166,6 @@ class Transition(NamedTuple):
     reward: jax.Array  # (B,)
     discount: jax.Array  # (B,) gamma · (1 − is_terminal[T])
     weight: jax.Array  # (B,) 0 where is_first[T]
-
-
-def validate_batch(state: State, batch: Mapping[str, Any]) -> dict[str, Any]:
-    """Checks keys, shapes and dtypes on the host (no device transfer) against the config's
-    (batch_size, seq_len) windows of its input images; returns the entries the update reads."""
-    config, size = state.config, state.config.image_size
-    images = {name: ((size, size, 3), jnp.uint8) for name in config.inputs}
-    return train_state.validate_batch(
-        batch, train_state.batch_spec(config.batch_size, config.seq_len, images, state.action_dim))
 
 
 def last_transition(batch: Mapping[str, jax.Array], gamma: float) -> Transition:
@@ -239,12 +223,6 @@ def td_loss(prediction: jax.Array, target: jax.Array, weight: jax.Array, kind: s
     per_item = optax.huber_loss(error) if kind == "huber" else 0.5 * error ** 2
     per_item = per_item.reshape((-1,) + target.shape)
     return sum(weighted_mean(loss_i, weight) for loss_i in per_item)
-
-
-def adam_step(params: Any, opt_state: Any, grads: Any, learning_rate: float) -> tuple[Any, Any]:
-    """One Adam update (the optimiser is rebuilt from its static learning rate)."""
-    updates, opt_state = optax.adam(learning_rate).update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state
 
 
 def select(condition: jax.Array, on_true: Any, on_false: Any) -> Any:

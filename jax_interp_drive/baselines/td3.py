@@ -15,7 +15,8 @@ import ml_collections
 
 from jax_interp_drive.baselines import ddpg
 from jax_interp_drive.baselines.ddpg import act, train_step
-from jax_interp_drive.baselines.recurrent import CAPABILITIES, State, initial_filter_state
+from jax_interp_drive.baselines.recurrent import CAPABILITIES, initial_filter_state
+from jax_interp_drive.train_state import AgentState
 
 __all__ = ["default_config", "init", "train_step", "initial_filter_state", "act", "CAPABILITIES"]
 
@@ -29,6 +30,6 @@ def default_config() -> ml_collections.ConfigDict:
 
 
 def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, int, int]],
-         action_dim: int) -> State:
+         action_dim: int) -> AgentState:
     """Fresh TD3 parameters (``config`` overrides :func:`default_config`)."""
     return ddpg.init_with_defaults(key, default_config(), config, observation_spec, action_dim)
