@@ -120,8 +120,8 @@ def _kill_and_stop(trainer, events):
 
 def test_process_backend_restarts_dead_and_hung_actors_without_losing_steps(tmp_path):
     # Long enough that actor 0 alone cannot finish the run before actor 1's hang is detected
-    # (after step 30 it must send 70 steps, > 10 s at the ~6 steps/s seen, timeout 4 s).
-    total = 100
+    # (after step 30 it must send 170 steps: > 8 s even at 20 steps/s on an idle machine, timeout 4 s).
+    total = 200
     trainer = training.Trainer(actor_config(tmp_path, "process", total_steps=total,
                                             actor_timeout_s=4.0))
     events = {}
