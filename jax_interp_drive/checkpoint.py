@@ -36,6 +36,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from jax_interp_drive.config import flatten_named
+
 FORMAT_VERSION = 2   # 1: agent leaves keyed by index and the environment pickled (refused)
 _ITEMS = ("agent", "host", "manifest")
 _JSON_SCALARS = (bool, int, float, str, type(None))
@@ -214,7 +216,7 @@ class Checkpointer:
                 restored = self._manager.restore(step, args=ocp.args.Composite(**restore_args))
         except Exception as error:
             raise CorruptCheckpointError(f"{where} is corrupt or truncated: {_first_line(error)}") from error
-        agent_arrays = _flatten_named(restored.get("agent") or {})
+        agent_arrays = flatten_named(restored.get("agent") or {})  # inverse of _insert
         host_arrays = restored.get("host") or {}
         agent_leaves = []
         for entry, (_, template_leaf) in zip(manifest["agent"], template_leaves, strict=True):
@@ -261,17 +263,6 @@ def _insert(tree: dict, name: str, array: np.ndarray) -> None:
     if last in node:
         raise ValueError(f"two agent leaves are named {name}")
     node[last] = array
-
-
-def _flatten_named(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """The leaves of a nested dict by ``/``-joined name (the inverse of :func:`_insert`)."""
-    out = {}
-    for key, value in tree.items():
-        if isinstance(value, Mapping):
-            out.update(_flatten_named(value, f"{prefix}{key}/"))
-        else:
-            out[prefix + key] = value
-    return out
 
 
 def _array_entry(array: np.ndarray) -> dict[str, Any]:

@@ -79,3 +79,14 @@ def lists_to_tuples(value):
     if isinstance(value, list):
         return tuple(lists_to_tuples(v) for v in value)
     return value
+
+
+def flatten_named(tree: Mapping[str, Any], sep: str = "/", prefix: str = "") -> dict[str, Any]:
+    """The leaves of a nested mapping by ``sep``-joined key path: ``{"a": {"b": 1}}`` -> ``{"a/b": 1}``."""
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            out.update(flatten_named(value, sep, f"{prefix}{key}{sep}"))
+        else:
+            out[prefix + key] = value
+    return out

@@ -43,7 +43,8 @@ import numpy as np
 
 from jax_interp_drive import acting, actors, algorithms, envs, evaluation, sharding
 from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
-from jax_interp_drive.config import CONFIG_FILE, load_config, lists_to_tuples, merge_config, save_config
+from jax_interp_drive.config import (CONFIG_FILE, flatten_named, load_config, lists_to_tuples, merge_config,
+                                     save_config)
 from jax_interp_drive.logger import MetricsLogger, Progress, make_run_dir
 from jax_interp_drive.replay import SIDE_FIELDS, ActorReplay, SequenceReplay
 
@@ -101,18 +102,8 @@ def config_changes(saved: ml_collections.ConfigDict, config: ml_collections.Conf
                    ) -> dict[str, tuple]:
     """`{dotted field: (saved value, new value)}` for every leaf both have that differs (a field
     added to the code since the run was saved keeps its default's behaviour)."""
-    old, new = (_flatten(json.loads(c.to_json_best_effort(sort_keys=True))) for c in (saved, config))
+    old, new = (flatten_named(json.loads(c.to_json_best_effort(sort_keys=True)), ".") for c in (saved, config))
     return {k: (old[k], new[k]) for k in sorted(old.keys() & new.keys()) if old[k] != new[k]}
-
-
-def _flatten(tree: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in tree.items():
-        if isinstance(value, dict):
-            out.update(_flatten(value, f"{prefix}{key}."))
-        else:
-            out[prefix + key] = value
-    return out
 
 
 def _resumable(field: str) -> bool:
