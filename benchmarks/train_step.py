@@ -8,7 +8,8 @@ the XLA-backend fp32 step (XLA does not count the FLOPs inside oneDNN's custom c
 computes the same function), so GFLOP/s = those FLOPs / the run's median s/step; utilisation = that
 over this machine's dense fp32 4096² matmul GFLOP/s, measured in the same run right before the
 config; ``bf16_speedup`` = fp32 s/step / bf16 s/step of the same backend; ``onednn_speedup`` = XLA
-fp32 s/step / the oneDNN run's s/step.
+fp32 s/step / the oneDNN run's s/step. A row whose convolutions fell back to XLA (bf16 on a CPU
+without AVX-512 BF16 / AMX) shows its backend as ``onednn>xla`` (``runs_on`` in the JSON).
 
     python benchmarks/train_step.py [--quick] [--configs paper,cpu] [--backends xla,onednn] [--steps N] [--json PATH]
 """
@@ -25,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_interp_drive import agent, train_state
+from jax_interp_drive import agent, networks, train_state
 from jax_interp_drive.networks import CONV_BACKENDS
 from jax_interp_drive.ops import onednn
 
@@ -94,7 +95,8 @@ def bench_step(overrides: dict, backend: str, dtype: str, steps: int) -> dict:
         state, metrics = compiled(state, batch, jax.random.PRNGKey(step))
         jax.block_until_ready(metrics)
         times.append(time.perf_counter() - start)
-    return dict(conv_backend=backend, compute_dtype=dtype, seconds_per_step=statistics.median(times),
+    return dict(conv_backend=backend, compute_dtype=dtype, runs_on=networks.resolve_conv_backend(backend, dtype),
+                seconds_per_step=statistics.median(times),
                 seconds_all=times, compile_seconds=compile_seconds, xla_counted_flops=flops,
                 loss_finite=float(metrics["loss/finite"]))
 
@@ -145,7 +147,8 @@ def main() -> None:
         print(header)
         for run in result["runs"].values():
             bf16 = run["compute_dtype"] == "bfloat16"
-            print(f"{name:<6} {run['conv_backend']:<7} {run['compute_dtype']:<9} {run['seconds_per_step']:8.3f} "
+            shown = run["conv_backend"] if run["runs_on"] == run["conv_backend"] else f"{run['conv_backend']}>{run['runs_on']}"
+            print(f"{name:<6} {shown:<7} {run['compute_dtype']:<9} {run['seconds_per_step']:8.3f} "
                   f"{run['compile_seconds']:9.1f} {result['flops'] / 1e9:7.1f} {run['gflops_per_second']:8.1f} "
                   f"{result['matmul_gflops_per_second']:15.1f} {run['utilisation']:5.2f} "
                   f"{run['bf16_speedup'] if bf16 else float('nan'):6.2f} {run['onednn_speedup']:11.2f}", flush=True)

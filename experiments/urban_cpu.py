@@ -39,6 +39,11 @@ def get_config() -> ml_collections.ConfigDict:
     config.latent_sac.model_pretrain_steps = 500
     config.latent_sac.measurements = ("speed",)
     config.latent_sac.measurement_std = 0.02
+    # XLA's convolutions: at 32x32 the oneDNN kernels gain nothing end to end (benchmarks/README.md:
+    # 4.53 env steps/s on xla/fp32 vs 4.05 on onednn/fp32 in one quiet window), and the learning
+    # runs of docs/learning.md ran on XLA. urban.py keeps "auto" (oneDNN where it loads).
+    for name in ("latent_sac", "dqn", "ddpg", "td3", "sac"):
+        config[name].conv_backend = "xla"
     config.replay.capacity = 20_000
     config.train.total_steps = 4000
     config.train.random_steps = 1000

@@ -38,6 +38,7 @@ import ml_collections
 import numpy as np
 
 from jax_interp_drive import acting, algorithms, envs
+from jax_interp_drive.networks import CONV_BACKENDS, FORCE_CONV_BACKEND_ENV
 
 BACKENDS = ("inline", "thread", "process", "ray")
 POLL_S = 0.05                      # how often waiting threads look at their stop flags
@@ -57,6 +58,9 @@ def default_config() -> ml_collections.ConfigDict:
         "max_restarts": 100,          # per run; beyond it the run stops with RuntimeError
         "actor_platform": "cpu",      # JAX_PLATFORMS of process / Ray actors ("" inherits)
         "actor_xla_flags": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+        # conv backend of process / Ray actors' act calls ("" inherits the agent's): one frame per
+        # call, where XLA is faster than oneDNN and stays on one thread (oneDNN would use every core)
+        "actor_conv_backend": "xla",
         "ray_address": "",            # "": start a local Ray instance; else e.g. "auto", "ray://h:10001"
         "ray_chunk_steps": 4,         # steps per Ray call
         "ray_actor_cpus": 1.0,
@@ -73,6 +77,9 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     for name in ("actor_timeout_s", "startup_timeout_s"):
         if config[name] <= 0:
             raise ValueError(f"train.actors.{name} must be > 0, got {config[name]}")
+    if config.actor_conv_backend and config.actor_conv_backend not in CONV_BACKENDS:
+        raise ValueError(f"train.actors.actor_conv_backend must be '' or one of {CONV_BACKENDS}, "
+                         f"got '{config.actor_conv_backend}'")
 
 
 def policy_snapshot(state: Any) -> Any:
@@ -386,8 +393,7 @@ class ProcessActors(ActorPool):
     def _launch(self, index):
         step_reader, step_writer = self.context.Pipe(duplex=False)
         policy_reader, policy_writer = self.context.Pipe(duplex=False)
-        environment = {"JAX_PLATFORMS": self.actors_config.actor_platform,
-                       "XLA_FLAGS": self.actors_config.actor_xla_flags}
+        environment = _actor_environment(self.actors_config)
         process = self.context.Process(
             target=_process_main, args=(*self._actor_args(index), step_writer, policy_reader),
             name=f"env-actor-{index}", daemon=True)
@@ -509,8 +515,7 @@ class RayActors(ActorPool):
         self.receiver.start()
 
     def _launch(self, index):
-        environment = {"JAX_PLATFORMS": self.actors_config.actor_platform,
-                       "XLA_FLAGS": self.actors_config.actor_xla_flags}
+        environment = _actor_environment(self.actors_config)
         handle = self.remote_class.options(
             num_cpus=self.actors_config.ray_actor_cpus, max_restarts=0,
             runtime_env={"env_vars": {k: v for k, v in environment.items() if v}},
@@ -603,6 +608,12 @@ def make_pool(config: ml_collections.ConfigDict, actors_config: ml_collections.C
 
 def _pickled(value: Any) -> bytes:
     return pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def _actor_environment(actors_config: ml_collections.ConfigDict) -> dict[str, str]:
+    """The environment variables of a process / Ray actor (empty ones inherit the learner's)."""
+    return {"JAX_PLATFORMS": actors_config.actor_platform, "XLA_FLAGS": actors_config.actor_xla_flags,
+            FORCE_CONV_BACKEND_ENV: actors_config.actor_conv_backend}
 
 
 class _environment:

@@ -43,7 +43,7 @@ def default_config() -> ml_collections.ConfigDict:
         measurements=(),
         measurement_std=0.1,
         compute_dtype="float32",
-        conv_backend="xla",  # "xla" | "onednn" (opt-in; falls back to "xla" without oneDNN)
+        conv_backend="auto",  # "auto" (oneDNN where it loads, else XLA) | "xla" | "onednn"
     ))
 
 

@@ -14,8 +14,10 @@ zero-padded to 4 channels (:func:`encoder_conv`).
 Convolution backend (``conv_backend``, same parameters and function either way): ``"xla"`` is the
 lowering above; ``"onednn"`` runs the stride-2 encoder convs and the decoders' sub-pixel convs
 (forward, backward-data, backward-weights) as oneDNN kernels through XLA FFI
-(:mod:`jax_interp_drive.ops.onednn`), bf16 on AMX. Where that extension cannot be built or loaded,
-``"onednn"`` falls back to ``"xla"`` with a warning that says why (:func:`resolve_conv_backend`).
+(:mod:`jax_interp_drive.ops.onednn`), bf16 on AVX-512 BF16 / AMX. ``"auto"`` (the default) is
+``"onednn"`` where that extension loads and runs the compute dtype, ``"xla"`` otherwise, silently;
+``"onednn"`` falls back to ``"xla"`` there with a warning that says why (:func:`resolve_conv_backend`).
+A checkpoint trained on one backend resumes on the other.
 
 Image sizes: ``Encoder64``/``Decoder64`` work for ``image_size = 4 · 2**k`` with ``1 <= k <= 4``
 (8, 16, 32, 64). At 64 they are the paper's networks; smaller sizes use the first ``k`` stride-2
@@ -25,6 +27,7 @@ encoder layers and the last ``k`` stride-2 decoder layers of the paper's stacks.
 from __future__ import annotations
 
 import functools
+import os
 import warnings
 from typing import Any
 
@@ -41,7 +44,8 @@ ENCODER_LAYERS = ((5, 32), (3, 64), (3, 128), (3, 256))
 DECODER_LAYERS = ((3, 128), (3, 64), (3, 32), (5, 3))
 BASE_SIZE = 4  # spatial size of the 4×4 VALID layer at the bottom of both stacks
 MIN_CONV_CHANNELS = 4  # XLA encoder convs on fewer input channels are zero-padded up to this
-CONV_BACKENDS = ("xla", "onednn")
+CONV_BACKENDS = ("auto", "xla", "onednn")
+FORCE_CONV_BACKEND_ENV = "JID_CONV_BACKEND"  # where set, the backend of every conv in the process
 
 _f32_dot = functools.partial(jax.lax.dot_general, preferred_element_type=jnp.float32)
 _f32_conv = functools.partial(jax.lax.conv_general_dilated, preferred_element_type=jnp.float32)
@@ -63,13 +67,24 @@ def check_conv_backend(name: str) -> str:
 
 
 @functools.cache
-def resolve_conv_backend(name: str) -> str:
-    """The backend that runs for config value ``name``: ``"onednn"`` becomes ``"xla"`` (with one
-    warning giving the reason) where the oneDNN extension is unavailable."""
-    if check_conv_backend(name) == "onednn" and not onednn.available():
-        warnings.warn(f"conv_backend='onednn' falls back to 'xla': {onednn.status()}", RuntimeWarning, stacklevel=2)
+def resolve_conv_backend(name: str, dtype: Any = jnp.float32) -> str:
+    """The backend that runs convs of compute ``dtype`` for config value ``name`` ("xla" | "onednn"):
+    ``"auto"`` is ``"onednn"`` where the oneDNN extension loads and runs ``dtype`` (bfloat16 needs
+    AVX-512 BF16 or AMX), else ``"xla"``; ``"onednn"`` becomes ``"xla"`` there with one warning
+    giving the reason. ``$JID_CONV_BACKEND``, where set, replaces ``name`` for the whole process
+    (same parameters either way)."""
+    forced = os.environ.get(FORCE_CONV_BACKEND_ENV)
+    if forced:                   # e.g. set for process actors: their act calls run single-threaded XLA
+        name = forced
+    if check_conv_backend(name) == "xla":
         return "xla"
-    return name
+    if onednn.supports(dtype):
+        return "onednn"
+    if name == "onednn":
+        reason = onednn.status() if not onednn.available() else onednn.bfloat16_status()
+        warnings.warn(f"conv_backend='onednn' falls back to 'xla' for {jnp.dtype(dtype).name}: {reason}",
+                      RuntimeWarning, stacklevel=2)
+    return "xla"
 
 
 def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
@@ -90,14 +105,14 @@ def _dense(features: int, dtype: Any, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, dtype=dtype, dot_general=_f32_dot, name=name)
 
 
-def encoder_conv(x: jax.Array, kernel: jax.Array, dtype: Any, backend: str = "xla") -> jax.Array:
+def encoder_conv(x: jax.Array, kernel: jax.Array, dtype: Any, backend: str = "auto") -> jax.Array:
     """SAME stride-2 convolution (N, H, W, C_in) x (k, k, C_in, C_out) -> (N, H/2, W/2, C_out) float32.
 
     On XLA, fewer than ``MIN_CONV_CHANNELS`` input channels (the RGB images) are zero-padded up to
     it, in the input and the kernel: the same result (and gradient), but XLA:CPU's convolution runs
     about twice as fast on 4 input channels as on 3 (``benchmarks/profile_train_step.py``, enc1 rows).
     """
-    if resolve_conv_backend(backend) == "onednn":
+    if resolve_conv_backend(backend, dtype) == "onednn":
         padding = tuple(same_padding(x.shape[axis], kernel.shape[axis - 1], 2) for axis in (1, 2))
         return onednn.conv2d(x, kernel, (2, 2), padding, dtype)
     missing = MIN_CONV_CHANNELS - x.shape[-1]
@@ -114,7 +129,7 @@ class StrideConv(nn.Module):
     features: int
     kernel_size: int
     dtype: Any = jnp.float32
-    conv_backend: str = "xla"
+    conv_backend: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:  # (N, H, W, C_in) -> (N, H/2, W/2, features)
@@ -148,7 +163,7 @@ class Encoder64(nn.Module):
     image_size: int = 64
     feature_dim: int = 256
     dtype: Any = jnp.float32
-    conv_backend: str = "xla"  # "xla" | "onednn"
+    conv_backend: str = "auto"  # "auto" | "xla" | "onednn"
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
@@ -199,11 +214,11 @@ def depth_to_space(x: jax.Array, stride: int = 2) -> jax.Array:
     return x.reshape(n, h * stride, w * stride, c_out)
 
 
-def conv_transpose_2x(x: jax.Array, kernel: jax.Array, dtype: Any, backend: str = "xla") -> jax.Array:
+def conv_transpose_2x(x: jax.Array, kernel: jax.Array, dtype: Any, backend: str = "auto") -> jax.Array:
     """SAME stride-2 conv-transpose (N, H, W, C_in) x (k, k, C_in, C_out) -> (N, 2H, 2W, C_out) float32,
     as one ordinary convolution with the :func:`subpixel_kernel` followed by depth-to-space."""
     combined, (low, high) = subpixel_kernel(kernel)
-    if resolve_conv_backend(backend) == "onednn":
+    if resolve_conv_backend(backend, dtype) == "onednn":
         return depth_to_space(onednn.conv2d(x, combined, (1, 1), ((low, high), (low, high)), dtype))
     y = _f32_conv(x.astype(dtype), combined.astype(dtype), window_strides=(1, 1),
                   padding=((low, high), (low, high)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
@@ -217,7 +232,7 @@ class SubPixelConvTranspose(nn.Module):
     features: int
     kernel_size: int
     dtype: Any = jnp.float32
-    conv_backend: str = "xla"
+    conv_backend: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:  # (N, H, W, C_in) -> (N, 2H, 2W, features)
@@ -251,7 +266,7 @@ class Decoder64(nn.Module):
     image_size: int = 64
     channels: int = 3
     dtype: Any = jnp.float32
-    conv_backend: str = "xla"  # "xla" | "onednn"
+    conv_backend: str = "auto"  # "auto" | "xla" | "onednn"
 
     @nn.compact
     def __call__(self, latent: jax.Array) -> jax.Array:

@@ -54,7 +54,10 @@ TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_e
 # environment (restored mid-episode), agent, replay, seed and action repeat shape the saved state.
 RESUMABLE = ("train.total_steps", "train.log_every", "train.checkpoint_every", "train.log_dir",
              "train.name", "train.transfer_guard", "train.random_steps", "train.learning_starts",
-             "train.train_every", "train.actors", "train.sharding", "eval")
+             "train.train_every", "train.actors", "train.sharding", "eval",
+             # the convolution backend: same parameters and function on either
+             *(f"{name}.conv_backend" for name, algo in algorithms.ALGORITHMS.items()
+               if "conv_backend" in algo.default_config()))
 NOT_RESUMABLE = ("train.actors.num_actors", "train.sharding.num_processes",
                  "train.sharding.process_id")          # one replay shard per actor / per host
 POSITIVE_INTS = ("train.total_steps", "train.action_repeat", "train.train_every", "train.log_every",

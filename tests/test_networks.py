@@ -22,7 +22,7 @@ def test_subpixel_matches_conv_transpose(kernel, height):
     x = jax.random.normal(KEY, (2, height, height, 5))  # (N, H, W, C_in)
     reference = nn.ConvTranspose(6, (kernel, kernel), strides=(2, 2), padding="SAME")
     params = _perturbed(reference.init(KEY, x), jax.random.PRNGKey(1))  # nonzero bias too
-    ours = SubPixelConvTranspose(6, kernel)
+    ours = SubPixelConvTranspose(6, kernel, conv_backend="xla")
     assert jax.tree.map(jnp.shape, jax.eval_shape(ours.init, KEY, x)) == jax.tree.map(jnp.shape, params)
     _assert_same_function(reference, ours, params, x, atol=1e-5, grad_atol=1e-4)
 
@@ -60,7 +60,7 @@ def test_encoder_matches_plain_nn_conv_stack():
     images = jax.random.randint(KEY, (2, 16, 16, 3), 0, 256).astype(jnp.uint8)
     reference = PlainEncoder(16, 24)  # 5×5/2, 3×3/2 and the 4×4 VALID layer
     params = _perturbed(reference.init(KEY, images), jax.random.PRNGKey(3))
-    ours = Encoder64(16, 24)
+    ours = Encoder64(16, 24, conv_backend="xla")
     assert jax.tree.map(jnp.shape, jax.eval_shape(ours.init, KEY, images)) == jax.tree.map(jnp.shape, params)
     _assert_same_function(reference, ours, params, images, atol=1e-4, grad_atol=1e-3)
 

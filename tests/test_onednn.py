@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +17,9 @@ from jax_interp_drive import latent, networks
 from jax_interp_drive.ops import onednn
 
 needs_onednn = pytest.mark.skipif(not onednn.available(), reason=onednn.status())
+needs_onednn_bf16 = pytest.mark.skipif(not onednn.supports(jnp.bfloat16),
+                                       reason=onednn.bfloat16_status() or "oneDNN runs bf16")
+DTYPES = ["float32", pytest.param("bfloat16", marks=needs_onednn_bf16)]
 
 # name: (x shape NHWC, kernel shape HWIO, strides, padding) — the networks' conv kinds, odd batches.
 CASES = {
@@ -48,7 +52,7 @@ def _loss(conv, strides, padding, dtype):
 
 
 @needs_onednn
-@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+@pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("case", list(CASES))
 def test_values_and_gradients_match_xla(case, dtype):
     x_shape, kernel_shape, strides, padding = CASES[case]
@@ -65,7 +69,7 @@ def test_values_and_gradients_match_xla(case, dtype):
         assert _relative_error(got, want) <= TOLERANCE[dtype.name]
 
 
-@needs_onednn
+@needs_onednn_bf16
 def test_bf16_forward_is_an_f32_accumulation_of_bf16_operands():
     x_shape, kernel_shape, strides, padding = CASES["enc 3x3/2"]
     x, kernel = _operands(x_shape, kernel_shape)
@@ -103,12 +107,13 @@ def test_bad_shapes_raise_errors_naming_the_problem():
 
 
 @needs_onednn
-@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+@pytest.mark.parametrize("dtype", DTYPES)
 def test_networks_give_the_same_function_on_both_backends(dtype):
     dtype = jnp.dtype(dtype)
     images = jax.random.randint(jax.random.PRNGKey(0), (3, 16, 16, 3), 0, 256).astype(jnp.uint8)
     latent_vector = jax.random.normal(jax.random.PRNGKey(1), (5, 24))
-    for module, x in ((networks.Encoder64(16, 32, dtype), images), (networks.Decoder64(16, 3, dtype), latent_vector)):
+    for module, x in ((networks.Encoder64(16, 32, dtype, "xla"), images),
+                      (networks.Decoder64(16, 3, dtype, "xla"), latent_vector)):
         params = module.init(jax.random.PRNGKey(2), x)
         fast = module.clone(conv_backend="onednn")
         assert jax.tree.structure(fast.init(jax.random.PRNGKey(2), x)) == jax.tree.structure(params)
@@ -126,8 +131,9 @@ def test_onednn_root_not_found_names_where_it_looked(monkeypatch, tmp_path):
 
 
 def test_without_a_compiler_onednn_falls_back_to_xla(tmp_path):
-    """A fresh process with no compiler and an empty build cache: unavailable, with the reason, and
-    conv_backend="onednn" warns and computes what "xla" computes."""
+    """A fresh process with no compiler and an empty build cache: unavailable, with the reason;
+    conv_backend="onednn" warns and computes what "xla" computes; "auto" (the default) is "xla"
+    without a word."""
     script = textwrap.dedent("""
         import warnings, jax, jax.numpy as jnp
         from jax_interp_drive import networks
@@ -135,13 +141,15 @@ def test_without_a_compiler_onednn_falls_back_to_xla(tmp_path):
         assert not onednn.available()
         print(onednn.status())
         images = jnp.arange(2 * 8 * 8 * 3, dtype=jnp.uint8).reshape(2, 8, 8, 3)
-        module = networks.Encoder64(8, 16)
+        module = networks.Encoder64(8, 16, conv_backend="xla")
         params = module.init(jax.random.PRNGKey(0), images)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
+            automatic = module.clone(conv_backend="auto").apply(params, images)
+            assert not caught, [str(w.message) for w in caught]
             fallback = module.clone(conv_backend="onednn").apply(params, images)
         print([str(w.message) for w in caught])
-        assert (fallback == module.apply(params, images)).all()
+        assert (fallback == module.apply(params, images)).all() and (automatic == fallback).all()
     """)
     env = dict(os.environ, CXX=str(tmp_path / "no-such-compiler"), JID_CACHE_DIR=str(tmp_path / "cache"))
     result = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
@@ -149,3 +157,72 @@ def test_without_a_compiler_onednn_falls_back_to_xla(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "oneDNN extension unavailable: no C++ compiler found" in result.stdout
     assert "conv_backend='onednn' falls back to 'xla'" in result.stdout
+
+
+def _tiny_run(log_dir, total_steps, conv_backend, run_dir=None):
+    from jax_interp_drive import training
+    from tiny import tiny_config
+    config = tiny_config(log_dir, total_steps=total_steps)
+    config.latent_sac.conv_backend = conv_backend
+    trainer = training.Trainer(config, run_dir=run_dir, resume=run_dir is not None)
+    trainer.run()
+    trainer.close()
+    return trainer
+
+
+@needs_onednn
+def test_training_on_onednn_resumes_bit_exactly_and_resumes_across_backends(tmp_path, capsys):
+    """On oneDNN a run resumed at step 20 ends with the parameters of an uninterrupted one (the
+    kernels are deterministic), and a run trained on XLA resumes on oneDNN (same parameters)."""
+    first = _tiny_run(tmp_path / "a", 20, "onednn")
+    resumed = _tiny_run(tmp_path / "a", 40, "onednn", run_dir=first.run_dir)
+    straight = _tiny_run(tmp_path / "b", 40, "onednn")
+    assert int(straight.state.step) > int(first.state.step) > 0
+    jax.tree.map(np.testing.assert_array_equal, resumed.state, straight.state)
+
+    on_xla = _tiny_run(tmp_path / "c", 20, "xla")
+    capsys.readouterr()
+    switched = _tiny_run(tmp_path / "c", 40, "onednn", run_dir=on_xla.run_dir)
+    assert "latent_sac.conv_backend: 'xla' -> 'onednn'" in capsys.readouterr().out
+    assert switched.step == 40 and switched.state.config.conv_backend == "onednn"
+    assert all(np.isfinite(leaf).all() for leaf in jax.tree.leaves(switched.state.model.params))
+
+
+def test_process_actors_act_on_xla_whatever_the_agents_backend(monkeypatch):
+    """$JID_CONV_BACKEND, which process and Ray actors get from train.actors.actor_conv_backend,
+    replaces every conv_backend in that process without a warning; a bad value is refused by name."""
+    from jax_interp_drive import actors
+    config = actors.default_config()
+    assert actors._actor_environment(config)[networks.FORCE_CONV_BACKEND_ENV] == "xla"
+    config.actor_conv_backend = "cuda"
+    with pytest.raises(ValueError, match="train.actors.actor_conv_backend must be"):
+        actors.validate_config(config)
+    try:
+        monkeypatch.setenv(networks.FORCE_CONV_BACKEND_ENV, "xla")
+        networks.resolve_conv_backend.cache_clear()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert [networks.resolve_conv_backend(name) for name in networks.CONV_BACKENDS] == ["xla"] * 3
+        monkeypatch.setenv(networks.FORCE_CONV_BACKEND_ENV, "cuda")
+        networks.resolve_conv_backend.cache_clear()
+        with pytest.raises(ValueError, match="conv_backend must be one of"):
+            networks.resolve_conv_backend("auto")
+    finally:
+        networks.resolve_conv_backend.cache_clear()
+
+
+@needs_onednn
+def test_bfloat16_runs_on_xla_where_the_cpus_onednn_lacks_it(monkeypatch):
+    """Without bf16 convolutions (no AVX-512 BF16 / AMX, e.g. on AVX2-only CPUs) "auto" runs bf16
+    on XLA silently and "onednn" with a warning naming the reason; float32 stays on oneDNN."""
+    monkeypatch.setattr(onednn, "bfloat16_status", lambda: "this CPU's oneDNN has no bfloat16 convolution (x)")
+    networks.resolve_conv_backend.cache_clear()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert networks.resolve_conv_backend("auto", jnp.bfloat16) == "xla"
+            assert networks.resolve_conv_backend("auto", jnp.float32) == "onednn"
+        with pytest.warns(RuntimeWarning, match="falls back to 'xla' for bfloat16: this CPU's oneDNN has no"):
+            assert networks.resolve_conv_backend("onednn", jnp.bfloat16) == "xla"
+    finally:
+        networks.resolve_conv_backend.cache_clear()

@@ -4,9 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
 from jax_interp_drive import latent
 from jax_interp_drive.config import merge_config
+from jax_interp_drive.ops import onednn
 
 SIZE, B, T, A, STEPS = 16, 3, 5, 2, 30
 TINY = dict(image_size=SIZE, z1_dim=4, z2_dim=6, feature_dim=8, hidden_dim=16, inputs=("camera", "lidar"),
@@ -29,9 +31,9 @@ def fixed_batch() -> dict[str, np.ndarray]:
                 action=rng.uniform(-1, 1, (B, T, A)).astype(np.float32), is_first=np.zeros((B, T), bool))
 
 
-def elbo_curve(dtype: str) -> tuple[list[float], dict]:
+def elbo_curve(dtype: str, conv_backend: str) -> tuple[list[float], dict]:
     """ELBO per Adam step on the fixed batch with ``compute_dtype=dtype``; also the final params."""
-    config = merge_config(latent.default_config(), dict(TINY, compute_dtype=dtype))
+    config = merge_config(latent.default_config(), dict(TINY, compute_dtype=dtype, conv_backend=conv_backend))
     params = latent.init_params(jax.random.PRNGKey(0), config, {n: (SIZE, SIZE, 3) for n in latent.SENSORS}, A)
     batch = fixed_batch()
     optimizer = optax.adam(3e-3)
@@ -51,9 +53,12 @@ def elbo_curve(dtype: str) -> tuple[list[float], dict]:
     return curve, params
 
 
-def test_bf16_elbo_curve_tracks_fp32():
-    curve_f32, _ = elbo_curve("float32")
-    curve_bf16, params_bf16 = elbo_curve("bfloat16")
+@pytest.mark.parametrize("conv_backend", [
+    "xla", pytest.param("onednn", marks=pytest.mark.skipif(not onednn.supports(jnp.bfloat16),
+                                                           reason=onednn.bfloat16_status() or "bf16 runs"))])
+def test_bf16_elbo_curve_tracks_fp32(conv_backend):
+    curve_f32, _ = elbo_curve("float32", conv_backend)
+    curve_bf16, params_bf16 = elbo_curve("bfloat16", conv_backend)
     assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves(params_bf16))
     assert curve_f32[-1] > curve_f32[0] + 0.3 * abs(curve_f32[0])  # the check overfits at all
     curve_f32, curve_bf16 = np.asarray(curve_f32), np.asarray(curve_bf16)

@@ -48,7 +48,7 @@ def base_config() -> ml_collections.ConfigDict:
         "output_dim": 100,  # Dense after the LSTM
         "hidden_dim": 256,  # hidden width of the Q / actor heads
         "compute_dtype": "float32",  # of the conv encoders: float32 | bfloat16
-        "conv_backend": "xla",  # of the conv encoders: xla | onednn (opt-in; falls back to xla if unavailable)
+        "conv_backend": "auto",  # of the conv encoders: auto (oneDNN where it loads, else XLA) | xla | onednn
         "batch_size": 256,
         "seq_len": 11,  # T+1
         "gamma": 0.99,
@@ -110,7 +110,7 @@ class RecurrentEncoder(nn.Module):
     lstm_size: int
     output_dim: int
     dtype: Any = jnp.float32
-    conv_backend: str = "xla"
+    conv_backend: str = "auto"
 
     @nn.compact
     def __call__(self, carry: Carry, observations: Mapping[str, jax.Array], prev_action: jax.Array,

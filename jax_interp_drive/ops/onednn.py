@@ -110,6 +110,7 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
     except (BuildError, OSError) as error:
         return None, f"oneDNN extension unavailable: {error}"
     library.JidOnednnInit.restype = library.JidOnednnVersion.restype = ctypes.c_char_p
+    library.JidOnednnBf16Error.restype = ctypes.c_char_p
     error = library.JidOnednnInit().decode()
     if error:
         return None, f"oneDNN extension unavailable: {error}"
@@ -127,6 +128,21 @@ def available() -> bool:
 def status() -> str:
     """The oneDNN build in use, or why the extension is unavailable."""
     return _load()[1]
+
+
+@functools.cache
+def bfloat16_status() -> str:
+    """"" where this CPU's oneDNN runs bf16 convolutions (AVX-512 BF16 or AMX), else why not."""
+    library, reason = _load()
+    if library is None:
+        return reason
+    error = library.JidOnednnBf16Error().decode()
+    return f"this CPU's oneDNN has no bfloat16 convolution ({error.split('. ')[0]})" if error else ""
+
+
+def supports(dtype) -> bool:
+    """Whether :func:`conv2d` runs with operands of ``dtype`` (float32, or bfloat16 where the CPU has it)."""
+    return available() and (jnp.dtype(dtype) != jnp.bfloat16 or not bfloat16_status())
 
 
 def _call(name: str, out_shape: tuple[int, ...], a: jax.Array, b: jax.Array, strides: tuple[int, int],

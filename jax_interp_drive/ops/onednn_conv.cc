@@ -237,3 +237,20 @@ extern "C" const char* JidOnednnVersion() {
   }();
   return text.c_str();
 }
+
+// Whether this CPU runs bf16 convolutions (forward, backward-data, backward-weights, f32 results):
+// "" where it does, else oneDNN's reason (e.g. no AVX-512 BF16 / AMX). Checked once, on first use.
+extern "C" const char* JidOnednnBf16Error() {
+  static std::string error = [] {
+    const auto bf16 = memory::data_type::bf16, f32 = memory::data_type::f32;
+    try {
+      for (Pass pass : {Pass::kForward, Pass::kBackwardData, Pass::kBackwardWeights}) {
+        make_plan(Problem{pass, bf16, f32, {1, 4, 8, 8}, {4, 4, 3, 3}, {1, 4, 4, 4}, {2, 2}, {1, 1}, {0, 0}});
+      }
+      return std::string();
+    } catch (const dnnl::error& e) {
+      return std::string(e.what());
+    }
+  }();
+  return error.c_str();
+}
