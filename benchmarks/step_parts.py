@@ -1,0 +1,151 @@
+"""Where the CPU preset's latent-SAC train step spends its time: each part jitted and timed alone.
+
+Parts, at the batch shape of ``experiments/urban_cpu.py`` (its whole ``latent_sac`` group, the
+speedometer and SAC's transitions per window included), for each conv backend × compute dtype:
+
+- ``step``: the whole ``agent.train_step`` (model Adam step + posterior of the other windows + SAC);
+- ``model``: the model's Adam step on the ELBO of the first ``model_batch`` windows, and inside it,
+  forward + backward w.r.t. the parameters: ``model.encode`` (every input image of M × L frames),
+  ``model.posterior`` (the ``lax.scan`` filter over L steps, given the features), ``model.decode``
+  (every reconstructed image);
+- ``rest``: encoder + posterior forward on the other B − M windows (SAC's latents);
+- ``sac``: critic, actor and α Adam steps and the Polyak update on the B · K transitions.
+
+The parts overlap (``model`` contains its three sub-parts) and do not add up exactly to ``step``:
+XLA fuses across them. Medians of ``--repeats`` runs of ``--steps`` calls each.
+
+    python benchmarks/step_parts.py [--conv xla/float32,onednn/bfloat16] [--steps 10] [--repeats 3] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import urban_cpu
+from jax_interp_drive import agent, networks, train_state
+from jax_interp_drive import latent as latent_model
+
+
+def preset_state(conv_backend: str, compute_dtype: str):
+    """The CPU preset's latent-SAC state and one random replay batch of its shape."""
+    config = urban_cpu.get_config()
+    group = config.latent_sac.copy_and_resolve_references()
+    group.update(image_size=config.env.sensors.image_size, conv_backend=conv_backend, compute_dtype=compute_dtype)
+    size = group.image_size
+    spec = {name: (size, size, 3) for name in ("camera", "lidar", "birdeye")}
+    spec.update({name: (1,) for name in group.measurements})
+    state = agent.init(jax.random.PRNGKey(0), group, spec, 2)
+    rng = np.random.default_rng(0)
+    lead = (group.batch_size, group.seq_len)
+    batch = {name: (rng.integers(0, 256, lead + shape, dtype=np.uint8) if len(shape) == 3
+                    else rng.uniform(0, 1, lead + shape).astype(np.float32)) for name, shape in spec.items()}
+    batch.update(action=rng.uniform(-1, 1, lead + (2,)).astype(np.float32),
+                 reward=rng.normal(size=lead).astype(np.float32),
+                 is_first=rng.random(lead) < 0.05, is_terminal=rng.random(lead) < 0.01)
+    return state, jax.device_put(train_state.validate_batch(state, batch))
+
+
+def parts(state, batch) -> dict:
+    """name -> (jitted function of (params/state, key), its first argument)."""
+    config = state.config
+    m = config.model_batch
+    model_batch = jax.tree.map(lambda x: x[:m], batch)
+    rest = jax.tree.map(lambda x: x[m:], batch)
+    params = state.model.params
+    features = latent_model.encode(params, config, model_batch)        # (M, L, F)
+    latents, _ = latent_model.posterior(params, config, features, model_batch["action"],
+                                        model_batch["is_first"], jax.random.PRNGKey(0))  # (M, L, z)
+    full_latents = jnp.concatenate([latents] * (config.batch_size // m + 1))[: config.batch_size]
+    transition = agent.sac_transition(full_latents, batch, config.gamma, config.sac_transitions, config.n_step)
+
+    def grad_of(loss):
+        return jax.jit(lambda p, key: jax.grad(loss)(p, key))
+
+    def encode_loss(p, key):
+        return jnp.sum(latent_model.encode(p, config, model_batch))
+
+    def posterior_loss(p, key):
+        out, _ = latent_model.posterior(p, config, features, model_batch["action"], model_batch["is_first"], key)
+        return jnp.sum(out)
+
+    def decode_loss(p, key):
+        return sum(jnp.sum(image) for image in latent_model.decode(p, config, latents).values())
+
+    def rest_forward(p, key):
+        feats = latent_model.encode(p, config, rest)
+        return latent_model.posterior(p, config, feats, rest["action"], rest["is_first"], key)[0]
+
+    return {
+        "step": (jax.jit(lambda s, key: agent._train_step(s, batch, key)), state),
+        "model": (jax.jit(lambda s, key: agent._model_update(s, batch, key)[0]), state),
+        "model.encode": (grad_of(encode_loss), params),
+        "model.posterior": (grad_of(posterior_loss), params),
+        "model.decode": (grad_of(decode_loss), params),
+        "rest": (jax.jit(rest_forward), params),
+        "sac": (jax.jit(lambda s, key: agent.sac_update(s, transition, key)[0]), state),
+    }
+
+
+def flops(function, argument) -> float:
+    """XLA's FLOP count of one call (oneDNN custom calls count 0: use it on the XLA rows)."""
+    analysis = function.lower(argument, jax.random.PRNGKey(0)).compile().cost_analysis()
+    analysis = analysis[0] if isinstance(analysis, list | tuple) else analysis
+    return float(analysis.get("flops", float("nan")))
+
+
+def time_part(function, argument, steps: int, repeats: int) -> float:
+    """Median seconds per call (compiled first; the argument is not donated, so it is reused)."""
+    jax.block_until_ready(function(argument, jax.random.PRNGKey(0)))
+    runs = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for step in range(steps):
+            out = function(argument, jax.random.PRNGKey(step))
+        jax.block_until_ready(out)
+        runs.append((time.perf_counter() - start) / steps)
+    return statistics.median(runs)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--conv", default="xla/float32,onednn/float32,onednn/bfloat16",
+                        help="comma-separated conv_backend/compute_dtype pairs")
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    rows, flop_counts = [], {}
+    print(f"{'backend':<10} {'dtype':<9} " + " ".join(f"{name:>15}" for name in
+                                                     ("step", "model", "model.encode", "model.posterior",
+                                                      "model.decode", "rest", "sac")) + "   (ms; % of step)")
+    for pair in args.conv.split(","):
+        backend, dtype = pair.split("/")
+        state, batch = preset_state(backend, dtype)
+        functions = parts(state, batch)
+        seconds = {name: time_part(fn, arg, args.steps, args.repeats) for name, (fn, arg) in functions.items()}
+        if not flop_counts:   # the first row's (run it on XLA): the same function on every row
+            flop_counts.update({name: flops(fn, arg) for name, (fn, arg) in functions.items()})
+        runs_on = networks.resolve_conv_backend(backend, networks.compute_dtype(dtype))
+        rows.append(dict(conv_backend=backend, compute_dtype=dtype, runs_on=runs_on, seconds=seconds,
+                         gflops_per_second={n: flop_counts[n] / s / 1e9 for n, s in seconds.items()}))
+        shown = backend if runs_on == backend else f"{backend}>{runs_on}"
+        print(f"{shown:<10} {dtype:<9} " + " ".join(
+            f"{1e3 * s:7.1f} ({100 * s / seconds['step']:4.0f}%)" for s in seconds.values()), flush=True)
+        print(f"{'':<10} {'GFLOP/s':<9} " + " ".join(
+            f"{flop_counts[n] / s / 1e9:15.1f}" for n, s in seconds.items()), flush=True)
+    print("GFLOP per call (XLA's count): " + ", ".join(f"{n} {f / 1e9:.2f}" for n, f in flop_counts.items()))
+    if args.json:
+        with open(args.json, "w") as file:
+            json.dump(dict(device=jax.devices()[0].device_kind, jax=jax.__version__, flops=flop_counts, rows=rows),
+                      file, indent=1)
+
+
+if __name__ == "__main__":
+    main()
