@@ -1,7 +1,8 @@
 """Fast highway-env road and vehicle subclasses, and the town's NPC traffic.
 
-Stock highway-env spends almost all of a tick in four places (reference facts §3); the
-subclasses here remove them without changing a single trajectory:
+Stock highway-env spends almost all of a tick in four places (the town with 100 vehicles ran at
+0.8 ticks/s on one core with the stock classes); the subclasses here remove them without
+changing a single trajectory:
 
 - :class:`FastRoadNetwork` answers ``get_closest_lane_index`` from a grid index: each 10 m cell
   lists only the lanes that can be the closest one for a point in it (a provable bound, below),
