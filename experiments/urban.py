@@ -1,9 +1,10 @@
 """The paper's setting: 100 vehicles, camera + lidar inputs, camera + lidar + bird-eye decoders,
-batch 256 (SAC) / 32 (model), tau = 10, one train iteration per environment step after 1000
-random steps, action repeat 4, replay 1e5, evaluation every 5000 steps over 10 episodes.
+batch 256 (SAC) / 32 (model) windows of 11 steps (``latent_sac.seq_len``: 10 transitions), one
+train iteration per environment step after 1000 random steps, action repeat 4, replay 1e5,
+evaluation every 5000 steps over 10 episodes.
 
-Paper-scale training is meant for an accelerator (one train step is ~380 GFLOP); see
-`urban_cpu.py` for a preset that makes progress on 2 CPU cores.
+Paper-scale training is meant for an accelerator (one train step is ~396 GFLOP, measured in
+benchmarks/README.md); see `urban_cpu.py` for a preset that makes progress on 2 CPU cores.
 """
 
 import ml_collections
