@@ -16,9 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from jax_interp_drive.checkpoint import Checkpointer
+from jax_interp_drive.envs.sensors import SENSOR_NAMES
 from jax_interp_drive.replay import SequenceReplay
-
-SENSORS = ("camera", "lidar", "birdeye")
 
 
 def main() -> None:
@@ -34,7 +33,7 @@ def main() -> None:
     args = parser.parse_args()
 
     shape = (args.image_size, args.image_size, 3)
-    replay = SequenceReplay(args.capacity, args.seq_len, {name: shape for name in SENSORS}, 2, args.seed)
+    replay = SequenceReplay(args.capacity, args.seq_len, {name: shape for name in SENSOR_NAMES}, 2, args.seed)
     rng = np.random.default_rng(args.seed)
     image_pool = rng.integers(0, 256, (64, *shape), dtype=np.uint8)  # (64, S, S, 3) reused images
     episode_length = 500
@@ -44,7 +43,7 @@ def main() -> None:
         is_first = t % episode_length == 0
         replay.add(
             {
-                **{name: image_pool[(t + k) % 64] for k, name in enumerate(SENSORS)},
+                **{name: image_pool[(t + k) % 64] for k, name in enumerate(SENSOR_NAMES)},
                 "action": np.zeros(2, np.float32) if is_first else rng.uniform(-1, 1, 2).astype(np.float32),
                 "reward": np.float32(0.0 if is_first else 1.0),
                 "is_first": is_first,
@@ -69,7 +68,7 @@ def main() -> None:
         "capacity": args.capacity,
         "replay_gib_at_capacity": replay.nbytes / 2**30,
         "insert_steps_per_s": args.capacity / insert_seconds,
-        "batch": f"{args.batch_size}x{args.seq_len}x{len(SENSORS)}x{args.image_size}x{args.image_size}x3",
+        "batch": f"{args.batch_size}x{args.seq_len}x{len(SENSOR_NAMES)}x{args.image_size}x{args.image_size}x3",
         "batch_mib": batch_mb,
         "sample_ms_median": float(np.median(fresh_ms)),
         "sample_ms_p90": float(np.percentile(fresh_ms, 90)),

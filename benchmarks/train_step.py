@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax_interp_drive import agent, train_state
+from jax_interp_drive.envs.sensors import SENSOR_NAMES
 from jax_interp_drive.networks import CONV_BACKENDS
 from jax_interp_drive.ops import onednn
 
@@ -78,7 +79,7 @@ def bench_step(overrides: dict, backend: str, dtype: str, steps: int) -> dict:
     config = agent.default_config()
     config.update(overrides, compute_dtype=dtype, conv_backend=backend)
     size = config.image_size
-    spec = {image: (size, size, 3) for image in ("camera", "lidar", "birdeye")}
+    spec = {image: (size, size, 3) for image in SENSOR_NAMES}
     state = agent.init(jax.random.PRNGKey(0), config, spec, 2)
     batch = jax.device_put(train_state.validate_batch(state, random_batch(state.config, spec, 2)))
     key = jax.random.PRNGKey(1)

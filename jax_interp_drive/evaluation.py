@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 from jax_interp_drive import acting, viz
+from jax_interp_drive.envs.sensors import SENSOR_NAMES
 from jax_interp_drive.envs.wrappers import REWARD_TERMS
 
 FIGURE_PANEL_PX = 128   # frames are enlarged to at least this many pixels across in figures
@@ -250,7 +251,7 @@ def write_figures(out_dir, algo, state, episodes: list[Episode], cfg,
         return [f"tick {i * repeat} ({i * repeat * dt:.1f} s)" for i in frames]
 
     # The images the model reconstructs (e.g. no mask for the sensors-only variant), in panel order.
-    names = [name for name in viz.SENSOR_NAMES if any(name in ep.decoded_frames for ep in episodes)]
+    names = [name for name in SENSOR_NAMES if any(name in ep.decoded_frames for ep in episodes)]
     for i, ep in enumerate(episodes):
         if ep.collision and ep.decoded_frames:
             true_seq, decoded_seq = _stacked(ep)

@@ -22,8 +22,8 @@ import numpy as np
 
 from jax_interp_drive.networks import (Decoder64, Encoder64, GaussianHead, MeasurementDecoder, MeasurementEncoder,
                                        check_conv_backend, compute_dtype)
+from jax_interp_drive.envs.sensors import SENSOR_NAMES
 
-SENSORS = ("camera", "lidar", "birdeye")
 IMAGE_CHANNELS = 3  # every reconstructed image is (S, S, 3)
 
 
@@ -31,7 +31,7 @@ def default_config() -> ml_collections.ConfigDict:
     """The paper's latent-model settings (proposed variant)."""
     return ml_collections.ConfigDict(dict(
         inputs=("camera", "lidar"),
-        reconstruct=("camera", "lidar", "birdeye"),
+        reconstruct=SENSOR_NAMES,
         image_size=64,
         z1_dim=32,
         z2_dim=256,
@@ -52,11 +52,11 @@ def check_config(config: ml_collections.ConfigDict) -> None:
     for field in ("inputs", "reconstruct"):
         names = tuple(config[field])
         if not names:
-            raise ValueError(f"config.{field} must name at least one of {SENSORS}")
-        unknown = [name for name in names if name not in SENSORS]
+            raise ValueError(f"config.{field} must name at least one of {SENSOR_NAMES}")
+        unknown = [name for name in names if name not in SENSOR_NAMES]
         if unknown:
-            raise ValueError(f"config.{field} has unknown image names {unknown}; known: {SENSORS}")
-    images = [name for name in config.measurements if name in SENSORS]
+            raise ValueError(f"config.{field} has unknown image names {unknown}; known: {SENSOR_NAMES}")
+    images = [name for name in config.measurements if name in SENSOR_NAMES]
     if images:
         raise ValueError(f"config.measurements names images {images}; put them in config.inputs")
     if not config.measurement_std > 0:

@@ -22,7 +22,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-SENSOR_NAMES = ("camera", "lidar", "birdeye")
+from jax_interp_drive.envs.sensors import SENSOR_NAMES
+
 DISPLAY_NAMES = {"birdeye": "mask"}      # column labels: the bird-eye image is the semantic mask
 BACKGROUND = 255
 GROUP_GAP_FACTOR = 3

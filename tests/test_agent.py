@@ -8,6 +8,7 @@ import optax
 import pytest
 
 from jax_interp_drive import agent, latent, sac
+from jax_interp_drive.envs.sensors import SENSOR_NAMES
 
 import toy_task
 from synthetic import random_batch as synthetic_batch
@@ -15,7 +16,7 @@ from synthetic import random_batch as synthetic_batch
 SIZE, B, M, T1, A = 16, 6, 3, 4, 2
 TINY = dict(image_size=SIZE, z1_dim=4, z2_dim=8, feature_dim=16, hidden_dim=32, batch_size=B, model_batch=M,
             seq_len=T1)
-SPEC = {name: (SIZE, SIZE, 3) for name in latent.SENSORS}
+SPEC = {name: (SIZE, SIZE, 3) for name in SENSOR_NAMES}
 
 
 def make_batch(seed: int = 0) -> dict[str, np.ndarray]:
@@ -120,10 +121,10 @@ def test_batch_validation_names_the_problem():
 
 
 def test_act_decode_predict_batched_and_unbatched():
-    space = gym.spaces.Dict({name: gym.spaces.Box(0, 255, (SIZE, SIZE, 3), np.uint8) for name in latent.SENSORS})
+    space = gym.spaces.Dict({name: gym.spaces.Box(0, 255, (SIZE, SIZE, 3), np.uint8) for name in SENSOR_NAMES})
     state = agent.init(jax.random.PRNGKey(0), TINY, space, A)  # a gymnasium Dict space works as the spec
     rng = np.random.default_rng(0)
-    observation = {name: rng.integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8) for name in latent.SENSORS}
+    observation = {name: rng.integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8) for name in SENSOR_NAMES}
     filter_state = agent.initial_filter_state(state)
     action, filter_state = agent.act(state, filter_state, observation, np.zeros(A, np.float32), True,
                                      jax.random.PRNGKey(1))
@@ -149,7 +150,7 @@ def test_act_decode_predict_batched_and_unbatched():
     with pytest.raises(ValueError, match="prev_action"):
         agent.act(state, filter_state, observation, np.zeros(5, np.float32), False, key)
     images = agent.decode(state, batched_state.latent)
-    assert {name: image.shape for name, image in images.items()} == {n: (3, SIZE, SIZE, 3) for n in latent.SENSORS}
+    assert {name: image.shape for name, image in images.items()} == {n: (3, SIZE, SIZE, 3) for n in SENSOR_NAMES}
     assert all(float(image.min()) >= 0.0 and float(image.max()) <= 1.0 for image in images.values())
     rollout = agent.predict(state, batched_state.latent, jnp.zeros((3, 5, A)), key)
     assert rollout.shape == (3, 5, 12)

@@ -9,12 +9,13 @@ import pytest
 
 from jax_interp_drive import latent
 from jax_interp_drive.config import merge_config
+from jax_interp_drive.envs.sensors import SENSOR_NAMES
 
 from synthetic import random_batch as synthetic_batch
 
 SIZE, B, T, A = 16, 3, 5, 2
 TINY = dict(image_size=SIZE, z1_dim=4, z2_dim=6, feature_dim=8, hidden_dim=16)
-SPEC = {name: (SIZE, SIZE, 3) for name in latent.SENSORS}
+SPEC = {name: (SIZE, SIZE, 3) for name in SENSOR_NAMES}
 
 
 def tiny_config(**overrides) -> ml_collections.ConfigDict:
@@ -115,10 +116,10 @@ def test_elbo_terms_and_gradients(setup):
     (loss, metrics), grads = jitted["elbo_and_grad"](params, random_batch(), jax.random.PRNGKey(3))
     assert loss.shape == () and bool(jnp.isfinite(loss))
     assert float(metrics["model/kl2"]) == 0.0 and float(metrics["model/kl1"]) >= 0.0
-    log_likelihood = sum(metrics[f"model/log_likelihood/{name}"] for name in latent.SENSORS)
+    log_likelihood = sum(metrics[f"model/log_likelihood/{name}"] for name in SENSOR_NAMES)
     np.testing.assert_allclose(metrics["model/elbo"], log_likelihood - metrics["model/kl1"], rtol=1e-5)
     np.testing.assert_allclose(loss, -metrics["model/elbo"], rtol=1e-6)
-    for name in latent.SENSORS:
+    for name in SENSOR_NAMES:
         assert 0.0 < float(metrics[f"model/mse/{name}"]) and 0.0 < float(metrics[f"model/mae/{name}"])
     # Every part of the model gets a gradient: encoders, decoders and all five heads.
     for group, tree in grads.items():
@@ -142,7 +143,7 @@ def test_prior_rollout_and_decode_shapes(setup):
     assert rollout.shape == (3, 7, 10)
     assert not np.allclose(rollout[:, 0], rollout[:, 1])
     images = latent.decode(params, config, rollout)
-    assert {name: image.shape for name, image in images.items()} == {n: (3, 7, SIZE, SIZE, 3) for n in latent.SENSORS}
+    assert {name: image.shape for name, image in images.items()} == {n: (3, 7, SIZE, SIZE, 3) for n in SENSOR_NAMES}
 
 
 def test_overfits_a_fixed_batch():

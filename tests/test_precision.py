@@ -7,6 +7,7 @@ import optax
 
 from jax_interp_drive import latent
 from jax_interp_drive.config import merge_config
+from jax_interp_drive.envs.sensors import SENSOR_NAMES
 
 SIZE, B, T, A, STEPS = 16, 3, 5, 2, 30
 TINY = dict(image_size=SIZE, z1_dim=4, z2_dim=6, feature_dim=8, hidden_dim=16, inputs=("camera", "lidar"),
@@ -32,7 +33,7 @@ def fixed_batch() -> dict[str, np.ndarray]:
 def elbo_curve(dtype: str) -> tuple[list[float], dict]:
     """ELBO per Adam step on the fixed batch with ``compute_dtype=dtype``; also the final params."""
     config = merge_config(latent.default_config(), dict(TINY, compute_dtype=dtype))
-    params = latent.init_params(jax.random.PRNGKey(0), config, {n: (SIZE, SIZE, 3) for n in latent.SENSORS}, A)
+    params = latent.init_params(jax.random.PRNGKey(0), config, {n: (SIZE, SIZE, 3) for n in SENSOR_NAMES}, A)
     batch = fixed_batch()
     optimizer = optax.adam(3e-3)
 

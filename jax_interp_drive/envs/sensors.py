@@ -45,6 +45,8 @@ import numpy as np
 
 from jax_interp_drive.config import merge_config
 
+SENSOR_NAMES = ("camera", "lidar", "birdeye")  # the rig's images, in display order
+
 # Labels of the static world map.
 LABEL_OFFROAD = 0
 LABEL_ROAD = 1
@@ -641,7 +643,7 @@ class SensorRig:
         if not isinstance(scale, int) or scale < 1:
             raise ValueError(f"scale must be a positive int, got {scale!r}")
         panels = []
-        for name in ("camera", "lidar", "birdeye"):
+        for name in SENSOR_NAMES:
             if name not in images:
                 raise ValueError(f"composite needs images['{name}']; got keys {sorted(images)}")
             image = np.asarray(images[name])

@@ -186,7 +186,7 @@ class UrbanEnv(gym.Env):
         self.rig = sensors.SensorRig(self.town.network, c.sensors)
         size = c.sensors.image_size
         observation_spaces = {
-            name: spaces.Box(0, 255, (size, size, 3), np.uint8) for name in ("camera", "lidar", "birdeye")}
+            name: spaces.Box(0, 255, (size, size, 3), np.uint8) for name in sensors.SENSOR_NAMES}
         if c.observe_state:
             observation_spaces["state"] = spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
         for name in c.measurements:
@@ -324,7 +324,7 @@ class UrbanEnv(gym.Env):
     def _observe(self) -> dict[str, np.ndarray]:
         if not self.config.images:
             size = self.config.sensors.image_size
-            observation = {name: np.zeros((size, size, 3), np.uint8) for name in ("camera", "lidar", "birdeye")}
+            observation = {name: np.zeros((size, size, 3), np.uint8) for name in sensors.SENSOR_NAMES}
         else:
             observation = self._render_sensors()
         if self.config.observe_state:
