@@ -19,7 +19,7 @@ import numpy as np
 
 from jax_interp_drive import acting, viz
 from jax_interp_drive.envs.sensors import SENSOR_NAMES
-from jax_interp_drive.envs.wrappers import REWARD_TERMS
+from jax_interp_drive.envs.urban import REWARD_TERMS
 
 FIGURE_PANEL_PX = 128   # frames are enlarged to at least this many pixels across in figures
 

@@ -239,6 +239,11 @@ def test_resume_refuses_changes_it_cannot_honour(finished_run, tmp_path):
     with pytest.raises(ValueError, match=r"with env.num_vehicles changed \(8 in its checkpoint, 12 now\)"):
         training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
     config = training.load_config(finished_run.run_dir)
+    config.env.reward.r_collision = 100.0                 # another task than the one trained
+    with pytest.raises(ValueError, match=r"with env.reward.r_collision changed \(200.0 in its checkpoint, "
+                                         r"100.0 now\)"):
+        training.Trainer(config, run_dir=run_dir, resume=True)
+    config = training.load_config(finished_run.run_dir)
     config.train.total_steps = 30
     with pytest.raises(ValueError, match="train.total_steps=30 is below the checkpoint's step 40"):
         training.Trainer(config, run_dir=run_dir, resume=True)

@@ -70,7 +70,7 @@ def test_info_has_every_term_and_reward_is_the_paper_formula():
     for _ in range(10):
         _, reward, _, _, info = env.step(np.array([1.0, 0.3]))
         assert set(INFO_KEYS) <= set(info)
-        assert reward == pytest.approx(_paper_reward(info))
+        assert reward == _paper_reward(info)       # the default weights, summed in the same order
 
 
 def test_speed_along_the_route_and_overspeed():
@@ -94,6 +94,24 @@ def test_steering_terms():
     assert info["r_steer"] == pytest.approx(-(steer**2))
     assert info["r_lat"] == pytest.approx(-steer * info["v_lon"] ** 2)
     assert reward == pytest.approx(_paper_reward(info))
+
+
+@pytest.mark.parametrize("field, weight, change", [
+    ("r_fast", 20.0, -10.0),          # 10 more per unit of r_fast = -1 (9 m/s is above 8 m/s)
+    ("r_steer", 0.0, 5 * 0.15**2),    # steer = 0.3 rad × 0.5: −5·steer² no longer paid
+    ("constant", 0.0, 0.1),
+])
+def test_a_reward_weight_changes_the_reward_by_its_term(field, weight, change):
+    rewards = []
+    for reward in ({}, {field: weight}):
+        env = _empty_env(reward=reward)
+        env.ego.speed = 9.0
+        _, r, _, _, info = env.step(np.array([0.0, 0.5]))
+        rewards.append(r)
+    assert info["r_fast"] == -1.0 and info["r_lat"] < 0.0
+    assert rewards[1] - rewards[0] == pytest.approx(change)
+    with pytest.raises(ValueError, match=f"env.reward.{field} must be finite"):
+        envs.UrbanEnv({**SMALL, "reward": {field: float("inf")}})
 
 
 def test_out_of_lane_terminates_when_configured():

@@ -6,11 +6,12 @@ is highway-env's kinematic bicycle model; its action ``a`` in ``[-1, 1]²`` mean
 rig's ``{"camera", "lidar", "birdeye"}`` uint8 images; their size, view and ego offset are set in
 ``config.sensors`` only (``image_size``, ``view_m``, ``ego_offset_m``).
 
-Reward (the paper's, gym-carla's terms):
-``r = 200·r_collision + v_lon + 10·r_fast + r_out − 5·steer² + 0.2·r_lat − 0.1`` with
+Reward: ``r = Σ env.reward[term] · term + env.reward.constant``, summed over ``REWARD_TERMS`` in
+that order; the default weights are the paper's (gym-carla's terms),
+``r = 200·r_collision + v_lon + 10·r_fast + r_out − 5·steer² + 0.2·r_lat − 0.1``, with
 ``r_collision = −1`` on a collision, ``v_lon`` the speed along the route's heading,
 ``r_fast = −1`` above ``desired_speed``, ``r_out = −1`` beyond ``out_lane_threshold`` from the
-route, ``steer`` in rad and ``r_lat = −|steer|·v_lon²``.
+route, ``r_steer = −steer²`` (``steer`` in rad) and ``r_lat = −|steer|·v_lon²``.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ from jax_interp_drive.envs import traffic as traffic_lib
 
 ROUTE_END_M = 2.0  # [m] the route is completed this close to its end
 ROUTE_AHEAD_M = 48.0  # [m] route polyline handed to the sensors
+# The reward's terms (info keys, each with a weight in env.reward), in the order they are summed.
+REWARD_TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat")
 
 # The privileged "state" observation (``observe_state=True``), float32, ego frame (x forward,
 # y left), each group scaled to roughly [-1, 1]:
@@ -81,6 +84,15 @@ def default_config() -> ml_collections.ConfigDict:
         measurements=(),  # names from MEASUREMENTS, each an extra float32 (1,) observation
         fast=True,  # False: stock highway-env road and vehicle classes (no signals; benchmarks)
         sensors=sensors.default_config(),
+        reward=ml_collections.ConfigDict(dict(  # the paper's weights, one per REWARD_TERMS entry
+            r_collision=200.0,  # × (−1 on a collision)
+            v_lon=1.0,  # × the speed along the route's heading [m/s]
+            r_fast=10.0,  # × (−1 above desired_speed)
+            r_out=1.0,  # × (−1 beyond out_lane_threshold from the route)
+            r_steer=5.0,  # × (−steer²) [rad²]
+            r_lat=0.2,  # × (−|steer|·v_lon²), the lateral acceleration's penalty
+            constant=-0.1,  # added every tick (standing still costs)
+        )),
     ))
 
 
@@ -117,6 +129,9 @@ def _validate(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"env.min_route_m must lie in [0, max_route_m], got {config.min_route_m}")
     if config.spawn_clearance_m < 0:
         raise ValueError(f"env.spawn_clearance_m must be >= 0, got {config.spawn_clearance_m}")
+    for key, weight in config.reward.items():
+        if not np.isfinite(weight):
+            raise ValueError(f"env.reward.{key} must be finite, got {weight}")
     unknown = [name for name in config.measurements if name not in MEASUREMENTS]
     if unknown:
         raise ValueError(f"env.measurements has unknown names {unknown}; known: {sorted(MEASUREMENTS)}")
@@ -227,8 +242,8 @@ class UrbanEnv(gym.Env):
         self._ticks = 0
         self._ended = False
         self._images = self._observe()
-        info = self._info(dict(r_collision=0.0, v_lon=0.0, r_fast=0.0, r_out=0.0, r_steer=0.0, r_lat=0.0),
-                          collision=False, out_of_lane=False, completed=False, ran_red=False, lateral=lateral)
+        info = self._info(dict.fromkeys(REWARD_TERMS, 0.0), collision=False, out_of_lane=False,
+                          completed=False, ran_red=False, lateral=lateral)
         return self._images, info
 
     def _plan_route(self, lane_index: LaneIndex, s: float) -> list[LaneIndex]:
@@ -278,8 +293,10 @@ class UrbanEnv(gym.Env):
             r_steer=-(steer**2),
             r_lat=-abs(steer) * v_lon**2,
         )
-        reward = (200 * terms["r_collision"] + v_lon + 10 * terms["r_fast"] + terms["r_out"]
-                  + 5 * terms["r_steer"] + 0.2 * terms["r_lat"] - 0.1)
+        reward = 0.0
+        for name in REWARD_TERMS:  # left to right, in a fixed order (sum() of floats compensates)
+            reward += c.reward[name] * terms[name]
+        reward += c.reward.constant
         terminated = collision or completed or (out_of_lane and c.terminate_out_of_lane)
         truncated = not terminated and self._ticks >= c.max_ticks
         self._ended = terminated or truncated

@@ -11,10 +11,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from jax_interp_drive.envs.urban import REWARD_TERMS  # UrbanEnv's info: summed over a repeat
+
 # Flags that hold if they held on any tick of a repeat.
 _OR_FLAGS = ("collision", "ran_red_light", "out_of_lane")
-# The reward terms (UrbanEnv's info), summed over the ticks of a repeat.
-REWARD_TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat")
 
 
 class ActionRepeat(gym.Wrapper):
