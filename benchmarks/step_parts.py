@@ -31,6 +31,7 @@ import numpy as np
 from experiments import urban_cpu
 from jax_interp_drive import agent, networks, train_state
 from jax_interp_drive import latent as latent_model
+from jax_interp_drive.envs.sensors import SENSOR_NAMES
 
 
 def preset_state(conv_backend: str, compute_dtype: str):
@@ -39,7 +40,7 @@ def preset_state(conv_backend: str, compute_dtype: str):
     group = config.latent_sac.copy_and_resolve_references()
     group.update(image_size=config.env.sensors.image_size, conv_backend=conv_backend, compute_dtype=compute_dtype)
     size = group.image_size
-    spec = {name: (size, size, 3) for name in ("camera", "lidar", "birdeye")}
+    spec = {name: (size, size, 3) for name in SENSOR_NAMES}
     spec.update({name: (1,) for name in group.measurements})
     state = agent.init(jax.random.PRNGKey(0), group, spec, 2)
     rng = np.random.default_rng(0)

@@ -8,6 +8,7 @@ import pytest
 
 from jax_interp_drive import latent
 from jax_interp_drive.config import merge_config
+from jax_interp_drive.envs.sensors import SENSOR_NAMES
 from jax_interp_drive.ops import onednn
 
 SIZE, B, T, A, STEPS = 16, 3, 5, 2, 30
@@ -34,7 +35,7 @@ def fixed_batch() -> dict[str, np.ndarray]:
 def elbo_curve(dtype: str, conv_backend: str) -> tuple[list[float], dict]:
     """ELBO per Adam step on the fixed batch with ``compute_dtype=dtype``; also the final params."""
     config = merge_config(latent.default_config(), dict(TINY, compute_dtype=dtype, conv_backend=conv_backend))
-    params = latent.init_params(jax.random.PRNGKey(0), config, {n: (SIZE, SIZE, 3) for n in latent.SENSORS}, A)
+    params = latent.init_params(jax.random.PRNGKey(0), config, {n: (SIZE, SIZE, 3) for n in SENSOR_NAMES}, A)
     batch = fixed_batch()
     optimizer = optax.adam(3e-3)
 
