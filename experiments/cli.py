@@ -67,14 +67,19 @@ def _load_config(argv: list[str]):
     spec = spec or next((arg.split("=", 1)[1] for arg in argv if arg.startswith("--config=")), None)
     if spec is None:
         return None
-    path, _, param = spec.partition(":")
     try:
-        module_spec = importlib.util.spec_from_file_location("_config_for_error", path)
-        module = importlib.util.module_from_spec(module_spec)
-        module_spec.loader.exec_module(module)
-        return module.get_config(param) if param else module.get_config()
+        return load_config_file(spec)
     except Exception:
         return None
+
+
+def load_config_file(spec: str):
+    """The config of `PATH[:PARAM]` (a bare file name resolves under `experiments/`)."""
+    path, _, param = _resolve(spec).partition(":")
+    module_spec = importlib.util.spec_from_file_location("_experiment_config", path)
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    return module.get_config(param) if param else module.get_config()
 
 
 def _resolve(spec: str) -> str:
