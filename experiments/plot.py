@@ -153,7 +153,8 @@ def plot_learning(rows: list[dict], prefix: Path) -> list[Path]:
         writer.writeheader()
         writer.writerows(rows)
     methods = sorted({r["method"] for r in rows})
-    colours = {m: plt.cm.tab10(i % 10) for i, m in enumerate(methods)}
+    # tab20's dark shades for the first 10 methods, its light ones after: no two share a colour
+    colours = {m: plt.cm.tab20((2 * i) % 20 + (i // 10) % 2) for i, m in enumerate(methods)}
     fig, axes = plt.subplots(len(LEARNING_KEYS), 2, figsize=(11, 2.6 * len(LEARNING_KEYS)), squeeze=False)
     for (method, seed) in sorted({(r["method"], r["seed"]) for r in rows}):
         run = [r for r in rows if r["method"] == method and r["seed"] == seed]
