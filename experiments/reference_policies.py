@@ -11,38 +11,51 @@ constant throttle (action = (acceleration, steering) in [-1, 1]).
 from __future__ import annotations
 
 import argparse
+import types
 
+import jax
+import jax.numpy as jnp
 import ml_collections
-import numpy as np
 
 from experiments.cli import load_config_file
-from jax_interp_drive import envs
+from jax_interp_drive import envs, evaluation
 
 # name -> action (acceleration, steering), or None for uniform random actions.
 POLICIES = {"random": None, "stand still": (0.0, 0.0), "straight, half throttle": (0.5, 0.0),
             "straight, full throttle": (1.0, 0.0)}
 
 
+class FixedPolicy:
+    """The agent protocol's acting part for a policy that reads nothing: a constant ``action``, or
+    uniform random actions from the step's key (None). It has no filter state and no capabilities."""
+
+    CAPABILITIES: frozenset[str] = frozenset()
+
+    def __init__(self, action: tuple[float, float] | None):
+        self.action = action
+
+    def initial_filter_state(self, state, batch_shape=()):
+        return ()
+
+    def act(self, state, filter_state, observation, prev_action, is_first, key, deterministic=False):
+        if self.action is None:
+            return jax.random.uniform(key, prev_action.shape, jnp.float32, -1.0, 1.0), filter_state
+        return jnp.asarray(self.action, jnp.float32), filter_state
+
+
 def evaluate(config: ml_collections.ConfigDict, action: tuple[float, float] | None, episodes: int,
              seed: int = 0) -> dict[str, float]:
     """Mean route progress, completion, collision rate, return and length (agent steps) of a
-    constant ``action`` (None: uniform random, seeded) over the evaluation scenarios."""
+    constant ``action`` (None: uniform random, seeded) over the evaluation scenarios, run by
+    :func:`jax_interp_drive.evaluation.evaluate` as every run's evaluation is."""
     env = envs.make_env(config.env, action_repeat=config.eval.action_repeat)
-    rng = np.random.default_rng(seed)
-    rows = []
-    for index in range(episodes):
-        env.reset(seed=config.eval.seed + index)
-        done, total, steps, info = False, 0.0, 0, {}
-        while not done:
-            chosen = rng.uniform(-1.0, 1.0, env.action_space.shape) if action is None else action
-            _, reward, terminated, truncated, info = env.step(np.asarray(chosen, np.float32))
-            done, total, steps = terminated or truncated, total + float(reward), steps + 1
-        rows.append((info["route_progress"], info.get("route_completed", False), info.get("collision", False),
-                     total, steps))
+    state = types.SimpleNamespace(config=ml_collections.ConfigDict({"inputs": ()}))   # reads no observation
+    summary, runs = evaluation.evaluate(FixedPolicy(action), state, env, jax.random.key(seed), episodes=episodes,
+                                        seed=config.eval.seed)
     env.close()
-    progress, completed, collision, returns, lengths = (np.mean(np.asarray(c, np.float64)) for c in zip(*rows))
-    return dict(route_progress=progress, route_completion=completed, collision_rate=collision,
-                ret=returns, length=lengths)
+    return dict(route_progress=summary["route_progress"], route_completion=summary["route_completion_rate"],
+                collision_rate=summary["collision_rate"], ret=summary["return"],
+                length=float(sum(run.length for run in runs) / len(runs)))
 
 
 def main(argv: list[str] | None = None) -> None:
