@@ -26,12 +26,12 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from experiments import urban_cpu
 from jax_interp_drive import agent, networks, train_state
 from jax_interp_drive import latent as latent_model
 from jax_interp_drive.envs.sensors import SENSOR_NAMES
+from train_step import random_batch   # benchmarks/ is on sys.path when run as a script
 
 
 def preset_state(conv_backend: str, compute_dtype: str):
@@ -43,13 +43,7 @@ def preset_state(conv_backend: str, compute_dtype: str):
     spec = {name: (size, size, 3) for name in SENSOR_NAMES}
     spec.update({name: (1,) for name in group.measurements})
     state = agent.init(jax.random.PRNGKey(0), group, spec, 2)
-    rng = np.random.default_rng(0)
-    lead = (group.batch_size, group.seq_len)
-    batch = {name: (rng.integers(0, 256, lead + shape, dtype=np.uint8) if len(shape) == 3
-                    else rng.uniform(0, 1, lead + shape).astype(np.float32)) for name, shape in spec.items()}
-    batch.update(action=rng.uniform(-1, 1, lead + (2,)).astype(np.float32),
-                 reward=rng.normal(size=lead).astype(np.float32),
-                 is_first=rng.random(lead) < 0.05, is_terminal=rng.random(lead) < 0.01)
+    batch = random_batch(state.config, spec, 2)
     return state, jax.device_put(train_state.validate_batch(state, batch))
 
 

@@ -48,7 +48,9 @@ def cpu_preset() -> dict:
 def random_batch(config, spec, action_dim: int, seed: int = 0) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     lead = (config.batch_size, config.seq_len)
-    batch = {name: rng.integers(0, 256, lead + shape, dtype=np.uint8) for name, shape in spec.items()}
+    batch = {name: (rng.integers(0, 256, lead + shape, dtype=np.uint8) if len(shape) == 3   # images
+                    else rng.uniform(0, 1, lead + shape).astype(np.float32))              # measurements
+             for name, shape in spec.items()}
     batch.update(action=rng.uniform(-1, 1, lead + (action_dim,)).astype(np.float32),
                  reward=rng.normal(size=lead).astype(np.float32),
                  is_first=rng.random(lead) < 0.05, is_terminal=rng.random(lead) < 0.01)
