@@ -155,7 +155,10 @@ def test_without_a_compiler_onednn_falls_back_to_xla(tmp_path):
     result = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
                             cwd=os.path.dirname(os.path.dirname(__file__)))
     assert result.returncode == 0, result.stderr
-    assert "oneDNN extension unavailable: no C++ compiler found" in result.stdout
+    # Where oneDNN is installed the compiler is what is missing; without it (the README's plain
+    # `.[dev]` install) the search for oneDNN fails first: either way XLA runs, as asserted above.
+    reason = "no C++ compiler found" if onednn.available() else "oneDNN not found under"
+    assert f"oneDNN extension unavailable: {reason}" in result.stdout
     assert "conv_backend='onednn' falls back to 'xla'" in result.stdout
 
 
