@@ -16,6 +16,8 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import warnings
+
 import cv2
 import imageio.v2 as imageio
 import numpy as np
@@ -189,12 +191,17 @@ def write_mp4(path: str | Path, frames: np.ndarray, fps: float) -> Path:
     frames = np.pad(frames, ((0, 0), (0, height % 2), (0, width % 2), (0, 0)))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with imageio.get_writer(
-        path, format="FFMPEG", fps=fps, codec="libx264", pixelformat="yuv420p", quality=8,
-        macro_block_size=2, ffmpeg_log_level="error",
-    ) as writer:
-        for frame in frames:
-            writer.append_data(frame)
+    with warnings.catch_warnings():
+        # imageio-ffmpeg starts ffmpeg with preexec_fn=os.setpgrp (so that Ctrl-C reaches only the
+        # training loop, which checkpoints), which fires JAX's at-fork warning; the child only
+        # calls setpgrp and then execs ffmpeg, so no JAX thread state is used after the fork.
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+        with imageio.get_writer(
+            path, format="FFMPEG", fps=fps, codec="libx264", pixelformat="yuv420p", quality=8,
+            macro_block_size=2, ffmpeg_log_level="error",
+        ) as writer:
+            for frame in frames:
+                writer.append_data(frame)
     return path
 
 

@@ -119,11 +119,13 @@ def _kill_and_stop(trainer, events):
 
 
 def test_process_backend_restarts_dead_and_hung_actors_without_losing_steps(tmp_path):
-    # Long enough that actor 0 alone cannot finish the run before actor 1's hang is detected
-    # (after step 30 it must send 170 steps: > 8 s even at 20 steps/s on an idle machine, timeout 4 s).
-    total = 200
-    trainer = training.Trainer(actor_config(tmp_path, "process", total_steps=total,
-                                            actor_timeout_s=4.0))
+    # Long enough that actor 0 alone cannot finish the run before actor 1's hang is detected:
+    # after step 30 it must send 370 steps, > 8 s even at 45 steps/s (the tiny config's rate on an
+    # idle 2-core machine with the tests' unoptimised XLA build), against the 4 s timeout.
+    total = 400
+    config = actor_config(tmp_path, "process", total_steps=total, actor_timeout_s=4.0)
+    config.replay.capacity = 2 * total        # every step is kept: each actor's shard holds half
+    trainer = training.Trainer(config)
     events = {}
     faults = threading.Thread(target=_kill_and_stop, args=(trainer, events), daemon=True)
     faults.start()

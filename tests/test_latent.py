@@ -194,11 +194,16 @@ def test_measurements_are_encoded_and_reconstructed():
     np.testing.assert_allclose(latent.normal_log_likelihood(jnp.zeros((3, 2)), jnp.ones((3, 2)), 2.0, event_ndims=1),
                                [2 * per_value] * 3, rtol=1e-6)
     optimizer = optax.adam(3e-3)
+
+    @jax.jit
+    def adam_step(params, opt_state, key):
+        updates, opt_state = optimizer.update(jax.grad(lambda p: latent.elbo(p, config, batch, key)[0])(params),
+                                              opt_state)
+        return optax.apply_updates(params, updates), opt_state
+
     opt_state = optimizer.init(params)
-    grad_fn = jax.jit(jax.grad(lambda p, k: latent.elbo(p, config, batch, k)[0]))
     for step in range(300):
-        updates, opt_state = optimizer.update(grad_fn(params, jax.random.PRNGKey(step)), opt_state)
-        params = optax.apply_updates(params, updates)
+        params, opt_state = adam_step(params, opt_state, jax.random.PRNGKey(step))
     _, trained = latent.elbo(params, config, batch, key)
     assert float(trained["model/mae/speed"]) < 0.5 * float(metrics["model/mae/speed"])
     with pytest.raises(ValueError, match="camera"):

@@ -25,7 +25,7 @@ def random_batch(config, seed=0):
 def test_vmap_init_over_seeds_gives_distinct_independent_agents():
     config = tiny_config()
     keys = jax.random.split(jax.random.key(0), 3)
-    states = jax.vmap(lambda k: jid.init(k, config, SPEC, 2))(keys)
+    states = jax.jit(jax.vmap(lambda k: jid.init(k, config, SPEC, 2)))(keys)  # one compilation
     single = jid.init(keys[1], config, SPEC, 2)
     batched, alone = jax.tree.leaves(states.model.params), jax.tree.leaves(single.model.params)
     for leaf_batched, leaf_single in zip(batched, alone, strict=True):

@@ -68,8 +68,8 @@ SCRIPT = textwrap.dedent("""
 
 @pytest.fixture(scope="module")
 def two_device_result():
-    environment = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-                       JAX_PLATFORMS="cpu")
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"  # and conftest's
+    environment = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     tests_dir = os.path.dirname(__file__)
     result = subprocess.run([sys.executable, "-c", SCRIPT, tests_dir], capture_output=True,
                             text=True, timeout=600, env=environment, cwd=os.path.dirname(tests_dir))

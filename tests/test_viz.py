@@ -1,5 +1,7 @@
 """Tests for frame grids, strips, videos and learning-curve plots."""
 
+import warnings
+
 import imageio.v2 as imageio
 import numpy as np
 import pytest
@@ -134,6 +136,19 @@ def test_write_mp4_frame_count_and_content(tmp_path):
     np.testing.assert_allclose(decoded[:, :31].mean(axis=(1, 2, 3)), levels, atol=4)
     with pytest.raises(ValueError, match="uint8"):
         write_mp4(tmp_path / "bad.mp4", frames.astype(np.float32), fps=10)
+
+
+def test_write_mp4_after_jax_started_warns_nothing(tmp_path):
+    """ffmpeg is started from a process whose JAX runtime is up (as in the training loop's
+    evaluations); JAX's at-fork RuntimeWarning must not reach the user's console."""
+    import jax.numpy as jnp
+
+    float(jnp.ones(3).sum())  # the runtime and its threads are up
+    frames = np.zeros((2, 8, 8, 3), np.uint8)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        write_mp4(tmp_path / "episode.mp4", frames, fps=10)
+    assert [str(w.message) for w in caught] == []
 
 
 def test_plot_learning_curves(tmp_path):
