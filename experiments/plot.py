@@ -167,9 +167,15 @@ def plot_learning(rows: list[dict], prefix: Path) -> list[Path]:
                 axes[i, j].set_xlabel(unit)
                 axes[i, j].set_ylabel(name.replace("_", " "))
                 axes[i, j].grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=8)
+    # One legend for the figure, above the panels: inside one it would hide that panel's curves.
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    columns = 4
+    legend_rows = -(-len(labels) // columns)
+    top = 1 - (0.45 + 0.17 * legend_rows) / fig.get_figheight()  # title + legend band, in inches
+    fig.legend(handles, labels, loc="upper center", ncol=columns, fontsize=8, frameon=False,
+               bbox_to_anchor=(0.5, 1 - 0.4 / fig.get_figheight()))
     fig.suptitle("evaluation after each 1000 steps (one line per seed)")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, top))
     written = []
     for suffix in (".png", ".svg"):
         fig.savefig(prefix.with_suffix(suffix), dpi=90)
