@@ -208,7 +208,8 @@ class ActorPool:
                 self._kill(index)
                 reason = f"sent nothing for {now - self.last_seen[index]:.1f} s (limit {limit} s)"
                 if not self._wait_ended(index):
-                    continue                          # next check restarts it
+                    self.errors[index] = reason       # next check restarts it, and says why
+                    continue
             else:
                 continue
             self.restarts += 1
@@ -266,8 +267,14 @@ class ActorPool:
                     return True
                 now = time.monotonic()
                 for other in range(self.num_actors):    # back-pressure is not a hang
-                    self.last_seen[other] = now
+                    if other == index or self._has_unread_steps(other):
+                        self.last_seen[other] = now
             time.sleep(POLL_S / 5)
+
+    def _has_unread_steps(self, index: int) -> bool:
+        """Whether actor ``index`` may have sent steps that back-pressure keeps the pool from
+        reading (so its silence proves nothing). True where the backend cannot tell."""
+        return True
 
     def _wait_ended(self, index: int, timeout: float = 10.0) -> bool:
         deadline = time.monotonic() + timeout
@@ -452,6 +459,17 @@ class ProcessActors(ActorPool):
                     conn.close()
                     continue
                 self._deliver(index, incarnation, message)
+
+    def _has_unread_steps(self, index: int) -> bool:
+        # One reader thread serves every pipe: while it waits to deliver one actor's step, the
+        # others' steps queue in their pipes. An actor whose pipe is empty is silent on its own
+        # (e.g. hung), and must not be kept alive by the others' back-pressure.
+        if self.eof[index] or self.step_conns[index] is None:
+            return False
+        try:
+            return self.step_conns[index].poll()
+        except (OSError, ValueError):
+            return False
 
     def _ended(self, index):
         process = self.processes[index]

@@ -121,10 +121,12 @@ def _kill_and_stop(trainer, events):
 def test_process_backend_restarts_dead_and_hung_actors_without_losing_steps(tmp_path):
     # Long enough that actor 0 alone cannot finish the run before actor 1's hang is detected:
     # after step 30 it must send 370 steps, > 8 s even at 45 steps/s (the tiny config's rate on an
-    # idle 2-core machine with the tests' unoptimised XLA build), against the 4 s timeout.
+    # idle 2-core machine with the tests' unoptimised XLA build), against the 4 s timeout. Actor 0
+    # alone keeps the pool's queue full (back-pressure) most of that time: the hang must be
+    # detected all the same (it was not, while back-pressure refreshed every actor's clock).
     total = 400
     config = actor_config(tmp_path, "process", total_steps=total, actor_timeout_s=4.0)
-    config.replay.capacity = 2 * total        # every step is kept: each actor's shard holds half
+    config.replay.capacity = 4 * total        # every step is kept, even if one actor sent nearly all
     trainer = training.Trainer(config)
     events = {}
     faults = threading.Thread(target=_kill_and_stop, args=(trainer, events), daemon=True)
