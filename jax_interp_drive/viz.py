@@ -13,10 +13,9 @@ the panels themselves are left untouched. Without a title the layout is the bare
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-
-import warnings
 
 import cv2
 import imageio.v2 as imageio
