@@ -98,33 +98,46 @@ LEARNING_KEYS = {"route_progress": "eval/route_progress", "route_completion": "e
                  "mask_error_e": "eval/mask_error_e"}
 
 
-def _run_start(run: Path) -> float:
-    """When the run first started: its first TensorBoard events file's creation time (a resume
-    rewrites config.json but keeps that file), else the mtime of config.json."""
-    times = [(run / "config.json").stat().st_mtime]
-    for events in run.glob("events.out.tfevents.*"):
-        stamp = events.name.split(".")[3]
-        if stamp.isdigit():
-            times.append(float(stamp))
-    return min(times)
+def _process_starts(run: Path) -> list[float]:
+    """When each process of the run opened its log, sorted: the creation times of its TensorBoard
+    events files (every start and resume opens one, after its start-up), else config.json's mtime."""
+    stamps = sorted(float(events.name.split(".")[3]) for events in run.glob("events.out.tfevents.*")
+                    if events.name.split(".")[3].isdigit())
+    return stamps or [(run / "config.json").stat().st_mtime]
+
+
+def _active_seconds(times: list[float], starts: list[float]) -> list[float]:
+    """Seconds the run's processes had been logging at each record time (sorted ``times``): the time
+    from each process's start to its last record, summed over the earlier processes, plus the time
+    since the current one started. The time between a stop and its resume does not count."""
+    active, done, segment, last = [], 0.0, 0, None
+    for t in times:
+        while segment + 1 < len(starts) and t >= starts[segment + 1]:   # a later process wrote it
+            done += max(0.0, last - starts[segment]) if last is not None else 0.0
+            segment, last = segment + 1, None
+        active.append(done + max(0.0, t - starts[segment]))
+        last = t
+    return active
 
 
 def learning_rows(grid: Path) -> list[dict]:
-    """Every evaluation of every run under GRID/<method>/seed<k>: its steps, wall seconds since the
-    run first started (:func:`_run_start`; time stopped between a stop and its resume counts) and the
-    LEARNING_KEYS metrics (NaN if absent)."""
+    """Every evaluation of every run under GRID/<method>/seed<k>: its steps, wall seconds the run had
+    been running (:func:`_active_seconds`: start-up, random phase and evaluations count; the time
+    between a stop and its resume does not) and the LEARNING_KEYS metrics (NaN if absent)."""
     from jax_interp_drive.logger import read_metrics
 
     rows = []
     for run in sorted(grid.glob("*/seed*")):
         if not (run / "metrics.jsonl").exists():
             continue
-        start = _run_start(run)
-        by_step = {r["step"]: r for r in read_metrics(run / "metrics.jsonl") if "eval/return" in r}
+        records = read_metrics(run / "metrics.jsonl")
+        times = sorted(r["wall_time"] for r in records)
+        active = dict(zip(times, _active_seconds(times, _process_starts(run))))
+        by_step = {r["step"]: r for r in records if "eval/return" in r}
         for step in sorted(by_step):
             record = by_step[step]
             rows.append({"method": run.parent.name, "seed": int(run.name.removeprefix("seed")),
-                         "env_steps": int(step), "wall_s": round(record["wall_time"] - start, 1),
+                         "env_steps": int(step), "wall_s": round(active[record["wall_time"]], 1),
                          **{name: _number(record.get(key)) for name, key in LEARNING_KEYS.items()}})
     return rows
 

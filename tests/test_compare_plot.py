@@ -72,6 +72,23 @@ def test_learning_curves_csv_and_include_of_an_earlier_csv(tmp_path):
         plot.main([f"--grid={second}", "--learning", f"--include={tmp_path / 'bad.csv'}"])
 
 
+def test_learning_wall_time_skips_the_gap_between_a_stop_and_its_resume(tmp_path):
+    import json
+    run = tmp_path / "grid" / "latent_sac" / "seed0"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    for stamp in (1000, 90000):                        # the first start and a resume a day later
+        (run / f"events.out.tfevents.{stamp}.host").write_bytes(b"")
+    evals = [(1000, 1300.0), (2000, 1600.0), (3000, 90100.0), (4000, 90400.0)]   # (step, wall_time)
+    with open(run / "metrics.jsonl", "w") as f:
+        for step, wall in evals:
+            f.write(json.dumps({"step": step, "wall_time": wall, "eval/return": 1.0}) + "\n")
+    rows = plot.learning_rows(tmp_path / "grid")
+    # 600 s in the first process (1000 -> its last record at 1600), then 100 s and 400 s after resume
+    assert [(r["env_steps"], r["wall_s"]) for r in rows] == [(1000, 300.0), (2000, 600.0), (3000, 700.0),
+                                                               (4000, 1000.0)]
+
+
 def test_compare_cell_command_new_and_resumed(tmp_path):
     run_dir = tmp_path / "td3" / "seed1"
     command = compare.cell_command("latent_sac_mask_only", 1, run_dir, "urban_cpu.py", ["x=1"])
