@@ -80,6 +80,10 @@ def layer_rows(frames: int, sac_frames: int, dtype, backends: tuple[str, ...], r
                layers: tuple[str, ...] = ()) -> list[dict]:
     """Times every layer (only those whose name starts with one of ``layers``, if given)."""
     dtype_name = jnp.dtype(dtype).name
+    # A backend whose convs of this dtype fall back to XLA (bf16 without AVX-512 BF16 / AMX) is
+    # labelled as train_step.py labels it, e.g. "onednn>xla".
+    shown = {b: b if networks.resolve_conv_backend(b, dtype) == b else f"{b}>{networks.resolve_conv_backend(b, dtype)}"
+             for b in backends}
     key = jax.random.PRNGKey(0)
     rows = []
     wanted = lambda name: not layers or name.startswith(layers)
@@ -111,7 +115,7 @@ def layer_rows(frames: int, sac_frames: int, dtype, backends: tuple[str, ...], r
         name = f"enc{index + 1} {k}x{k}/2"
         kernel = 0.1 * jax.random.normal(key, (k, k, c_in, c_out))
         macs = (size // 2) ** 2 * k * k * c_in * c_out
-        ours = [(b, lambda x, w, b=b: networks.encoder_conv(x, w, dtype, b)) for b in backends]
+        ours = [(shown[b], lambda x, w, b=b: networks.encoder_conv(x, w, dtype, b)) for b in backends]
         plain = lambda x, w: plain_conv(x, w, 2, "SAME", dtype)
         tried = [("plain", plain), ("im2col", lambda x, w: patches_conv(x, w, dtype)),
                  ("s2d", lambda x, w: space_to_depth_conv(x, w, dtype))]
@@ -138,7 +142,7 @@ def layer_rows(frames: int, sac_frames: int, dtype, backends: tuple[str, ...], r
         kernel = 0.1 * jax.random.normal(key, (k, k, c_in, c_out))
         macs = size * size * k * k * c_in * c_out
         x = jax.random.normal(key, (frames, size, size, c_in))
-        ours = [(b, lambda x, w, b=b: networks.conv_transpose_2x(x, w, dtype, b)) for b in backends]
+        ours = [(shown[b], lambda x, w, b=b: networks.conv_transpose_2x(x, w, dtype, b)) for b in backends]
         variants = ours + ([("plain", lambda x, w: plain_conv_transpose(x, w, dtype))]
                                           if compare else [])
         for variant, apply in variants:
@@ -168,9 +172,10 @@ def main() -> None:
     rows = [row for dtype in dtypes
             for row in layer_rows(args.frames, args.sac_frames, dtype, backends, args.repeats, args.compare, layers)]
     for key in sorted({(row["variant"], row["dtype"]) for row in rows if row["variant"] != "matmul"}):
+        library = key[0].split(">")[0] in backends            # a networks.py variant, maybe fallen back
         total = sum(r["seconds"] for r in rows if (r["variant"], r["dtype"]) == key or
-                    (key[0] in backends and (r["variant"], r["dtype"]) == ("matmul", key[1])))
-        print(f"sum of {key[0]} {key[1]} rows{' (with the matmul rows)' if key[0] in backends else ''}: {total:.2f} s")
+                    (library and (r["variant"], r["dtype"]) == ("matmul", key[1])))
+        print(f"sum of {key[0]} {key[1]} rows{' (with the matmul rows)' if library else ''}: {total:.2f} s")
     if args.json:
         with open(args.json, "w") as file:
             json.dump(dict(rows=rows, jax=jax.__version__, onednn=onednn.status()), file, indent=2)
