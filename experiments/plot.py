@@ -99,15 +99,21 @@ LEARNING_KEYS = {"route_progress": "eval/route_progress", "route_completion": "e
 
 
 def _process_starts(run: Path) -> list[float]:
-    """When each process of the run opened its log, sorted: the creation times of its TensorBoard
-    events files (every start and resume opens one, after its start-up), else config.json's mtime."""
+    """When each process of the run started, sorted: the creation times of its TensorBoard events
+    files (every start and resume opens one, after its start-up). config.json is written before
+    that by the newest process (a start or a resume), so its mtime replaces that process's stamp,
+    which then counts its start-up too (restoring, compiling)."""
     stamps = sorted(float(events.name.split(".")[3]) for events in run.glob("events.out.tfevents.*")
                     if events.name.split(".")[3].isdigit())
-    return stamps or [(run / "config.json").stat().st_mtime]
+    written = (run / "config.json").stat().st_mtime
+    later = [i for i, stamp in enumerate(stamps) if stamp >= written]
+    if later and (later[0] == 0 or written > stamps[later[0] - 1]):
+        stamps[later[0]] = written
+    return stamps or [written]
 
 
 def _active_seconds(times: list[float], starts: list[float]) -> list[float]:
-    """Seconds the run's processes had been logging at each record time (sorted ``times``): the time
+    """Seconds the run's processes had been running at each record time (sorted ``times``): the time
     from each process's start to its last record, summed over the earlier processes, plus the time
     since the current one started. The time between a stop and its resume does not count."""
     active, done, segment, last = [], 0.0, 0, None
@@ -122,8 +128,8 @@ def _active_seconds(times: list[float], starts: list[float]) -> list[float]:
 
 def learning_rows(grid: Path) -> list[dict]:
     """Every evaluation of every run under GRID/<method>/seed<k>: its steps, wall seconds the run had
-    been running (:func:`_active_seconds`: start-up, random phase and evaluations count; the time
-    between a stop and its resume does not) and the LEARNING_KEYS metrics (NaN if absent)."""
+    been running (:func:`_active_seconds`: the random phase and evaluations count, the time between
+    a stop and its resume does not) and the LEARNING_KEYS metrics (NaN if absent)."""
     from jax_interp_drive.logger import read_metrics
 
     rows = []

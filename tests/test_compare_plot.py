@@ -74,6 +74,7 @@ def test_learning_curves_csv_and_include_of_an_earlier_csv(tmp_path):
 
 def test_learning_wall_time_skips_the_gap_between_a_stop_and_its_resume(tmp_path):
     import json
+    import os
     run = tmp_path / "grid" / "latent_sac" / "seed0"
     run.mkdir(parents=True)
     (run / "config.json").write_text("{}")
@@ -87,6 +88,9 @@ def test_learning_wall_time_skips_the_gap_between_a_stop_and_its_resume(tmp_path
     # 600 s in the first process (1000 -> its last record at 1600), then 100 s and 400 s after resume
     assert [(r["env_steps"], r["wall_s"]) for r in rows] == [(1000, 300.0), (2000, 600.0), (3000, 700.0),
                                                                (4000, 1000.0)]
+    os.utime(run / "config.json", (89880.0, 89880.0))  # the resume wrote it 120 s before its log opened
+    rows = plot.learning_rows(tmp_path / "grid")
+    assert [r["wall_s"] for r in rows] == [300.0, 600.0, 820.0, 1120.0]
 
 
 def test_compare_cell_command_new_and_resumed(tmp_path):
