@@ -33,9 +33,11 @@ METHODS = {
     "sac_state": ("sac_state", []),
     # Ablations of the CPU preset's levers (docs/learning.md), one switched off each, and all.
     "latent_sac_1transition": ("latent_sac", ["latent_sac.sac_transitions=1"]),
-    "latent_sac_1step": ("latent_sac", ["latent_sac.n_step=1"]),
+    "latent_sac_1step": ("latent_sac", ["latent_sac.n_step=1"]),   # the preset since session 7
+    "latent_sac_3step": ("latent_sac", ["latent_sac.n_step=3"]),   # the preset of sessions 4-6
     "latent_sac_2transitions_2step": ("latent_sac", ["latent_sac.sac_transitions=2", "latent_sac.n_step=2"]),
     "latent_sac_no_pretrain": ("latent_sac", ["latent_sac.model_pretrain_steps=0"]),
+    "latent_sac_train_every2": ("latent_sac", ["train.train_every=2"]),   # 1 update per 2 env steps
     "latent_sac_no_speedometer": ("latent_sac", ["latent_sac.measurements=()"]),
     "latent_sac_speedometer_std0.1": ("latent_sac", ["latent_sac.measurement_std=0.1"]),
     # Diagnosis: the latent agent handed the oracle's privileged state as a measurement (how far

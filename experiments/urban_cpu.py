@@ -27,15 +27,17 @@ def get_config() -> ml_collections.ConfigDict:
     for name in ("dqn", "ddpg", "td3", "sac"):
         config[name].batch_size = 32
         config[name].seq_len = 8
-    # Levers (docs/learning.md): SAC on the last 4 transitions of every window with 3-step
+    # Levers (docs/learning.md): SAC on the last 4 transitions of every window with 1-step
     # returns, the model pre-trained on the random phase before SAC starts, one train iteration
     # per environment step, and the speedometer (env.measurements) encoded beside the images and
     # reconstructed precisely (std 0.02 of speed / 8 m/s = 0.16 m/s). Without the speedometer both
     # seeds drove (0.50 / 0.47 route progress at 2000 steps) and then collapsed into standing still;
     # with it reconstructed loosely (std 0.1) they collapsed too; with it precise, seed 0 keeps its
-    # lane and reaches 0.61 at 4000 steps (seed 1: 0.25).
+    # lane and reaches 0.61 at 4000 steps (seed 1: 0.25). 1-step instead of 3-step returns (session
+    # 7): 0.87 / 0.74 route progress at 6000 steps, 70 % / 40 % of the routes completed (3-step:
+    # 0.73 / 0.75 and 30 % / 30 % on the Intel machine, 0.56 and 0 % for seed 0 on the AMD one).
     config.latent_sac.sac_transitions = 4
-    config.latent_sac.n_step = 3
+    config.latent_sac.n_step = 1
     config.latent_sac.model_pretrain_steps = 500
     config.latent_sac.measurements = ("speed",)
     config.latent_sac.measurement_std = 0.02
