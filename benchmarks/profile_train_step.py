@@ -82,8 +82,8 @@ def layer_rows(frames: int, sac_frames: int, dtype, backends: tuple[str, ...], r
     dtype_name = jnp.dtype(dtype).name
     # A backend whose convs of this dtype fall back to XLA (bf16 without AVX-512 BF16 / AMX) is
     # labelled as train_step.py labels it, e.g. "onednn>xla".
-    shown = {b: b if networks.resolve_conv_backend(b, dtype) == b else f"{b}>{networks.resolve_conv_backend(b, dtype)}"
-             for b in backends}
+    runs_on = {b: networks.resolve_conv_backend(b, dtype) for b in backends}
+    shown = {b: b if runs_on[b] == b else f"{b}>{runs_on[b]}" for b in backends}
     key = jax.random.PRNGKey(0)
     rows = []
     wanted = lambda name: not layers or name.startswith(layers)
