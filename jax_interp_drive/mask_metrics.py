@@ -1,0 +1,140 @@
+"""Per-class metrics of the bird-eye mask: which pixels show road, markings, route, vehicles, ego
+and stop lines, and how many of them a decoded mask gets right.
+
+Classes are read from colours, as ``envs/sensors.py`` draws them (later layers cover earlier
+ones, so each pixel shows one class): off-road black, road grey, markings white, route blue, stop
+lines cyan / yellow / magenta (by signal state), other vehicles green with their history frames in
+darker greens (a vehicle's trail counts as vehicle), ego red. The mask is drawn supersampled and
+area-averaged, so edge pixels are mixtures: every pixel, true or decoded, takes the class of the
+**nearest palette colour** (squared RGB distance, images in [0, 1], decoded values clipped), which
+splits a two-colour mixture at half way. The same rule serves true and decoded masks.
+
+Per class ``c`` and frame: ``I`` = pixels of class c in both masks, ``T`` in the true one, ``D`` in
+the decoded one. Over the frames where the true mask shows the class (``T > 0``), pooled:
+IoU = ΣI / Σ(T + D − I), recall = ΣI / ΣT. ``vehicle_ahead`` is the vehicle class restricted to the
+region ``0 < u <= ahead_m`` ahead of the ego centre and ``|v| <= half_width_m`` beside it (metres,
+the sensors' view geometry).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from jax_interp_drive.envs import sensors
+
+CLASSES = ("offroad", "road", "marking", "route", "vehicle", "ego", "stop_line")  # label order
+REPORTED = CLASSES[1:] + ("vehicle_ahead",)  # the classes with metrics (off-road is background)
+VEHICLE, EGO = CLASSES.index("vehicle"), CLASSES.index("ego")
+COLLISION_FRAMES = 4  # frames before impact in which the colliding vehicle may have been decoded
+
+
+def palette(history_frames: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """The bird-eye colours (P, 3) float in [0, 1] and their class labels (P,) int."""
+    greens = [round(255 * (history_frames - age) / history_frames) for age in range(1, history_frames)]
+    entries = [(sensors.BIRDEYE_OFFROAD_RGB, "offroad"), (sensors.BIRDEYE_ROAD_RGB, "road"),
+               (sensors.BIRDEYE_MARKING_RGB, "marking"), (sensors.BIRDEYE_ROUTE_RGB, "route"),
+               (sensors.BIRDEYE_VEHICLE_RGB, "vehicle"), (sensors.BIRDEYE_EGO_RGB, "ego")]
+    entries += [((0, green, 0), "vehicle") for green in greens]
+    entries += [(rgb, "stop_line") for rgb in sensors.STOP_LINE_RGB]
+    colours = np.array([rgb for rgb, _ in entries], np.float32) / 255.0
+    return colours, np.array([CLASSES.index(name) for _, name in entries], np.int32)
+
+
+def unit_mask(mask: np.ndarray) -> np.ndarray:
+    """A mask as float32 in [0, 1]: uint8 divided by 255, floats clipped."""
+    mask = np.asarray(mask)
+    if mask.dtype == np.uint8:
+        return mask.astype(np.float32) / 255.0
+    return np.clip(mask.astype(np.float32), 0.0, 1.0)
+
+
+def pixel_classes(mask01, history_frames: int = 4, xp=np):
+    """Nearest-colour class labels: mask (..., H, W, 3) in [0, 1] -> (..., H, W) int32 indices of
+    ``CLASSES``. ``xp`` is ``numpy`` or ``jax.numpy`` (the same rule inside a jitted loss)."""
+    if mask01.shape[-1] != 3:
+        raise ValueError(f"a bird-eye mask has 3 channels, got shape {tuple(mask01.shape)}")
+    colours, labels = palette(history_frames)
+    # |m - p|² = |m|² - 2 m·p + |p|², without a (..., P, 3) intermediate
+    distance = (xp.sum(mask01 * mask01, -1, keepdims=True) - 2.0 * (mask01 @ colours.T)
+                + xp.sum(colours * colours, -1))  # (..., H, W, P)
+    return xp.asarray(labels)[xp.argmin(distance, -1)]
+
+
+def ahead_region(sensors_config, ahead_m: float = 10.0, half_width_m: float = 4.0) -> np.ndarray:
+    """(S, S) bool: pixels whose centre lies 0 < u <= ahead_m ahead of the ego centre and
+    |v| <= half_width_m beside it (heading up, ``sensors.py``'s view geometry)."""
+    size, res = sensors_config.image_size, sensors_config.view_m / sensors_config.image_size
+    centres = np.arange(size) + 0.5
+    forward = sensors_config.view_m - sensors_config.ego_offset_m - centres * res  # (S,) u per row
+    lateral = (centres - size / 2) * res  # (S,) v of each column's centre
+    return ((forward > 0) & (forward <= ahead_m))[:, None] & (np.abs(lateral) <= half_width_m)[None, :]
+
+
+def frame_counts(true_classes: np.ndarray, decoded_classes: np.ndarray, ahead: np.ndarray) -> np.ndarray:
+    """Per frame and reported class, [I, T, D] pixel counts: (..., H, W) labels -> (..., K, 3)
+    int64, K = len(REPORTED)."""
+    if true_classes.shape != decoded_classes.shape:
+        raise ValueError(f"mask shapes differ: true {true_classes.shape} vs decoded {decoded_classes.shape}")
+    counts = []
+    for name in REPORTED:
+        label, region = (VEHICLE, ahead) if name == "vehicle_ahead" else (CLASSES.index(name), True)
+        true, decoded = (true_classes == label) & region, (decoded_classes == label) & region
+        counts.append(np.stack([np.sum(true & decoded, (-2, -1)), np.sum(true, (-2, -1)),
+                                np.sum(decoded, (-2, -1))], -1))
+    return np.stack(counts, -2).astype(np.int64)
+
+
+def class_metrics(counts: np.ndarray) -> dict[str, float]:
+    """Pooled IoU and recall per reported class over the frames (N, K, 3) where it is present:
+    {"mask_iou/<class>", "mask_recall/<class>", "mask_frames/<class>"}; a class never present
+    gets only its frame count (0)."""
+    counts = np.asarray(counts).reshape(-1, len(REPORTED), 3)
+    metrics = {}
+    for k, name in enumerate(REPORTED):
+        present = counts[:, k][counts[:, k, 1] > 0]  # (n, 3)
+        metrics[f"mask_frames/{name}"] = float(len(present))
+        if len(present):
+            inter, true, decoded = present.sum(0)
+            metrics[f"mask_iou/{name}"] = float(inter / (true + decoded - inter))
+            metrics[f"mask_recall/{name}"] = float(inter / true)
+    return metrics
+
+
+def nearest_vehicle(true_classes: np.ndarray, ego_pixel: tuple[float, float]) -> np.ndarray | None:
+    """(H, W) bool pixels of the true vehicle blob (8-connected) nearest the ego pixel (row, col),
+    or None when no vehicle is in view."""
+    count, blobs = cv2.connectedComponents((true_classes == VEHICLE).astype(np.uint8), connectivity=8)
+    if count < 2:
+        return None
+    rows, cols = np.nonzero(blobs)
+    distance = np.hypot(rows + 0.5 - ego_pixel[0], cols + 0.5 - ego_pixel[1])
+    return blobs == blobs[rows[np.argmin(distance)], cols[np.argmin(distance)]]
+
+
+def ego_pixel(sensors_config) -> tuple[float, float]:
+    """The ego centre's continuous (row, col) in the mask."""
+    size, res = sensors_config.image_size, sensors_config.view_m / sensors_config.image_size
+    return size - sensors_config.ego_offset_m / res, size / 2
+
+
+def collision_frames(true_classes: np.ndarray, decoded_classes: np.ndarray,
+                     sensors_config) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame (N, H, W) labels: whether a true vehicle is in view, and whether the decoded mask
+    shows the one nearest the ego (any of its pixels decoded as vehicle). Both (N,) bool."""
+    in_view, decoded = np.zeros(len(true_classes), bool), np.zeros(len(true_classes), bool)
+    for i, (true, guess) in enumerate(zip(true_classes, decoded_classes)):
+        blob = nearest_vehicle(true, ego_pixel(sensors_config))
+        if blob is not None:
+            in_view[i], decoded[i] = True, bool(np.any(blob & (guess == VEHICLE)))
+    return in_view, decoded
+
+
+def collision_metrics(seen: Sequence[bool]) -> dict[str, float]:
+    """The share of collisions whose colliding vehicle was decoded in any of the last
+    ``COLLISION_FRAMES`` frames (``seen``: one flag per collision)."""
+    if not len(seen):
+        return {}
+    return {"collision_vehicle_decoded_rate": float(np.mean(seen)), "collisions": float(len(seen))}
