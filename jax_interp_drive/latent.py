@@ -23,6 +23,7 @@ import numpy as np
 from jax_interp_drive.networks import (Decoder64, Encoder64, GaussianHead, MeasurementDecoder, MeasurementEncoder,
                                        check_conv_backend, compute_dtype)
 from jax_interp_drive.envs.sensors import SENSOR_NAMES
+from jax_interp_drive.mask_metrics import CLASSES, MASK, pixel_classes
 
 IMAGE_CHANNELS = 3  # every reconstructed image is (S, S, 3)
 
@@ -44,6 +45,15 @@ def default_config() -> ml_collections.ConfigDict:
         measurement_std=0.1,
         compute_dtype="float32",
         conv_backend="auto",  # "auto" (oneDNN where it loads, else XLA) | "xla" | "onednn"
+        # Levers for small mask classes; the defaults are the paper's ELBO exactly. The bird-eye
+        # log-density of each pixel is weighted by its TRUE class (mask_metrics.CLASSES).
+        mask_class_weights={name: 1.0 for name in CLASSES},
+        # KL balancing and free nats as in DreamerV3: the KL term's value is max(KL, free_nats) per
+        # step; its gradient reaches the prior through KL(sg(q) ‖ p) weighted 2·kl_balance and the
+        # posterior through KL(q ‖ sg(p)) weighted 2·(1 − kl_balance), each clipped at free_nats
+        # (0.5 and 0: the plain KL; DreamerV3's β_dyn 0.5 / β_rep 0.1 is kl_balance = 5/6).
+        kl_balance=0.5,
+        free_nats=0.0,
     ))
 
 
@@ -63,6 +73,13 @@ def check_config(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"config.measurement_std must be > 0, got {config.measurement_std}")
     compute_dtype(config.compute_dtype)
     check_conv_backend(config.conv_backend)
+    weights = dict(config.mask_class_weights)
+    if set(weights) != set(CLASSES) or not all(w >= 0 for w in weights.values()):
+        raise ValueError(f"config.mask_class_weights must give a weight >= 0 to each of {CLASSES}, got {weights}")
+    if not 0.0 <= config.kl_balance <= 1.0:
+        raise ValueError(f"config.kl_balance must lie in [0, 1], got {config.kl_balance}")
+    if not config.free_nats >= 0:
+        raise ValueError(f"config.free_nats must be >= 0, got {config.free_nats}")
 
 
 class Modules(NamedTuple):
@@ -241,18 +258,48 @@ def prior_rollout(params: dict, config: ml_collections.ConfigDict, latent: jax.A
     return jnp.moveaxis(latents, 0, -2)
 
 
+def image_log_likelihood(config: ml_collections.ConfigDict, name: str, target: jax.Array,
+                         mean: jax.Array) -> jax.Array:
+    """log N(target; mean, likelihood_std²) summed over (..., S, S, 3) -> (...); for the mask, each
+    pixel's log-density is weighted by ``config.mask_class_weights`` of its class in ``target``."""
+    weights = dict(config.mask_class_weights)
+    if name != MASK or all(weights[c] == 1.0 for c in CLASSES):
+        return normal_log_likelihood(target, mean, config.likelihood_std)
+    per_pixel = normal_log_likelihood(target, mean, config.likelihood_std, event_ndims=1)  # (..., S, S)
+    weight = jnp.asarray([weights[c] for c in CLASSES], jnp.float32)[pixel_classes(target, xp=jnp)]
+    return jnp.sum(weight * per_pixel, axis=(-2, -1))
+
+
+def kl_objective(config: ml_collections.ConfigDict, stats: Mapping[str, jax.Array],
+                 kl1: jax.Array) -> jax.Array:
+    """The KL term the loss minimises, (B, T): ``kl1`` itself at the defaults, else DreamerV3's
+    balanced KL with free nats (``default_config``)."""
+    alpha, free = config.kl_balance, config.free_nats
+    if alpha == 0.5 and free == 0.0:
+        return kl1
+    sg = jax.lax.stop_gradient
+    dynamics = kl_diag_normal(sg(stats["post_mean"]), sg(stats["post_std"]), stats["prior_mean"], stats["prior_std"])
+    representation = kl_diag_normal(stats["post_mean"], stats["post_std"], sg(stats["prior_mean"]),
+                                    sg(stats["prior_std"]))
+    if free > 0:
+        dynamics, representation = jnp.maximum(dynamics, free), jnp.maximum(representation, free)
+    doubled = 2.0 * alpha * dynamics + 2.0 * (1.0 - alpha) * representation  # value 2·max(KL, free)
+    return doubled - 0.5 * sg(doubled)
+
+
 def elbo_terms(params: dict, config: ml_collections.ConfigDict, batch: Mapping[str, jax.Array],
                key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array], jax.Array]:
     """Like :func:`elbo`, also returning the posterior latent samples (B, T, z)."""
     features = encode(params, config, batch)  # (B, T, F)
     latents, stats = posterior(params, config, features, batch["action"], batch["is_first"], key)
     kl1 = kl_diag_normal(stats["post_mean"], stats["post_std"], stats["prior_mean"], stats["prior_std"])  # (B, T)
+    kl_loss = kl_objective(config, stats, kl1)  # (B, T)
     decoded = decode(params, config, latents)  # name -> (B, T, S, S, 3)
     metrics = {}
     log_likelihood = jnp.zeros_like(kl1)  # (B, T)
     for name, mean in decoded.items():
         target = batch[name].astype(jnp.float32) / 255.0  # (B, T, S, S, 3)
-        image_ll = normal_log_likelihood(target, mean, config.likelihood_std)  # (B, T)
+        image_ll = image_log_likelihood(config, name, target, mean)  # (B, T)
         log_likelihood = log_likelihood + image_ll
         metrics[f"model/log_likelihood/{name}"] = jnp.mean(jnp.sum(image_ll, axis=1))
         metrics[f"model/mse/{name}"] = jnp.mean((mean - target) ** 2)
@@ -265,17 +312,19 @@ def elbo_terms(params: dict, config: ml_collections.ConfigDict, batch: Mapping[s
         metrics[f"model/log_likelihood/{name}"] = jnp.mean(jnp.sum(measurement_ll, axis=1))
         metrics[f"model/mae/{name}"] = jnp.mean(jnp.abs(mean - target))
     elbo_value = jnp.mean(jnp.sum(log_likelihood - kl1, axis=1))
+    objective = elbo_value if kl_loss is kl1 else jnp.mean(jnp.sum(log_likelihood - kl_loss, axis=1))
     metrics["model/kl1"] = jnp.mean(jnp.sum(kl1, axis=1))
     metrics["model/kl2"] = jnp.zeros((), jnp.float32)  # q(z2) is p(z2)'s network
     metrics["model/elbo"] = elbo_value
-    metrics["model/loss"] = -elbo_value
-    return -elbo_value, metrics, latents
+    metrics["model/loss"] = -objective
+    return -objective, metrics, latents
 
 
 def elbo(params: dict, config: ml_collections.ConfigDict, batch: Mapping[str, jax.Array],
          key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Model loss −mean_B Σ_t [Σ_images log N(x | decoded, std) + Σ_measurements log N(m | decoded,
-    measurement_std) − KL1_t − KL2_t] and its metrics.
+    measurement_std) − KL1_t − KL2_t] and its metrics (the mask's log-density class-weighted and
+    KL1 balanced / clipped where the config's levers say so; model/elbo stays the plain ELBO).
 
     batch: images uint8 (B, T, S, S, C) for ``config.inputs``/``reconstruct``, measurements float32
     (B, T, M) for ``config.measurements``, ``action`` (B, T, A), ``is_first`` (B, T). Metrics (f32 scalars): model/loss, model/elbo, model/kl1,

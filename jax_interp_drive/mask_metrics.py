@@ -25,6 +25,7 @@ import numpy as np
 
 from jax_interp_drive.envs import sensors
 
+MASK = "birdeye"  # the observation that is the mask
 CLASSES = ("offroad", "road", "marking", "route", "vehicle", "ego", "stop_line")  # label order
 REPORTED = CLASSES[1:] + ("vehicle_ahead",)  # the classes with metrics (off-road is background)
 VEHICLE, EGO = CLASSES.index("vehicle"), CLASSES.index("ego")

@@ -10,6 +10,7 @@ import pytest
 from jax_interp_drive import latent
 from jax_interp_drive.config import merge_config
 from jax_interp_drive.envs.sensors import SENSOR_NAMES
+from jax_interp_drive.mask_metrics import CLASSES, pixel_classes
 
 from synthetic import random_batch as synthetic_batch
 
@@ -208,3 +209,62 @@ def test_measurements_are_encoded_and_reconstructed():
     assert float(trained["model/mae/speed"]) < 0.5 * float(metrics["model/mae/speed"])
     with pytest.raises(ValueError, match="camera"):
         latent.check_config(tiny_config(measurements=("camera",)))
+
+
+def test_class_weighted_mask_likelihood_matches_hand_computation():
+    # A 1x2 mask: a vehicle pixel (0, 1, 0) and an off-road one (0, 0, 0), decoded as 0.5 grey:
+    # every channel is 0.5 off, log-density c = -0.5 (0.5 / std)² - log std - log(2π)/2.
+    target = jnp.array([[[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]]])           # (S=1, S=2, 3)
+    mean = jnp.full((1, 2, 3), 0.5)
+    std = np.sqrt(0.1)
+    c = -0.5 * (0.5 / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
+    weighted = tiny_config(mask_class_weights=dict(vehicle=3.0))
+    np.testing.assert_allclose(latent.image_log_likelihood(weighted, "birdeye", target, mean), 12 * c, rtol=1e-6)
+    np.testing.assert_allclose(latent.image_log_likelihood(tiny_config(), "birdeye", target, mean), 6 * c, rtol=1e-6)
+    np.testing.assert_allclose(latent.image_log_likelihood(weighted, "camera", target, mean), 6 * c, rtol=1e-6)
+
+
+def test_default_levers_give_the_plain_elbo_bit_for_bit(setup):
+    config, params, _ = setup
+    batch, key = random_batch(3), jax.random.PRNGKey(4)
+    loss, metrics = latent.elbo(params, config, batch, key)
+    features = latent.encode(params, config, batch)
+    latents, stats = latent.posterior(params, config, features, batch["action"], batch["is_first"], key)
+    kl = latent.kl_diag_normal(stats["post_mean"], stats["post_std"], stats["prior_mean"], stats["prior_std"])
+    ll = sum(latent.normal_log_likelihood(batch[name].astype(jnp.float32) / 255.0, mean, config.likelihood_std)
+             for name, mean in latent.decode(params, config, latents).items())
+    plain = -jnp.mean(jnp.sum(ll - kl, axis=1))
+    assert np.asarray(loss).tobytes() == np.asarray(plain).tobytes()
+    assert float(metrics["model/loss"]) == -float(metrics["model/elbo"])
+    # Vehicles weighted 4x: the loss drops by 3x the vehicle pixels' log-density (classes of the
+    # true mask by nearest colour; random images hold every class).
+    weighted, _ = latent.elbo(params, merge_config(config, {"mask_class_weights": {"vehicle": 4.0}}), batch, key)
+    target = batch["birdeye"].astype(np.float32) / 255.0
+    per_pixel = latent.normal_log_likelihood(target, latent.decode(params, config, latents)["birdeye"],
+                                             config.likelihood_std, event_ndims=1)  # (B, T, S, S)
+    vehicle = np.asarray(pixel_classes(target)) == CLASSES.index("vehicle")
+    assert vehicle.mean() > 0.05
+    expected = plain - 3.0 * np.sum(np.where(vehicle, per_pixel, 0.0)) / B
+    np.testing.assert_allclose(weighted, expected, rtol=1e-4)
+
+
+def test_kl_balance_and_free_nats_match_hand_gradients():
+    # q = N(1, 1), p = N(0, 1): KL = 0.5, dKL/dmean_q = 1, dKL/dmean_p = -1.
+    def objective(means, **levers):
+        stats = dict(post_mean=means[:1][None], post_std=jnp.ones((1, 1)),
+                     prior_mean=means[1:][None], prior_std=jnp.ones((1, 1)))
+        kl1 = latent.kl_diag_normal(stats["post_mean"], stats["post_std"], stats["prior_mean"], stats["prior_std"])
+        return jnp.sum(latent.kl_objective(tiny_config(**levers), stats, kl1))
+
+    means = jnp.array([1.0, 0.0])
+    for levers, value, grads in [(dict(), 0.5, [1.0, -1.0]),
+                                 (dict(kl_balance=0.8), 0.5, [0.4, -1.6]),      # 2·0.2, 2·0.8
+                                 (dict(kl_balance=0.8, free_nats=1.0), 1.0, [0.0, 0.0]),
+                                 (dict(free_nats=0.25), 0.5, [1.0, -1.0])]:
+        v, g = jax.value_and_grad(lambda m: objective(m, **levers))(means)
+        np.testing.assert_allclose(v, value, rtol=1e-6)
+        np.testing.assert_allclose(g, grads, rtol=1e-6, atol=1e-7)
+    for bad, match in [(dict(kl_balance=1.5), "kl_balance"), (dict(free_nats=-1.0), "free_nats"),
+                       (dict(mask_class_weights=dict(vehicle=-2.0)), "mask_class_weights")]:
+        with pytest.raises(ValueError, match=match):
+            latent.check_config(tiny_config(**bad))
