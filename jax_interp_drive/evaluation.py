@@ -17,7 +17,7 @@ from collections.abc import Mapping
 import jax
 import numpy as np
 
-from jax_interp_drive import acting, viz
+from jax_interp_drive import acting, mask_metrics, viz
 from jax_interp_drive.envs.sensors import SENSOR_NAMES
 from jax_interp_drive.envs.urban import REWARD_TERMS
 
@@ -73,6 +73,10 @@ class Episode:
     reward_terms: dict[str, float] = dataclasses.field(default_factory=dict)  # episode sums
     out_of_lane: bool = False
     ticks: int = 0
+    # Per-class mask metrics (mask_metrics.py): [I, T, D] counts (K, 3) per frame; and for a
+    # collision, per kept frame, whether a true vehicle was in view and whether it was decoded.
+    mask_counts: list[np.ndarray] = dataclasses.field(default_factory=list)
+    collision_marks: tuple[np.ndarray, np.ndarray] | None = None
 
     def returns_to_go(self, gamma: float) -> np.ndarray:
         """(length,) discounted return from each step to the episode's end, G_t = r_t + γ G_{t+1}."""
@@ -97,6 +101,8 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
     stepper = acting.EpisodeStepper(algo, env, algo.initial_filter_state(state))
     stepper.reset(seed)
     has_decoder = "decode" in algo.CAPABILITIES
+    view = env.unwrapped.config.sensors                 # the mask's geometry and colours
+    ahead = mask_metrics.ahead_region(view)
     q_value = algo.q_value if "q_value" in algo.CAPABILITIES else None
     ep = Episode(0.0, 0.0, 0, False, False, 0.0, [], {}, {}, [], [])
     discount = 1.0
@@ -110,6 +116,8 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
             decoded = {name: np.asarray(image) for name, image in decoded.items()}
         if MASK in decoded:
             ep.mask_errors.append(float(mask_error(decoded[MASK], obs[MASK])))
+            ep.mask_counts.append(mask_metrics.frame_counts(
+                mask_metrics.mask_classes(obs[MASK], view), mask_metrics.mask_classes(decoded[MASK], view), ahead))
         true_images = {name: image for name, image in obs.items() if np.ndim(image) == 3}  # not vectors
         for frames, images in ((ep.true_frames, true_images), (ep.decoded_frames, decoded)):
             for name, image in images.items():
@@ -139,6 +147,10 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
         ep.route_completed |= bool(info.get("route_completed", False))
         ep.route_progress = float(info.get("route_progress", 0.0))
         if step.episode is not None:
+            if ep.collision and MASK in ep.decoded_frames:
+                ep.collision_marks = mask_metrics.collision_frames(
+                    *(mask_metrics.mask_classes(np.stack(f[MASK]), view) for f in (ep.true_frames, ep.decoded_frames)),
+                    view)
             return ep
 
 
@@ -160,6 +172,11 @@ def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
     if errors:
         summary["mask_error_e"] = float(np.mean(errors))
         summary["mask_error_frames"] = float(len(errors))
+    counts = [c for ep in episodes for c in ep.mask_counts]
+    if counts:
+        summary.update(mask_metrics.class_metrics(np.stack(counts)))
+        summary.update(mask_metrics.collision_metrics(
+            [ep.collision_marks for ep in episodes if ep.collision_marks is not None]))
     if not all(ep.steering for ep in episodes):       # no per-step diagnostics recorded
         return summary
     summary.update({   # diagnostics: how episodes end, how the policy steers
@@ -259,7 +276,8 @@ def write_figures(out_dir, algo, state, episodes: list[Episode], cfg,
             strip = viz.failure_strip(
                 true_seq, decoded_seq, cfg.failure_frames, names,
                 title=f"{title}: last frames before the collision of episode {i}",
-                times=times(range(ep.length - kept, ep.length)))
+                times=times(range(ep.length - kept, ep.length)),
+                marks=None if ep.collision_marks is None else viz.vehicle_marks(*ep.collision_marks))
             written.append(viz.save_png(out / f"collision_{i}.png", strip))
     recorded = [ep for ep in episodes if ep.latents]
     if recorded:

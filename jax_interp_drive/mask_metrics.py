@@ -64,6 +64,11 @@ def pixel_classes(mask01, history_frames: int = 4, xp=np):
     return xp.asarray(labels)[xp.argmin(distance, -1)]
 
 
+def mask_classes(mask: np.ndarray, sensors_config) -> np.ndarray:
+    """Class labels (..., H, W) of a uint8 or [0, 1] float mask drawn with ``sensors_config``."""
+    return pixel_classes(unit_mask(mask), sensors_config.history_frames)
+
+
 def ahead_region(sensors_config, ahead_m: float = 10.0, half_width_m: float = 4.0) -> np.ndarray:
     """(S, S) bool: pixels whose centre lies 0 < u <= ahead_m ahead of the ego centre and
     |v| <= half_width_m beside it (heading up, ``sensors.py``'s view geometry)."""
@@ -133,9 +138,13 @@ def collision_frames(true_classes: np.ndarray, decoded_classes: np.ndarray,
     return in_view, decoded
 
 
-def collision_metrics(seen: Sequence[bool]) -> dict[str, float]:
-    """The share of collisions whose colliding vehicle was decoded in any of the last
-    ``COLLISION_FRAMES`` frames (``seen``: one flag per collision)."""
-    if not len(seen):
+def collision_metrics(marks: Sequence[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
+    """Over collisions (one :func:`collision_frames` pair each, frames up to the impact): the
+    share whose true mask showed a vehicle in any of the last ``COLLISION_FRAMES`` frames, and
+    the share whose decoded mask showed that (nearest) vehicle in any of them."""
+    if not len(marks):
         return {}
-    return {"collision_vehicle_decoded_rate": float(np.mean(seen)), "collisions": float(len(seen))}
+    in_view = [bool(np.any(v[-COLLISION_FRAMES:])) for v, _ in marks]
+    seen = [bool(np.any(d[-COLLISION_FRAMES:])) for _, d in marks]
+    return {"collision_vehicle_in_view_rate": float(np.mean(in_view)),
+            "collision_vehicle_decoded_rate": float(np.mean(seen)), "collisions": float(len(marks))}

@@ -141,14 +141,21 @@ def failure_strip(
     pad: int = 2,
     title: str | None = None,
     times: Sequence[str] | None = None,
+    marks: Sequence[str] | None = None,
 ) -> np.ndarray:
     """The last ``last_k`` frames before a collision (all if the episode is shorter), true vs decoded.
 
     Same layout as :func:`prediction_strip`: per name a true row above a decoded row; ``times``
-    label every frame of the sequences (the kept last ones are shown).
+    label every frame of the sequences (the kept last ones are shown), ``marks`` (e.g.
+    :func:`vehicle_marks`) are added to those labels.
     """
     if last_k < 1:
         raise ValueError(f"last_k must be positive, got {last_k}")
+    if marks is not None:
+        if times is None or len(marks) != len(times):
+            raise ValueError(f"marks need one time label each, got {len(marks)} marks for "
+                             f"{None if times is None else len(times)} times")
+        times = [f"{t} {m}" for t, m in zip(times, marks)]
     return prediction_strip(
         {name: np.asarray(true_seq[name])[-last_k:] for name in names if name in true_seq},
         {name: np.asarray(decoded_seq[name])[-last_k:] for name in names if name in decoded_seq},
@@ -158,6 +165,12 @@ def failure_strip(
         times=None if times is None else list(times)[-last_k:],
         bottom_label="decoded",
     )
+
+
+def vehicle_marks(in_view: Sequence[bool], decoded: Sequence[bool]) -> list[str]:
+    """Per frame: "no car" (no true vehicle in view), "car seen" (the one nearest the ego
+    decoded) or "car MISSED" (``mask_metrics.collision_frames``' flags)."""
+    return ["car seen" if d else "car MISSED" if v else "no car" for v, d in zip(in_view, decoded, strict=True)]
 
 
 def save_png(path: str | Path, image: np.ndarray) -> Path:

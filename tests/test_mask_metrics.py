@@ -90,6 +90,38 @@ def test_collision_frames_take_the_vehicle_nearest_the_ego():
     assert in_view.tolist() == [True, False] and seen.tolist() == [False, False]
     _, seen = mm.collision_frames(t, mm.pixel_classes(mm.unit_mask(hand_made_frames()[1])), geometry())
     assert seen.tolist() == [True, False]
-    assert mm.collision_metrics([True, False, False, True]) == {
-        "collision_vehicle_decoded_rate": 0.5, "collisions": 4.0}
+    # collisions: seen 5 frames before impact only (too early), seen at impact, never in view
+    marks = [(np.ones(5, bool), np.array([1, 0, 0, 0, 0], bool)), (np.ones(2, bool), np.array([0, 1], bool)),
+             (np.zeros(6, bool), np.zeros(6, bool))]
+    assert mm.collision_metrics(marks) == {"collision_vehicle_in_view_rate": 2 / 3,
+                                           "collision_vehicle_decoded_rate": 1 / 3, "collisions": 3.0}
     assert mm.collision_metrics([]) == {}
+
+
+def test_evaluation_summary_keeps_the_class_metrics_and_collision_share():
+    from jax_interp_drive import evaluation
+
+    true, decoded = hand_made_frames()
+    t, d = (mm.pixel_classes(mm.unit_mask(x)) for x in (true, decoded))
+    counts = mm.frame_counts(t, d, mm.ahead_region(geometry(), ahead_m=3.0, half_width_m=1.5))
+    episodes = [evaluation.Episode(0.0, 0.0, 2, collision, False, 0.5, [0.1, 0.2], {}, {}, [], [])
+                for collision in (True, False)]
+    episodes[0].mask_counts = list(counts)
+    episodes[0].collision_marks = mm.collision_frames(t, d, geometry())
+    summary = evaluation.summarize(episodes)
+    assert summary["mask_iou/vehicle"] == pytest.approx(2 / 6) and summary["mask_recall/vehicle_ahead"] == 0.5
+    assert summary["collision_vehicle_decoded_rate"] == 1.0 and summary["collisions"] == 1.0
+    assert mm.collision_frames(t, d, geometry())[1].tolist() == [True, False]
+
+
+def test_collision_strip_labels_each_frame_with_its_mark():
+    from jax_interp_drive import viz
+
+    assert viz.vehicle_marks([True, True, False], [True, False, False]) == ["car seen", "car MISSED", "no car"]
+    frames = {"birdeye": np.zeros((3, 8, 8, 3), np.uint8)}
+    marked = viz.failure_strip(frames, frames, 2, ["birdeye"], title="t", times=["a", "b", "c"],
+                               marks=viz.vehicle_marks([True] * 3, [False] * 3))
+    plain = viz.failure_strip(frames, frames, 2, ["birdeye"], title="t", times=["a", "b", "c"])
+    assert marked.shape == plain.shape and not np.array_equal(marked, plain)
+    with pytest.raises(ValueError, match="marks need one time label each"):
+        viz.failure_strip(frames, frames, 2, ["birdeye"], title="t", times=["a", "b", "c"], marks=["x"])
