@@ -44,6 +44,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.train.actors = actors.default_config()
     # Data-parallel learner over a device mesh, multi-host via jax.distributed: sharding.py.
     config.train.sharding = sharding.default_config()
+    # Denser traffic while training: each training episode starts with env.num_vehicles rising
+    # linearly to curriculum_vehicles over the first curriculum_steps environment steps (0: off).
+    config.train.curriculum_vehicles = 0
+    config.train.curriculum_steps = 0
 
     config.eval = ml_collections.ConfigDict()
     config.eval.every = 5000

@@ -93,6 +93,25 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     if level not in TRANSFER_GUARD_LEVELS:
         raise ValueError(f"train.transfer_guard must be one of {TRANSFER_GUARD_LEVELS}, got '{level}'")
     envs.validate_config(config.env)
+    final, steps = config.train.get("curriculum_vehicles", 0), config.train.get("curriculum_steps", 0)
+    if final:
+        envs.validate_config(merge_config(config.env, {"num_vehicles": final}, "env"))  # fits the town
+        if config.train.get("actors", {}).get("backend", "inline") != "inline":
+            raise ValueError("train.curriculum_vehicles needs train.actors.backend='inline' (actors own "
+                             "their environments)")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        raise ValueError(f"train.curriculum_steps must be an int >= 0, got {steps!r}")
+
+
+def curriculum_vehicles(config: ml_collections.ConfigDict, step: int) -> int:
+    """The traffic density a training episode starting at environment step `step` gets:
+    env.num_vehicles rising linearly to train.curriculum_vehicles over train.curriculum_steps
+    (rounded; env.num_vehicles throughout where curriculum_vehicles is 0)."""
+    start, final = config.env.num_vehicles, config.train.get("curriculum_vehicles", 0)
+    if not final:
+        return start
+    steps = config.train.get("curriculum_steps", 0)
+    return final if step >= steps else int(round(start + (final - start) * step / steps))
 
 
 def has_checkpoint(run_dir: str | Path) -> bool:
@@ -263,6 +282,8 @@ class Trainer:
         self.latest = counters["latest"]
         if self.inline:          # the episode under way: replayed from plain data, then checked
             try:
+                episode_steps = json.loads(str(host["stepper"]["counters"]))["episode_length"]
+                self._set_density(self.step - episode_steps)      # as when its episode began
                 self.stepper.load_state_dict(host["stepper"])
             except (ValueError, KeyError, TypeError) as error:
                 raise CheckpointError(f"checkpoint step {step} in {self.checkpointer.directory}: bad "
@@ -278,6 +299,8 @@ class Trainer:
                                f"backend='{self.actors_config.backend}' the actors collect")
         with self._transfer_guard():
             self.key, act_key = acting.split_key(self.key)
+        if self.stepper.obs is None:                 # an episode begins: the curriculum's density
+            self._set_density(self.step)
         step = self.stepper.step(self.state, act_key, explore=self.step < self.config.train.random_steps,
                                  side={"policy_version": self.updates})
         self.timings["env"] += step.seconds["reset"] + step.seconds["env"]
@@ -289,6 +312,10 @@ class Trainer:
         if step.episode is not None:
             self.episodes += 1
         return step.episode
+
+    def _set_density(self, step: int) -> None:
+        """The inline environment's NPC count for an episode beginning at `step` (next reset)."""
+        self.stepper.env.unwrapped.traffic.num_vehicles = curriculum_vehicles(self.config, step)
 
     def _receive_step(self) -> dict[str, float] | None:
         """Actor mode: stores actor messages until one environment step arrived (restarting dead
