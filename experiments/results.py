@@ -1,0 +1,298 @@
+"""The results of a grid: run directories -> results CSVs -> the results tables and figures.
+
+    python -m experiments.results --grid runs/grid --out docs/results   # collect, write, draw
+    python -m experiments.results --csv docs/results --out docs/results  # re-draw from the CSVs
+
+Reads every evaluation of a grid of ``experiments.compare``: GRID/<method>/seed<k>/eval/<step>/
+(training's evaluations on its ``eval.split``, validation) and GRID/<method>/seed<k>/final/<split>_<N>v/
+(``experiments.evaluate --split test --num_vehicles N``), each a ``summary.json`` with the episode
+rows (in it as ``rows`` or beside it as ``episodes.json``). The reference policies are the methods
+under GRID/reference/ with seed 0. Writes
+
+  PREFIX.csv           one row per (method, seed, split, num_vehicles, env_steps) evaluation (COLUMNS)
+  PREFIX_episodes.csv  one row per episode of those evaluations (EPISODE_COLUMNS)
+  PREFIX.md            per density: method x completion / collisions / route progress (mean with a
+                       95 % stratified bootstrap CI over seeds and scenarios; progress also as IQM),
+                       completion per route type, and the figures' commands
+  PREFIX_curves.png    validation learning curves, mean over seeds with its 95 % CI band
+  PREFIX_profile.png   performance profiles of route progress on test, one panel per density
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from jax_interp_drive import stats
+
+ROUTE_TYPES = ("straight", "left", "right", "roundabout", "several")   # envs/scenarios.py's
+COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "wall_s", "episodes", "route_progress",
+           "route_completion", "collision_rate", "mask_error_e", "mask_iou_vehicle",
+           *(f"completion_{kind}" for kind in ROUTE_TYPES))
+EPISODE_COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "scenario", "route_type",
+                   "route_completed", "collision", "route_progress", "mask_error_e")
+# results.csv column -> evaluation.summarize key
+SUMMARY_KEYS = {"route_progress": "route_progress", "route_completion": "route_completion_rate",
+                "collision_rate": "collision_rate", "mask_error_e": "mask_error_e",
+                "mask_iou_vehicle": "mask_iou/vehicle",
+                **{f"completion_{kind}": f"completion/{kind}" for kind in ROUTE_TYPES}}
+REFERENCE = "reference"     # GRID/reference/<policy>/seed0/...: the reference policies
+CURVE_METRICS = ("route_progress", "route_completion", "collision_rate")
+
+
+def _number(value) -> float:
+    return math.nan if value is None or value == "" else float(value)
+
+
+def read_evaluation(directory: Path) -> tuple[dict, list[dict]]:
+    """(summary, episode rows) of one evaluation directory; ValueError naming what is missing."""
+    path = directory / "summary.json"
+    if not path.is_file():
+        raise ValueError(f"{directory}: no summary.json")
+    summary = json.loads(path.read_text())
+    rows = summary.get("rows")
+    if rows is None and (directory / "episodes.json").is_file():
+        rows = json.loads((directory / "episodes.json").read_text())
+    if rows is None:
+        raise ValueError(f"{directory}: no episode rows (summary.json 'rows' or episodes.json)")
+    return summary, rows
+
+
+def evaluation_rows(meta: dict, summary: dict, episodes: list[dict]) -> tuple[dict, list[dict]]:
+    """The results.csv row and the episode rows of one evaluation; ``meta`` holds method, seed,
+    split, num_vehicles, env_steps and wall_s."""
+    row = {**{name: meta[name] for name in COLUMNS[:6]}, "episodes": len(episodes),
+           **{column: _number(summary.get(key)) for column, key in SUMMARY_KEYS.items()}}
+    rows = [{**{name: meta[name] for name in EPISODE_COLUMNS[:5]}, "scenario": int(ep["seed"]),
+             "route_type": ep["route_type"], "route_completed": bool(ep["route_completed"]),
+             "collision": bool(ep["collision"]), "route_progress": float(ep["route_progress"]),
+             "mask_error_e": _number(ep.get("mask_error_e"))} for ep in episodes]
+    return row, rows
+
+
+def collect(grid: Path) -> tuple[list[dict], list[dict]]:
+    """Every evaluation under GRID (see the module docstring): (results rows, episode rows)."""
+    from experiments import plot
+
+    # (method, seed, env steps) -> wall seconds the run had been running at that evaluation
+    walls = {(r["method"], r["seed"], r["env_steps"]): r["wall_s"] for r in plot.learning_rows(grid)}
+    rows, episodes = [], []
+    runs = [p for p in grid.glob("*/seed*") if p.parent.name != REFERENCE] + list(grid.glob(f"{REFERENCE}/*/seed*"))
+    for run in sorted(p for p in runs if p.is_dir()):
+        reference = run.parent.parent.name == REFERENCE
+        seed = int(run.name.removeprefix("seed"))
+        config = {} if reference else json.loads((run / "config.json").read_text())
+        found = []
+        for directory in sorted((run / "eval").glob("[0-9]*")):
+            if (directory / "summary.json").is_file():
+                found.append((directory, {"split": config["eval"].get("split", "validation"),
+                                          "num_vehicles": config["env"]["num_vehicles"],
+                                          "env_steps": int(directory.name)}))
+        for directory in sorted((run / "final").glob("*_*v")):
+            split, vehicles = directory.name.rsplit("_", 1)
+            found.append((directory, {"split": split, "num_vehicles": int(vehicles.removesuffix("v"))}))
+        for directory, meta in found:
+            summary, episode_rows = read_evaluation(directory)
+            steps = meta.get("env_steps", int(summary.get("step", 0)))
+            meta = {"method": run.parent.name, "seed": seed, **meta, "env_steps": steps,
+                    "wall_s": walls.get((run.parent.name, seed, steps), math.nan)}
+            row, of_episodes = evaluation_rows(meta, summary, episode_rows)
+            rows.append(row)
+            episodes.extend(of_episodes)
+    return rows, episodes
+
+
+def write_csv(rows: list[dict], columns: tuple[str, ...], path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows({k: ("" if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()}
+                         for row in rows)
+
+
+def read_csv(path: Path, columns: tuple[str, ...]) -> list[dict]:
+    """Rows of a CSV written by :func:`write_csv`, typed; SystemExit naming a wrong header."""
+    if not path.is_file():
+        sys.exit(f"{path}: no such file")
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        if tuple(reader.fieldnames or ()) != columns:
+            sys.exit(f"{path}: columns {reader.fieldnames}, expected {list(columns)}")
+        text = {"method", "split", "route_type"}
+        flags = {"route_completed", "collision"}
+        ints = {"seed", "num_vehicles", "env_steps", "episodes", "scenario"}
+        return [{k: v if k in text else v == "True" if k in flags else int(v) if k in ints else _number(v)
+                 for k, v in row.items()} for row in reader]
+
+
+def score_matrix(episodes: list[dict], metric: str) -> np.ndarray:
+    """(seeds, scenarios) of ``metric`` over the scenarios every seed drove (episode rows of one
+    method and evaluation setting); ValueError if the seeds share no scenario."""
+    by_seed: dict[int, dict[int, float]] = defaultdict(dict)
+    for ep in episodes:
+        by_seed[ep["seed"]][ep["scenario"]] = float(ep[metric])
+    shared = sorted(set.intersection(*(set(s) for s in by_seed.values())))
+    if not shared:
+        raise ValueError(f"the seeds {sorted(by_seed)} share no scenario")
+    return np.array([[by_seed[seed][s] for s in shared] for seed in sorted(by_seed)])
+
+
+def final_test_episodes(episodes: list[dict], split: str = "test") -> dict[int, dict[str, list[dict]]]:
+    """num_vehicles -> method -> the episode rows of its seeds' latest ``split`` evaluation."""
+    latest: dict[tuple, int] = {}
+    for ep in episodes:
+        if ep["split"] == split:
+            key = (ep["num_vehicles"], ep["method"], ep["seed"])
+            latest[key] = max(latest.get(key, -1), ep["env_steps"])
+    result: dict[int, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
+    for ep in episodes:
+        if ep["split"] == split and latest[(ep["num_vehicles"], ep["method"], ep["seed"])] == ep["env_steps"]:
+            result[ep["num_vehicles"]][ep["method"]].append(ep)
+    return result
+
+
+def _ci(interval: stats.Interval, digits: int = 2) -> str:
+    return f"{float(interval.point):.{digits}f} [{float(interval.low):.{digits}f}, {float(interval.high):.{digits}f}]"
+
+
+def density_tables(methods: dict[str, list[dict]], reps: int = 2000) -> list[str]:
+    """Markdown lines: the method table and the route-type completion table of one density."""
+    lines = ["| method | seeds | scenarios | completion | collisions | route progress | progress IQM | e |",
+             "|---|---|---|---|---|---|---|---|"]
+    types = ["| method | " + " | ".join(ROUTE_TYPES) + " |", "|---|" + "---|" * len(ROUTE_TYPES)]
+    for method, episodes in sorted(methods.items()):
+        matrices = {m: score_matrix(episodes, m) for m in ("route_completed", "collision", "route_progress")}
+        mean = {m: stats.intervals({m: x}, reps=reps)[m] for m, x in matrices.items()}
+        iqm = stats.intervals({"p": matrices["route_progress"]}, "iqm", reps=reps)["p"]
+        errors = [ep["mask_error_e"] for ep in episodes if not math.isnan(ep["mask_error_e"])]
+        e = f"{np.mean(errors):.3f}" if errors else "–"
+        seeds, scenarios = matrices["route_progress"].shape
+        lines.append(f"| {method} | {seeds} | {scenarios} | {_ci(mean['route_completed'])} | "
+                     f"{_ci(mean['collision'])} | {_ci(mean['route_progress'])} | {_ci(iqm)} | {e} |")
+        cells = []
+        for kind in ROUTE_TYPES:
+            of_kind = [ep for ep in episodes if ep["route_type"] == kind]
+            cells.append(_ci(stats.intervals({kind: score_matrix(of_kind, "route_completed")}, reps=reps)[kind])
+                         if of_kind else "–")
+        types.append(f"| {method} | " + " | ".join(cells) + " |")
+    return lines + ["", "Completion per route type (mean [95 % CI]):", ""] + types
+
+
+def learning_curves(rows: list[dict], split: str = "validation") -> dict[str, dict]:
+    """method -> {"steps": (S,), metric: (seeds, S)} of its ``split`` evaluations at the density
+    it trained at, over the steps every seed reached."""
+    by_method: dict[str, dict[int, dict[int, dict]]] = defaultdict(lambda: defaultdict(dict))
+    for row in rows:
+        if row["split"] == split:
+            by_method[row["method"]][row["seed"]][row["env_steps"]] = row
+    curves = {}
+    for method, seeds in sorted(by_method.items()):
+        steps = sorted(set.intersection(*(set(s) for s in seeds.values())))
+        if steps:
+            curves[method] = {"steps": np.array(steps), **{
+                m: np.array([[seeds[s][t][m] for t in steps] for s in sorted(seeds)]) for m in CURVE_METRICS}}
+    return curves
+
+
+def plot_curves(curves: dict[str, dict], path: Path, reps: int = 2000) -> None:
+    """Each CURVE_METRICS panel: mean over seeds against env steps with its 95 % bootstrap CI band."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(CURVE_METRICS), figsize=(4.2 * len(CURVE_METRICS), 3.4), squeeze=False)
+    for i, metric in enumerate(CURVE_METRICS):
+        ax = axes[0, i]
+        for method, curve in curves.items():
+            values = curve[metric][:, None, :]                           # (seeds, 1 task, S)
+            band = stats.intervals({method: values}, over_tasks=False, reps=reps)[method]
+            (line,) = ax.plot(curve["steps"], band.point, marker="o", ms=3,
+                              label=f"{method} (n={values.shape[0]})")
+            ax.fill_between(curve["steps"], band.low, band.high, color=line.get_color(), alpha=0.2, linewidth=0)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(metric.replace("_", " "))
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("validation: mean over seeds, 95 % bootstrap CI")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def plot_profiles(test: dict[int, dict[str, list[dict]]], path: Path, reps: int = 2000) -> None:
+    """Performance profiles of test route progress (fraction of episodes above τ), per density."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    taus = np.linspace(0.0, 1.0, 41)
+    densities = sorted(test)
+    fig, axes = plt.subplots(1, len(densities), figsize=(5.5 * len(densities), 4.0), squeeze=False)
+    for ax, vehicles in zip(axes[0], densities):
+        scores = {m: score_matrix(eps, "route_progress") for m, eps in sorted(test[vehicles].items())}
+        stats.plot_performance_profile(stats.performance_profile(scores, taus, reps=reps), taus, ax,
+                                       xlabel="route progress τ")
+        ax.set_title(f"test, {vehicles} vehicles")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def write_markdown(rows: list[dict], episodes: list[dict], prefix: Path, command: str, reps: int = 2000) -> Path:
+    test = final_test_episodes(episodes)
+    lines = ["# Results", "", f"Drawn by `{command}` from `{prefix.name}.csv` (one row per evaluation) and "
+             f"`{prefix.name}_episodes.csv` (one row per episode). Intervals: 95 % stratified bootstrap "
+             "over seeds and test scenarios (`jax_interp_drive/stats.py`, rliable); IQM: the interquartile "
+             "mean of route progress over all episodes. Each method's latest test evaluation.", ""]
+    for vehicles in sorted(test):
+        lines += [f"## Test, {vehicles} vehicles", ""] + density_tables(test[vehicles], reps) + [""]
+    curves = learning_curves(rows)
+    if curves:
+        plot_curves(curves, prefix.with_name(prefix.name + "_curves.png"), reps)
+        lines += ["## Learning curves (validation)", "", f"![learning curves]({prefix.name}_curves.png)", ""]
+    if test:
+        plot_profiles(test, prefix.with_name(prefix.name + "_profile.png"), reps)
+        lines += ["## Performance profile (test)", "", f"![performance profile]({prefix.name}_profile.png)", ""]
+    path = prefix.with_suffix(".md")
+    path.write_text("\n".join(lines))
+    return path
+
+
+def main(argv: list[str] | None = None) -> list[Path]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--grid", help="grid directory of experiments.compare (collects and writes the CSVs)")
+    source.add_argument("--csv", help="prefix of earlier CSVs (PREFIX.csv, PREFIX_episodes.csv) to re-draw from")
+    parser.add_argument("--out", default="docs/results", help="output prefix")
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples per interval")
+    args = parser.parse_args(argv)
+    prefix = Path(args.out)
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    if args.grid:
+        if not Path(args.grid).is_dir():
+            sys.exit(f"grid directory {args.grid} does not exist")
+        rows, episodes = collect(Path(args.grid))
+        if not rows:
+            sys.exit(f"no evaluations found under {args.grid}/<method>/seed*/")
+        write_csv(rows, COLUMNS, prefix.with_suffix(".csv"))
+        write_csv(episodes, EPISODE_COLUMNS, prefix.with_name(prefix.name + "_episodes.csv"))
+    else:
+        source_prefix = Path(args.csv)
+        rows = read_csv(source_prefix.with_suffix(".csv"), COLUMNS)
+        episodes = read_csv(source_prefix.with_name(source_prefix.name + "_episodes.csv"), EPISODE_COLUMNS)
+    command = "python -m experiments.results " + " ".join(argv if argv is not None else sys.argv[1:])
+    written = [write_markdown(rows, episodes, prefix, command, args.reps)]
+    written += sorted(p for p in prefix.parent.glob(prefix.name + "*") if p not in written)
+    print("\n".join(str(p) for p in written))
+    return written
+
+
+if __name__ == "__main__":
+    main()

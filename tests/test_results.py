@@ -1,0 +1,139 @@
+"""The results pipeline on a synthetic grid: run directories -> CSVs -> tables and figures."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from experiments import results
+from jax_interp_drive.logger import MetricsLogger
+
+TYPES = results.ROUTE_TYPES
+SCENARIOS = [2_000_000 + i for i in range(10)]        # two of each route type, in turn
+
+
+def _episodes(completed, e=None):
+    return [{"seed": s, "route_type": TYPES[i % 5], "route_completed": bool(c), "collision": not c and i % 2 == 0,
+             "route_progress": 1.0 if c else 0.1 * (i + 1), "return": 1.0, "length_ticks": 10,
+             "mask_error_e": e} for i, (s, c) in enumerate(zip(SCENARIOS, completed))]
+
+
+def _summary(episodes, **extra):
+    summary = {"route_progress": float(np.mean([ep["route_progress"] for ep in episodes])),
+               "route_completion_rate": float(np.mean([ep["route_completed"] for ep in episodes])),
+               "collision_rate": float(np.mean([ep["collision"] for ep in episodes])), **extra}
+    for kind in TYPES:
+        of_kind = [ep["route_completed"] for ep in episodes if ep["route_type"] == kind]
+        summary[f"completion/{kind}"] = float(np.mean(of_kind))
+    return summary
+
+
+def _write(directory, episodes, in_summary=False, **extra):
+    directory.mkdir(parents=True)
+    summary = _summary(episodes, **extra)
+    if in_summary:
+        summary["rows"] = episodes
+    else:
+        (directory / "episodes.json").write_text(json.dumps(episodes))
+    (directory / "summary.json").write_text(json.dumps(summary))
+
+
+def _run(grid, method, seed, curve, final):
+    """A run: validation evaluations at 1000 / 2000 (completion pattern per step) and a final test."""
+    run = grid / method / f"seed{seed}"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"env": {"num_vehicles": 30}, "eval": {"split": "validation"}}))
+    with MetricsLogger(run) as logger:
+        for step, completed in curve:
+            logger.write(step, {"return": 1.0}, prefix="eval/")
+            _write(run / "eval" / f"{step:08d}", _episodes(completed, e=0.05), mask_error_e=0.05)
+    for vehicles, completed in final.items():
+        _write(run / "final" / f"test_{vehicles}v", _episodes(completed), in_summary=True,
+               step=curve[-1][0], split="test", num_vehicles=vehicles, **{"mask_iou/vehicle": 0.4})
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    grid = tmp_path_factory.mktemp("grid")
+    ones, zeros = [1] * 10, [0] * 10
+    half = [1, 0, 1, 0, 0] * 2                             # completes the straight and right routes
+    for seed in range(3):
+        _run(grid, "latent_sac", seed, [(1000, half), (2000, ones if seed else half)],
+             {30: ones if seed < 2 else half, 100: half})
+    _run(grid, "dqn", 0, [(1000, zeros), (2000, zeros)], {30: zeros})
+    reference = grid / results.REFERENCE / "straight" / "seed0" / "final" / "test_30v"
+    _write(reference, _episodes(half), in_summary=True, step=0)
+    return grid
+
+
+def test_collect_rows_by_hand(grid):
+    rows, episodes = results.collect(grid)
+    keys = sorted((r["method"], r["seed"], r["split"], r["num_vehicles"], r["env_steps"]) for r in rows)
+    assert len(keys) == len(set(keys)) == 3 * 4 + 3 + 1
+    assert ("straight", 0, "test", 30, 0) in keys and ("dqn", 0, "validation", 30, 2000) in keys
+    row = next(r for r in rows if (r["method"], r["seed"], r["split"], r["num_vehicles"]) == ("latent_sac", 2, "test", 30))
+    assert row["episodes"] == 10 and row["route_completion"] == 0.4 and row["env_steps"] == 2000
+    assert (row["completion_straight"], row["completion_left"], row["completion_right"]) == (1.0, 0.0, 1.0)
+    assert row["mask_iou_vehicle"] == 0.4 and math.isnan(row["mask_error_e"])    # no e in that summary
+    validation = next(r for r in rows if (r["method"], r["seed"], r["env_steps"]) == ("latent_sac", 0, 1000))
+    assert validation["mask_error_e"] == 0.05 and validation["wall_s"] >= 0.0
+    reference = next(r for r in rows if r["method"] == "straight")
+    assert math.isnan(reference["wall_s"]) and reference["seed"] == 0
+    assert len(episodes) == 10 * len(rows)
+    assert {ep["scenario"] for ep in episodes} == set(SCENARIOS)
+
+
+def test_score_matrix_aligns_scenarios_across_seeds():
+    rows = [{"seed": 1, "scenario": 7, "x": 1.0}, {"seed": 0, "scenario": 7, "x": 2.0},
+            {"seed": 0, "scenario": 5, "x": 3.0}, {"seed": 1, "scenario": 5, "x": 4.0},
+            {"seed": 0, "scenario": 9, "x": 5.0}]                       # seed 1 never drove 9
+    np.testing.assert_array_equal(results.score_matrix(rows, "x"), [[3.0, 2.0], [4.0, 1.0]])
+    with pytest.raises(ValueError, match=r"the seeds \[0, 1\] share no scenario"):
+        results.score_matrix([{"seed": 0, "scenario": 1, "x": 0.0}, {"seed": 1, "scenario": 2, "x": 0.0}], "x")
+
+
+def test_grid_to_csv_tables_and_figures_and_redraw_from_csv(grid, tmp_path):
+    written = results.main(["--grid", str(grid), "--out", str(tmp_path / "a" / "results"), "--reps", "200"])
+    names = sorted(p.name for p in written)
+    assert names == ["results.csv", "results.md", "results_curves.png", "results_episodes.csv", "results_profile.png"]
+    text = (tmp_path / "a" / "results.md").read_text()
+    assert "## Test, 30 vehicles" in text and "## Test, 100 vehicles" in text
+    # latent_sac at 30 vehicles: seeds 0, 1 complete all 10 scenarios, seed 2 four: mean 24/30
+    line = next(l for l in text.splitlines() if l.startswith("| latent_sac | 3 | 10 | 0.80 ["))
+    assert " | 0.050 |" not in line and line.endswith("| – |")              # no e on test episodes
+    assert next(l for l in text.splitlines() if l.startswith("| dqn | 1 | 10 | 0.00 [0.00, 0.00] |"))
+    assert next(l for l in text.splitlines() if l.startswith("| straight | 1 | 10 | 0.40 ["))
+    # per route type: at 100 vehicles every seed completes straight and right routes only; at 30
+    # seeds 0 and 1 complete every type, seed 2 straight and right ones (left: 2 of 3 seeds)
+    lines = text.splitlines()
+    assert "| latent_sac | 1.00 [1.00, 1.00] | 0.00 [0.00, 0.00] | 1.00 [1.00, 1.00] | 0.00 [0.00, 0.00] | " \
+           "0.00 [0.00, 0.00] |" in lines
+    assert any(l.startswith("| latent_sac | 1.00 [1.00, 1.00] | 0.67 [") for l in lines)
+    again = results.main(["--csv", str(tmp_path / "a" / "results"), "--out", str(tmp_path / "b" / "results"),
+                          "--reps", "200"])
+    assert len(again) == 3                                                 # md and the two figures
+    strip = lambda p: [l for l in p.read_text().splitlines() if not l.startswith("Drawn by")]
+    assert strip(tmp_path / "a" / "results.md") == strip(tmp_path / "b" / "results.md")
+
+
+def test_learning_curves_over_common_steps(grid):
+    rows, _ = results.collect(grid)
+    curves = results.learning_curves(rows)
+    np.testing.assert_array_equal(curves["latent_sac"]["steps"], [1000, 2000])
+    np.testing.assert_allclose(curves["latent_sac"]["route_completion"], [[0.4, 0.4], [0.4, 1.0], [0.4, 1.0]])
+    assert "straight" not in curves                                        # reference: test only
+
+
+def test_bad_inputs_are_named(tmp_path):
+    (tmp_path / "x.csv").write_text("method,seed\n")
+    with pytest.raises(SystemExit, match="columns \\['method', 'seed'\\], expected"):
+        results.read_csv(tmp_path / "x.csv", results.COLUMNS)
+    (tmp_path / "ev").mkdir()
+    (tmp_path / "ev" / "summary.json").write_text("{}")
+    with pytest.raises(ValueError, match="no episode rows"):
+        results.read_evaluation(tmp_path / "ev")
+    with pytest.raises(SystemExit, match="does not exist"):
+        results.main(["--grid", str(tmp_path / "none")])
