@@ -96,6 +96,7 @@ LEARNING_COLUMNS = ("method", "seed", "env_steps", "wall_s", "route_progress", "
 LEARNING_KEYS = {"route_progress": "eval/route_progress", "route_completion": "eval/route_completion_rate",
                  "collision_rate": "eval/collision_rate", "return": "eval/return",
                  "mask_error_e": "eval/mask_error_e"}
+IOU_PREFIX = "mask_iou_"     # optional columns: per-class mask IoU (eval/mask_iou/<class>), one panel row
 
 
 def _process_starts(run: Path) -> list[float]:
@@ -144,8 +145,14 @@ def learning_rows(grid: Path) -> list[dict]:
             record = by_step[step]
             rows.append({"method": run.parent.name, "seed": int(run.name.removeprefix("seed")),
                          "env_steps": int(step), "wall_s": round(active[record["wall_time"]], 1),
-                         **{name: _number(record.get(key)) for name, key in LEARNING_KEYS.items()}})
+                         **{name: _number(record.get(key)) for name, key in LEARNING_KEYS.items()},
+                         **{IOU_PREFIX + key.split("/")[-1]: _number(value) for key, value in record.items()
+                            if key.startswith("eval/mask_iou/")}})
     return rows
+
+
+def _iou_columns(rows: list[dict]) -> list[str]:
+    return sorted({key for row in rows for key in row if key.startswith(IOU_PREFIX)})
 
 
 def read_learning_csv(path: Path) -> list[dict]:
@@ -154,27 +161,33 @@ def read_learning_csv(path: Path) -> list[dict]:
         sys.exit(f"--include {path}: no such file")
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
-        if tuple(reader.fieldnames or ()) != LEARNING_COLUMNS:
-            sys.exit(f"--include {path}: columns {reader.fieldnames}, expected {list(LEARNING_COLUMNS)}")
+        columns = tuple(reader.fieldnames or ())
+        if columns[:len(LEARNING_COLUMNS)] != LEARNING_COLUMNS or not all(
+                c.startswith(IOU_PREFIX) for c in columns[len(LEARNING_COLUMNS):]):
+            sys.exit(f"--include {path}: columns {reader.fieldnames}, expected {list(LEARNING_COLUMNS)} "
+                     f"and {IOU_PREFIX}<class> ones")
         return [{"method": r["method"], "seed": int(r["seed"]), "env_steps": int(r["env_steps"]),
-                 **{name: _number(r[name]) for name in LEARNING_COLUMNS[3:]}} for r in reader]
+                 **{name: _number(r[name] or None) for name in columns[3:]}} for r in reader]
 
 
 def plot_learning(rows: list[dict], prefix: Path) -> list[Path]:
     """PREFIX.png/.svg: each LEARNING_KEYS metric (rows) against environment steps and wall
-    minutes (columns); one line per run, one colour per method; and PREFIX.csv."""
+    minutes (columns), and where rows have them the per-class mask IoU (a last row: one line style
+    per class); one line per run, one colour per method; and PREFIX.csv."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     with open(prefix.with_suffix(".csv"), "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=LEARNING_COLUMNS)
+        writer = csv.DictWriter(f, fieldnames=LEARNING_COLUMNS + tuple(_iou_columns(rows)))
         writer.writeheader()
         writer.writerows(rows)
     methods = sorted({r["method"] for r in rows})
     # tab20's dark shades for the first 10 methods, its light ones after: no two share a colour
     colours = {m: plt.cm.tab20((2 * i) % 20 + (i // 10) % 2) for i, m in enumerate(methods)}
-    fig, axes = plt.subplots(len(LEARNING_KEYS), 2, figsize=(11, 2.6 * len(LEARNING_KEYS)), squeeze=False)
+    iou = _iou_columns(rows)
+    panels = len(LEARNING_KEYS) + bool(iou)
+    fig, axes = plt.subplots(panels, 2, figsize=(11, 2.6 * panels), squeeze=False)
     for (method, seed) in sorted({(r["method"], r["seed"]) for r in rows}):
         run = [r for r in rows if r["method"] == method and r["seed"] == seed]
         for i, name in enumerate(LEARNING_KEYS):
@@ -186,6 +199,18 @@ def plot_learning(rows: list[dict], prefix: Path) -> list[Path]:
                 axes[i, j].set_xlabel(unit)
                 axes[i, j].set_ylabel(name.replace("_", " "))
                 axes[i, j].grid(alpha=0.3)
+        for k, name in enumerate(iou):
+            for j, x in enumerate((lambda r: r["env_steps"], lambda r: r["wall_s"] / 60)):
+                axes[-1, j].plot([x(r) for r in run], [r.get(name, np.nan) for r in run], color=colours[method],
+                                 linestyle=("-", "--", ":", "-.")[k % 4], marker="ox^sv+*d"[k % 8], ms=3)
+    if iou:
+        for j, unit in enumerate(("environment steps", "wall minutes")):
+            axes[-1, j].set_xlabel(unit)
+            axes[-1, j].set_ylabel("mask IoU per class")
+            axes[-1, j].grid(alpha=0.3)
+        styles = [plt.Line2D([], [], color="black", linestyle=("-", "--", ":", "-.")[k % 4],
+                             marker="ox^sv+*d"[k % 8], ms=3) for k in range(len(iou))]
+        axes[-1, 0].legend(styles, [name.removeprefix(IOU_PREFIX) for name in iou], fontsize=7, ncol=4)
     # One legend for the figure, above the panels: inside one it would hide that panel's curves.
     handles, labels = axes[0, 0].get_legend_handles_labels()
     columns = 4

@@ -108,3 +108,19 @@ def test_compare_cell_command_new_and_resumed(tmp_path):
 def test_compare_rejects_unknown_method():
     with pytest.raises(SystemExit):
         compare.parse_args(["--methods", "latent_sac,ppo"])
+
+
+def test_learning_figure_gains_the_per_class_iou_row_and_csv_columns(tmp_path):
+    run = tmp_path / "grid" / "latent_sac" / "seed0"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    _write_run(run, [(1000, 1.0, 0.0, 0.1)])
+    with MetricsLogger(run) as logger:   # a later evaluation that has the per-class metrics
+        logger.write(2000, {"return": 2.0, "mask_iou/vehicle": 0.25, "mask_iou/road": 0.75}, prefix="eval/")
+    plot.main([f"--grid={tmp_path / 'grid'}", "--learning", f"--out={tmp_path / 'a'}"])
+    header = (tmp_path / "a.csv").read_text().splitlines()[0].split(",")
+    assert header[-2:] == ["mask_iou_road", "mask_iou_vehicle"]
+    rows = plot.read_learning_csv(tmp_path / "a.csv")
+    assert np.isnan(rows[0]["mask_iou_vehicle"]) and rows[1]["mask_iou_vehicle"] == 0.25
+    import matplotlib.image
+    assert matplotlib.image.imread(tmp_path / "a.png").shape[0] > 5.5 * 2.6 * 90     # 6 panel rows
