@@ -1,21 +1,29 @@
-"""The comparison experiment: a grid of methods x seeds, resumable.
+"""The comparison experiment: a grid of methods x seeds, resumable, then its test evaluations.
 
+    python -m experiments.compare --out runs/grid --preset grid --parallel 2     # the whole grid
+    python -m experiments.compare --out runs/dqn_sweep --preset dqn_sweep        # a validation sweep
     python -m experiments.compare --out runs/compare --methods latent_sac,dqn,ddpg,td3,sac \
-        --seeds 0,1,2 --config urban_cpu.py --parallel 1 [--set train.total_steps=20000 ...]
+        --seeds 0,1,2 --config urban_cpu.py --parallel 1 [--set train.total_steps=20000 ...] \
+        [--densities 30,100]
 
 Each cell runs `experiments.run` in its own process with run directory OUT/<method>/seed<k>. A cell
 with `final_eval.json` is done and skipped; one with a checkpoint is resumed; so re-running the same
-command continues an interrupted grid. `python -m experiments.plot --grid OUT` draws the figure.
+command continues an interrupted grid. With `--densities`, every finished cell is then evaluated
+on the test split at each density by `experiments.evaluate` into OUT/<method>/seed<k>/final/
+test_<N>v/, and the reference policies (`experiments.reference_policies`) into
+OUT/reference/<policy>/seed0/final/test_<N>v/; an evaluation with its summary.json is skipped.
+`python -m experiments.results --grid OUT` writes the CSVs, tables and figures;
+`python -m experiments.plot --grid OUT` the return figure.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import subprocess
 import sys
 import time
 from pathlib import Path
-
-import argparse
 
 from experiments.cli import resolve_config_argv
 
@@ -33,8 +41,8 @@ METHODS = {
     "sac_state": ("sac_state", []),
     # Ablations of the CPU preset's levers (docs/learning.md), one switched off each, and all.
     "latent_sac_1transition": ("latent_sac", ["latent_sac.sac_transitions=1"]),
-    "latent_sac_1step": ("latent_sac", ["latent_sac.n_step=1"]),   # the preset since session 7
-    "latent_sac_3step": ("latent_sac", ["latent_sac.n_step=3"]),   # the preset of sessions 4-6
+    "latent_sac_1step": ("latent_sac", ["latent_sac.n_step=1"]),
+    "latent_sac_3step": ("latent_sac", ["latent_sac.n_step=3"]),
     "latent_sac_2transitions_2step": ("latent_sac", ["latent_sac.sac_transitions=2", "latent_sac.n_step=2"]),
     "latent_sac_no_pretrain": ("latent_sac", ["latent_sac.model_pretrain_steps=0"]),
     "latent_sac_train_every2": ("latent_sac", ["train.train_every=2"]),   # 1 update per 2 env steps
@@ -54,6 +62,14 @@ METHODS = {
                                             "latent_sac.model_pretrain_steps=0", "train.train_every=2"]),
 }
 
+# The grids that `--preset` names: method -> seeds, the overrides of every cell, the test densities.
+PRESETS = {
+    # The comparison: latent SAC on 5 seeds, every baseline and the oracle on 3, the same budget.
+    "grid": {"cells": {"latent_sac": range(5), **{m: range(3) for m in ("dqn", "ddpg", "td3", "sac", "sac_state")}},
+             "sets": ["train.total_steps=6000"], "densities": (30, 100)},
+}
+TEST_SPLIT = "test"
+REFERENCE = "reference"          # OUT/reference/<policy>/seed0: the reference policies
 
 
 def cell_command(method: str, seed: int, run_dir: Path, config: str, extra: list[str]) -> list[str]:
@@ -69,62 +85,177 @@ def cell_command(method: str, seed: int, run_dir: Path, config: str, extra: list
     return command + [f"--config.{item}" for item in sets]
 
 
+def evaluation_command(run_dir: Path, vehicles: int) -> list[str]:
+    """The `experiments.evaluate` command of a finished cell's test evaluation among ``vehicles``."""
+    return [sys.executable, "-m", "experiments.evaluate", "--run", str(run_dir), "--split", TEST_SPLIT,
+            "--num_vehicles", str(vehicles), "--out", str(evaluation_dir(run_dir, vehicles))]
+
+
+def evaluation_dir(run_dir: Path, vehicles: int) -> Path:
+    return run_dir / "final" / f"{TEST_SPLIT}_{vehicles}v"
+
+
+def reference_dir(out: Path, policy: str) -> Path:
+    """OUT/reference/<policy name as a path>/seed0."""
+    return out / REFERENCE / policy.replace(", ", "_").replace(" ", "_") / "seed0"
+
+
+def reference_command(policy: str, vehicles: int, out: Path, config: str) -> list[str]:
+    """This module's command that evaluates one reference policy on the test split."""
+    return [sys.executable, "-m", "experiments.compare", "--reference", policy, "--num_vehicles", str(vehicles),
+            "--config", config, "--out", str(out)]
+
+
+def evaluate_reference(policy: str, vehicles: int, out: Path, config_file: str) -> Path:
+    """Drives reference policy ``policy`` over the test scenarios among ``vehicles`` vehicles and
+    writes its summary with the episode rows, as `experiments.evaluate` does, to summary.json."""
+    import types
+
+    import jax
+    import ml_collections
+
+    from experiments import reference_policies
+    from experiments.cli import load_config_file
+    from jax_interp_drive import envs, evaluation
+    from jax_interp_drive.envs import scenarios
+
+    config = load_config_file(config_file)
+    config.env.num_vehicles = vehicles
+    envs.validate_config(config.env)
+    env = envs.make_env(config.env, action_repeat=config.eval.action_repeat)
+    state = types.SimpleNamespace(config=ml_collections.ConfigDict({"inputs": ()}))   # reads no observation
+    summary, episodes = evaluation.evaluate(
+        reference_policies.FixedPolicy(reference_policies.POLICIES[policy]), state, env, jax.random.key(0),
+        episodes=scenarios.SIZES[TEST_SPLIT], split=TEST_SPLIT)
+    env.close()
+    directory = evaluation_dir(reference_dir(out, policy), vehicles)
+    directory.mkdir(parents=True, exist_ok=True)
+    summary = {**summary, "split": TEST_SPLIT, "num_vehicles": vehicles, "step": 0,
+               "rows": evaluation.episode_rows(episodes)}
+    (directory / "summary.json").write_text(json.dumps(summary, indent=2))
+    return directory
+
+
+def _ints(parser: argparse.ArgumentParser, flag: str, text: str) -> list[int]:
+    try:
+        return [int(item) for item in text.split(",") if item]
+    except ValueError:
+        parser.error(f"{flag} must be comma-separated integers, got {text!r}")
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="runs/compare", help="grid directory")
-    parser.add_argument("--methods", default=",".join(METHODS), help=f"comma list of {list(METHODS)}")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                        help="a named grid: its methods and seeds, overrides and densities")
+    parser.add_argument("--methods", default=None, help=f"comma list of {list(METHODS)} (default: all)")
     parser.add_argument("--seeds", default="0,1,2", help="comma list of seeds")
     parser.add_argument("--config", default="urban_cpu.py", help="experiment config file")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="extra config override for every cell (repeatable)")
-    parser.add_argument("--parallel", type=int, default=1, help="cells run at the same time")
+    parser.add_argument("--densities", default=None,
+                        help="comma list of vehicle counts for the final test evaluations (default: none, "
+                             "or the preset's)")
+    parser.add_argument("--parallel", type=int, default=1, help="processes run at the same time")
+    parser.add_argument("--reference", choices=sorted(reference_policies_names()), default=None,
+                        help="(used by the grid) evaluate this reference policy on test, then exit")
+    parser.add_argument("--num_vehicles", type=int, default=None, help="with --reference: the density")
     args = parser.parse_args(argv)
-    args.methods = [m for m in args.methods.split(",") if m]
-    unknown = sorted(set(args.methods) - set(METHODS))
-    if unknown:
-        parser.error(f"unknown methods {unknown} (known: {list(METHODS)})")
-    try:
-        args.seeds = [int(s) for s in args.seeds.split(",") if s]
-    except ValueError:
-        parser.error(f"--seeds must be integers, got {args.seeds!r}")
+    if args.reference is not None:
+        if args.num_vehicles is None:
+            parser.error("--reference needs --num_vehicles")
+        return args
+    if args.preset and args.methods:
+        parser.error("--preset fixes the methods and seeds; give either --preset or --methods")
+    if args.parallel < 1:
+        parser.error(f"--parallel must be >= 1, got {args.parallel}")
+    preset = PRESETS.get(args.preset, {})
+    if preset:
+        args.cells = [(m, int(s)) for m, seeds in preset["cells"].items() for s in seeds]
+        args.set = list(preset["sets"]) + args.set
+    else:
+        methods = [m for m in (args.methods or ",".join(METHODS)).split(",") if m]
+        unknown = sorted(set(methods) - set(METHODS))
+        if unknown:
+            parser.error(f"unknown methods {unknown} (known: {list(METHODS)})")
+        args.cells = [(m, s) for m in methods for s in _ints(parser, "--seeds", args.seeds)]
+    args.densities = (_ints(parser, "--densities", args.densities) if args.densities is not None
+                      else list(preset.get("densities", ())))
+    if any(n < 0 for n in args.densities):
+        parser.error(f"--densities must be vehicle counts >= 0, got {args.densities}")
     return args
+
+
+def reference_policies_names() -> list[str]:
+    from experiments import reference_policies
+    return list(reference_policies.POLICIES)
+
+
+def plan_evaluations(out: Path, cells: list[tuple[str, int]], densities: list[int], config: str
+                     ) -> list[tuple[str, list[str], Path]]:
+    """(label, command, log) of every test evaluation still to run: each finished cell (with
+    final_eval.json) and each reference policy at each density, unless its summary.json exists."""
+    jobs = []
+    for vehicles in densities:
+        for method, seed in cells:
+            run_dir = out / method / f"seed{seed}"
+            if (run_dir / "final_eval.json").exists() and not (evaluation_dir(run_dir, vehicles) / "summary.json").exists():
+                jobs.append((f"test {method} seed {seed} {vehicles}v", evaluation_command(run_dir, vehicles),
+                             run_dir.parent / f"seed{seed}.test_{vehicles}v.log"))
+        for policy in reference_policies_names():
+            directory = reference_dir(out, policy)
+            if not (evaluation_dir(directory, vehicles) / "summary.json").exists():
+                jobs.append((f"test {policy} {vehicles}v", reference_command(policy, vehicles, out, config),
+                             directory.parent / f"test_{vehicles}v.log"))
+    return jobs
+
+
+def run_jobs(jobs: list[tuple[str, list[str], Path]], parallel: int) -> list[str]:
+    """Runs the commands, ``parallel`` at a time, each logging to its file; returns the labels of
+    those that failed. Ctrl-C passes SIGINT on (a training run checkpoints on it) and re-raises."""
+    todo, running, failed = list(jobs), [], []
+    try:
+        while todo or running:
+            while todo and len(running) < parallel:
+                label, command, log_path = todo.pop(0)
+                log_path.parent.mkdir(parents=True, exist_ok=True)
+                print(f"start {label}: {' '.join(command)}", flush=True)
+                with open(log_path, "a") as log:
+                    running.append((label, subprocess.Popen(command, stdout=log, stderr=log)))
+            for job in list(running):
+                label, process = job
+                if process.poll() is not None:
+                    running.remove(job)
+                    print(f"{'done' if process.returncode == 0 else f'FAILED ({process.returncode})'}: {label}",
+                          flush=True)
+                    if process.returncode != 0:
+                        failed.append(label)
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        for _, process in running:
+            process.send_signal(subprocess.signal.SIGINT)
+        for _, process in running:
+            process.wait()
+        raise
+    return failed
 
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     out = Path(args.out)
-    cells = [(m, s) for m in args.methods for s in args.seeds]
-    todo = [(m, s) for m, s in cells if not (out / m / f"seed{s}" / "final_eval.json").exists()]
-    print(f"{len(cells)} cells, {len(cells) - len(todo)} done, {len(todo)} to run")
-    running: list[tuple[str, int, subprocess.Popen]] = []
-    failed = []
-    try:
-        while todo or running:
-            while todo and len(running) < args.parallel:
-                method, seed = todo.pop(0)
-                run_dir = out / method / f"seed{seed}"
-                run_dir.parent.mkdir(parents=True, exist_ok=True)
-                command = cell_command(method, seed, run_dir, args.config, args.set)
-                log = open(run_dir.parent / f"seed{seed}.log", "a")
-                print(f"start {method} seed {seed}: {' '.join(command)}")
-                running.append((method, seed, subprocess.Popen(command, stdout=log, stderr=log)))
-            for cell in list(running):
-                method, seed, process = cell
-                if process.poll() is not None:
-                    running.remove(cell)
-                    status = "done" if process.returncode == 0 else f"FAILED ({process.returncode})"
-                    print(f"{status}: {method} seed {seed}")
-                    if process.returncode != 0:
-                        failed.append((method, seed))
-            time.sleep(1.0)
-    except KeyboardInterrupt:
-        for _, _, process in running:
-            process.send_signal(subprocess.signal.SIGINT)   # each run checkpoints on Ctrl-C
-        for _, _, process in running:
-            process.wait()
-        raise
+    if args.reference is not None:
+        print(evaluate_reference(args.reference, args.num_vehicles, out, args.config))
+        return
+    todo = [(m, s) for m, s in args.cells if not (out / m / f"seed{s}" / "final_eval.json").exists()]
+    print(f"{len(args.cells)} cells, {len(args.cells) - len(todo)} done, {len(todo)} to run")
+    failed = run_jobs([(f"{m} seed {s}", cell_command(m, s, out / m / f"seed{s}", args.config, args.set),
+                        out / m / f"seed{s}.log") for m, s in todo], args.parallel)
+    evaluations = plan_evaluations(out, args.cells, args.densities, args.config)
+    if evaluations:
+        print(f"{len(evaluations)} test evaluations to run")
+        failed += run_jobs(evaluations, args.parallel)
     if failed:
-        sys.exit(f"failed cells (see OUT/<method>/seed<k>.log): {failed}")
+        sys.exit(f"failed (see the .log beside each run directory): {failed}")
 
 
 if __name__ == "__main__":

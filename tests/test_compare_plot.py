@@ -124,3 +124,46 @@ def test_learning_figure_gains_the_per_class_iou_row_and_csv_columns(tmp_path):
     assert np.isnan(rows[0]["mask_iou_vehicle"]) and rows[1]["mask_iou_vehicle"] == 0.25
     import matplotlib.image
     assert matplotlib.image.imread(tmp_path / "a.png").shape[0] > 5.5 * 2.6 * 90     # 6 panel rows
+
+
+def test_compare_grid_preset_cells_overrides_and_densities():
+    args = compare.parse_args(["--preset", "grid"])
+    seeds = {}
+    for method, seed in args.cells:
+        seeds.setdefault(method, []).append(seed)
+    assert seeds == {"latent_sac": [0, 1, 2, 3, 4], **{m: [0, 1, 2] for m in ("dqn", "ddpg", "td3", "sac", "sac_state")}}
+    assert args.set == ["train.total_steps=6000"] and args.densities == [30, 100]
+    assert compare.parse_args(["--preset", "grid", "--densities", "100"]).densities == [100]
+    plain = compare.parse_args(["--methods", "dqn", "--seeds", "3,4"])
+    assert plain.cells == [("dqn", 3), ("dqn", 4)] and plain.densities == []
+    with pytest.raises(SystemExit):
+        compare.parse_args(["--preset", "grid", "--methods", "dqn"])
+    with pytest.raises(SystemExit):
+        compare.parse_args(["--densities", "30,many"])
+    assert not [m for m in compare.METHODS if "session" in m]
+
+
+def test_compare_plans_the_test_evaluations_still_to_run(tmp_path):
+    done, unfinished, evaluated = (tmp_path / "dqn" / "seed0", tmp_path / "dqn" / "seed1", tmp_path / "td3" / "seed0")
+    for run in (done, unfinished, evaluated):
+        run.mkdir(parents=True)
+    (done / "final_eval.json").write_text("{}")
+    (evaluated / "final_eval.json").write_text("{}")
+    (evaluated / "final" / "test_30v").mkdir(parents=True)
+    (evaluated / "final" / "test_30v" / "summary.json").write_text("{}")
+    straight = compare.reference_dir(tmp_path, "straight, full throttle")
+    assert straight == tmp_path / "reference" / "straight_full_throttle" / "seed0"
+    (straight / "final" / "test_100v").mkdir(parents=True)
+    (straight / "final" / "test_100v" / "summary.json").write_text("{}")
+    jobs = compare.plan_evaluations(tmp_path, [("dqn", 0), ("dqn", 1), ("td3", 0)], [30, 100], "urban_cpu.py")
+    labels = [label for label, _, _ in jobs]
+    references = compare.reference_policies_names()
+    assert labels == (["test dqn seed 0 30v"] + [f"test {p} 30v" for p in references]
+                      + ["test dqn seed 0 100v", "test td3 seed 0 100v"]
+                      + [f"test {p} 100v" for p in references if p != "straight, full throttle"])
+    command = jobs[0][1]
+    assert command[1:3] == ["-m", "experiments.evaluate"] and command[command.index("--run") + 1] == str(done)
+    assert command[command.index("--split") + 1] == "test" and command[command.index("--num_vehicles") + 1] == "30"
+    assert command[command.index("--out") + 1] == str(done / "final" / "test_30v")
+    reference = jobs[1][1]
+    assert reference[reference.index("--reference") + 1] == references[0] and "--num_vehicles" in reference
