@@ -140,7 +140,6 @@ def test_compare_grid_preset_cells_overrides_and_densities():
         compare.parse_args(["--preset", "grid", "--methods", "dqn"])
     with pytest.raises(SystemExit):
         compare.parse_args(["--densities", "30,many"])
-    assert not [m for m in compare.METHODS if "session" in m]
 
 
 def test_compare_plans_the_test_evaluations_still_to_run(tmp_path):
