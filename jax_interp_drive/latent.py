@@ -20,8 +20,9 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from jax_interp_drive.networks import (Decoder64, Encoder64, GaussianHead, MeasurementDecoder, MeasurementEncoder,
-                                       check_conv_backend, compute_dtype)
+from jax_interp_drive.networks import (DECODER_CHANNELS, DECODER_LAYERS, ENCODER_CHANNELS, ENCODER_LAYERS, Decoder64,
+                                       Encoder64, GaussianHead, MeasurementDecoder, MeasurementEncoder,
+                                       check_channels, check_conv_backend, compute_dtype)
 from jax_interp_drive.envs.sensors import SENSOR_NAMES
 from jax_interp_drive.mask_metrics import CLASSES, MASK, pixel_classes
 
@@ -38,6 +39,14 @@ def default_config() -> ml_collections.ConfigDict:
         z2_dim=256,
         feature_dim=256,
         hidden_dim=256,
+        # Conv widths (kernel sizes are the paper's): the encoder's stride-2 output channels, and
+        # the decoder's 4×4 base channels then its hidden stride-2 outputs; images smaller than 64
+        # use the first encoder / last decoder layers (networks.py).
+        encoder_channels=ENCODER_CHANNELS,
+        decoder_channels=DECODER_CHANNELS,
+        # Frames of each window whose images the ELBO reconstructs: 0 = all (the paper); k > 0 =
+        # k frames drawn at random per window, their log-likelihood scaled by T / k (unbiased).
+        decode_frames=0,
         likelihood_std=float(np.sqrt(0.1)),
         # Float32 vector observations (e.g. ("speed",), the env's `measurements`) encoded beside the
         # images and reconstructed with `measurement_std`; the paper uses none.
@@ -73,6 +82,10 @@ def check_config(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"config.measurement_std must be > 0, got {config.measurement_std}")
     compute_dtype(config.compute_dtype)
     check_conv_backend(config.conv_backend)
+    check_channels("config.encoder_channels", config.encoder_channels, len(ENCODER_LAYERS))
+    check_channels("config.decoder_channels", config.decoder_channels, len(DECODER_LAYERS))
+    if not isinstance(config.decode_frames, int) or config.decode_frames < 0:
+        raise ValueError(f"config.decode_frames must be an int >= 0 (0: every frame), got {config.decode_frames!r}")
     weights = dict(config.mask_class_weights)
     if set(weights) != set(CLASSES) or not all(w >= 0 for w in weights.values()):
         raise ValueError(f"config.mask_class_weights must give a weight >= 0 to each of {CLASSES}, got {weights}")
@@ -101,8 +114,10 @@ def modules(config: ml_collections.ConfigDict) -> Modules:
     z1_head = GaussianHead(config.z1_dim, config.hidden_dim, dtype)
     z2_head = GaussianHead(config.z2_dim, config.hidden_dim, dtype)
     return Modules(
-        encoder=Encoder64(config.image_size, config.feature_dim, dtype, config.conv_backend),
-        decoder=Decoder64(config.image_size, IMAGE_CHANNELS, dtype, config.conv_backend),
+        encoder=Encoder64(config.image_size, config.feature_dim, dtype, config.conv_backend,
+                          tuple(config.encoder_channels)),
+        decoder=Decoder64(config.image_size, IMAGE_CHANNELS, dtype, config.conv_backend,
+                          tuple(config.decoder_channels)),
         z1_post_first=z1_head, z1_post=z1_head, z1_prior=z1_head, z2_first=z2_head, z2_prior=z2_head,
         measurement_encoder=MeasurementEncoder(config.feature_dim, config.hidden_dim, dtype),
     )
@@ -258,6 +273,19 @@ def prior_rollout(params: dict, config: ml_collections.ConfigDict, latent: jax.A
     return jnp.moveaxis(latents, 0, -2)
 
 
+def decoded_frames(config: ml_collections.ConfigDict, batch: int, steps: int,
+                   key: jax.Array) -> tuple[jax.Array | None, float]:
+    """Which frames of each window the ELBO reconstructs: (None, 1.0) for all of them, else
+    ``config.decode_frames`` distinct frames per window drawn uniformly, indices (B, K) int32, and
+    the factor T / K that keeps the summed log-likelihood unbiased."""
+    count = int(config.decode_frames)
+    if count == 0 or count >= steps:
+        return None, 1.0
+    keys = jax.random.split(jax.random.fold_in(key, 1), batch)  # the posterior keeps using ``key``
+    order = jax.vmap(lambda k: jax.random.permutation(k, steps))(keys)  # (B, T)
+    return order[:, :count], steps / count
+
+
 def image_log_likelihood(config: ml_collections.ConfigDict, name: str, target: jax.Array,
                          mean: jax.Array) -> jax.Array:
     """log N(target; mean, likelihood_std²) summed over (..., S, S, 3) -> (...); for the mask, each
@@ -294,13 +322,16 @@ def elbo_terms(params: dict, config: ml_collections.ConfigDict, batch: Mapping[s
     latents, stats = posterior(params, config, features, batch["action"], batch["is_first"], key)
     kl1 = kl_diag_normal(stats["post_mean"], stats["post_std"], stats["prior_mean"], stats["prior_std"])  # (B, T)
     kl_loss = kl_objective(config, stats, kl1)  # (B, T)
-    decoded = decode(params, config, latents)  # name -> (B, T, S, S, 3)
+    frames, scale = decoded_frames(config, latents.shape[0], latents.shape[1], key)  # (B, K) or None
+    pick = (lambda x: x) if frames is None else (
+        lambda x: jnp.take_along_axis(x, frames.reshape(frames.shape + (1,) * (x.ndim - 2)), axis=1))
+    decoded = decode(params, config, pick(latents))  # name -> (B, K, S, S, 3)
     metrics = {}
     log_likelihood = jnp.zeros_like(kl1)  # (B, T)
     for name, mean in decoded.items():
-        target = batch[name].astype(jnp.float32) / 255.0  # (B, T, S, S, 3)
-        image_ll = image_log_likelihood(config, name, target, mean)  # (B, T)
-        log_likelihood = log_likelihood + image_ll
+        target = pick(batch[name]).astype(jnp.float32) / 255.0  # (B, K, S, S, 3)
+        image_ll = scale * image_log_likelihood(config, name, target, mean)  # (B, K)
+        log_likelihood = log_likelihood.at[:, : image_ll.shape[1]].add(image_ll)  # summed over time below
         metrics[f"model/log_likelihood/{name}"] = jnp.mean(jnp.sum(image_ll, axis=1))
         metrics[f"model/mse/{name}"] = jnp.mean((mean - target) ** 2)
         metrics[f"model/mae/{name}"] = jnp.mean(jnp.abs(mean - target))

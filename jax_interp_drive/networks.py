@@ -22,6 +22,10 @@ A checkpoint trained on one backend resumes on the other.
 Image sizes: ``Encoder64``/``Decoder64`` work for ``image_size = 4 · 2**k`` with ``1 <= k <= 4``
 (8, 16, 32, 64). At 64 they are the paper's networks; smaller sizes use the first ``k`` stride-2
 encoder layers and the last ``k`` stride-2 decoder layers of the paper's stacks.
+
+Widths: ``channels`` of either module (the latent model's ``encoder_channels`` and
+``decoder_channels``) replace the paper's channel counts layer by layer, kernel sizes unchanged
+(:data:`ENCODER_CHANNELS`, :data:`DECODER_CHANNELS` are the paper's).
 """
 
 from __future__ import annotations
@@ -42,6 +46,10 @@ from jax_interp_drive.ops import onednn
 # The paper's stride-2 stacks (kernel size, output channels).
 ENCODER_LAYERS = ((5, 32), (3, 64), (3, 128), (3, 256))
 DECODER_LAYERS = ((3, 128), (3, 64), (3, 32), (5, 3))
+# The paper's widths as config values: the encoder's stride-2 output channels, and the decoder's
+# 4×4 base channels followed by its hidden stride-2 output channels (the last layer outputs the image).
+ENCODER_CHANNELS = tuple(channels for _, channels in ENCODER_LAYERS)
+DECODER_CHANNELS = (256,) + tuple(channels for _, channels in DECODER_LAYERS[:-1])
 BASE_SIZE = 4  # spatial size of the 4×4 VALID layer at the bottom of both stacks
 MIN_CONV_CHANNELS = 4  # XLA encoder convs on fewer input channels are zero-padded up to this
 CONV_BACKENDS = ("auto", "xla", "onednn")
@@ -99,6 +107,14 @@ def num_stride_layers(image_size: int) -> int:
     if not 1 <= k <= len(ENCODER_LAYERS) or BASE_SIZE * 2**k != image_size:
         raise ValueError(f"image_size must be one of 8, 16, 32, 64; got {image_size}")
     return k
+
+
+def check_channels(name: str, channels: Any, length: int) -> tuple[int, ...]:
+    """``channels`` as a tuple of ``length`` positive ints; raises ValueError naming ``name`` otherwise."""
+    values = tuple(channels) if isinstance(channels, (tuple, list)) else ()
+    if len(values) != length or not all(isinstance(c, (int, np.integer)) and c > 0 for c in values):
+        raise ValueError(f"{name} must be {length} positive ints, got {channels!r}")
+    return tuple(int(c) for c in values)
 
 
 def _dense(features: int, dtype: Any, name: str | None = None) -> nn.Dense:
@@ -164,6 +180,7 @@ class Encoder64(nn.Module):
     feature_dim: int = 256
     dtype: Any = jnp.float32
     conv_backend: str = "auto"  # "auto" | "xla" | "onednn"
+    channels: tuple[int, ...] = ENCODER_CHANNELS  # stride-2 output channels, the paper's by default
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
@@ -171,7 +188,8 @@ class Encoder64(nn.Module):
             raise ValueError(f"Encoder64 expects (..., {self.image_size}, {self.image_size}, C), got {image.shape}")
         lead = image.shape[:-3]
         x = image.reshape((-1,) + image.shape[-3:]).astype(self.dtype) / 255.0  # (N, S, S, C)
-        layers = ENCODER_LAYERS[: num_stride_layers(self.image_size)]
+        channels = check_channels("encoder channels", self.channels, len(ENCODER_LAYERS))
+        layers = tuple(zip((kernel for kernel, _ in ENCODER_LAYERS), channels))[: num_stride_layers(self.image_size)]
         for index, (kernel, channels) in enumerate(layers):  # names as nn.Conv's: checkpoints unchanged
             x = StrideConv(channels, kernel, self.dtype, self.conv_backend, name=f"Conv_{index}")(x)
             x = nn.leaky_relu(x).astype(self.dtype)
@@ -264,20 +282,23 @@ class Decoder64(nn.Module):
     """Latent (..., z) -> image mean (..., S, S, 3) float32 (unbounded; the likelihood's loc)."""
 
     image_size: int = 64
-    channels: int = 3
+    channels: int = 3                 # of the output image
     dtype: Any = jnp.float32
     conv_backend: str = "auto"  # "auto" | "xla" | "onednn"
+    widths: tuple[int, ...] = DECODER_CHANNELS  # 4×4 base, then hidden stride-2 outputs (paper's default)
 
     @nn.compact
     def __call__(self, latent: jax.Array) -> jax.Array:
+        widths = check_channels("decoder channels", self.widths, len(DECODER_LAYERS))
         lead = latent.shape[:-1]
         x = latent.reshape(-1, latent.shape[-1])  # (N, z)
-        x = VectorConvTranspose(256, BASE_SIZE, dtype=self.dtype)(x)  # (N, 4, 4, 256)
-        layers = DECODER_LAYERS[len(DECODER_LAYERS) - num_stride_layers(self.image_size):]
-        for index, (kernel, channels) in enumerate(layers):
+        x = VectorConvTranspose(widths[0], BASE_SIZE, dtype=self.dtype)(x)  # (N, 4, 4, base)
+        outputs = widths[1:] + (self.channels,)
+        layers = tuple(zip((kernel for kernel, _ in DECODER_LAYERS), outputs))
+        layers = layers[len(layers) - num_stride_layers(self.image_size):]
+        for kernel, channels in layers:
             x = nn.leaky_relu(x).astype(self.dtype)
-            last = index == len(layers) - 1
-            x = SubPixelConvTranspose(self.channels if last else channels, kernel, self.dtype, self.conv_backend)(x)
+            x = SubPixelConvTranspose(channels, kernel, self.dtype, self.conv_backend)(x)
         return x.reshape(lead + x.shape[1:]).astype(jnp.float32)
 
 

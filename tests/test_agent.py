@@ -38,6 +38,19 @@ def test_default_config_is_the_paper():
     np.testing.assert_allclose(config.likelihood_std, np.sqrt(0.1))
 
 
+def test_narrow_widths_and_frame_subset_train_with_one_compilation():
+    config = dict(TINY, encoder_channels=(4, 8, 8, 8), decoder_channels=(8, 8, 8, 4), decode_frames=2)
+    state = agent.init(jax.random.PRNGKey(0), config, SPEC, A)
+    encoder = state.model.params["encoders"]["camera"]["params"]
+    assert encoder["Conv_1"]["kernel"].shape == (3, 3, 4, 8)
+    assert state.model.params["decoders"]["birdeye"]["params"]["VectorConvTranspose_0"]["kernel"].shape[-1] == 8
+    before = agent._train_step_jit._cache_size()
+    for step in range(3):
+        state, metrics = agent.train_step(state, make_batch(step), jax.random.PRNGKey(step))
+    assert agent._train_step_jit._cache_size() - before == 1
+    assert float(metrics["loss/finite"]) == 1.0
+
+
 def test_train_step_compiles_once_and_is_deterministic():
     batch = make_batch()
     before = agent._train_step_jit._cache_size()

@@ -268,3 +268,28 @@ def test_kl_balance_and_free_nats_match_hand_gradients():
                        (dict(mask_class_weights=dict(vehicle=-2.0)), "mask_class_weights")]:
         with pytest.raises(ValueError, match=match):
             latent.check_config(tiny_config(**bad))
+
+
+def test_decoding_a_subset_of_frames_is_the_scaled_sum_over_those_frames():
+    """decode_frames=K: the image log-likelihood is T/K times the sum over K distinct frames per
+    window (the full decoding's per-frame terms at the drawn indices); K = T is the full ELBO."""
+    config, subset = tiny_config(), tiny_config(decode_frames=2)
+    params = latent.init_params(jax.random.PRNGKey(0), config, SPEC, A)
+    batch, key = random_batch(3), jax.random.PRNGKey(5)
+    frames, scale = latent.decoded_frames(subset, B, T, key)
+    assert frames.shape == (B, 2) and scale == T / 2
+    assert all(len(set(row)) == 2 for row in np.asarray(frames).tolist())  # distinct frames per window
+    _, metrics, latents = latent.elbo_terms(params, config, batch, key)
+    _, subset_metrics, subset_latents = latent.elbo_terms(params, subset, batch, key)
+    np.testing.assert_array_equal(latents, subset_latents)   # same posterior samples
+    decoded = latent.decode(params, config, latents)
+    for name in SENSOR_NAMES:
+        per_frame = latent.image_log_likelihood(config, name, batch[name].astype(np.float32) / 255.0,
+                                                decoded[name])  # (B, T)
+        expected = scale * np.take_along_axis(np.asarray(per_frame), np.asarray(frames), axis=1).sum(1).mean()
+        np.testing.assert_allclose(subset_metrics[f"model/log_likelihood/{name}"], expected, rtol=1e-5)
+    np.testing.assert_allclose(subset_metrics["model/kl1"], metrics["model/kl1"], rtol=1e-6)
+    full = latent.elbo_terms(params, tiny_config(decode_frames=T), batch, key)[1]
+    assert float(full["model/loss"]) == float(metrics["model/loss"])
+    with pytest.raises(ValueError, match="decode_frames"):
+        latent.check_config(tiny_config(decode_frames=-1))

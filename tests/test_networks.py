@@ -46,11 +46,12 @@ class PlainEncoder(nn.Module):
 
     image_size: int
     feature_dim: int
+    layers: tuple = ENCODER_LAYERS
 
     @nn.compact
     def __call__(self, image):
         x = image.astype(jnp.float32) / 255.0
-        for kernel, channels in ENCODER_LAYERS[: num_stride_layers(self.image_size)]:
+        for kernel, channels in self.layers[: num_stride_layers(self.image_size)]:
             x = nn.leaky_relu(nn.Conv(channels, (kernel, kernel), strides=2, padding="SAME")(x))
         x = nn.leaky_relu(nn.Conv(self.feature_dim, (4, 4), padding="VALID")(x))
         return x.reshape(image.shape[:-3] + (self.feature_dim,))
@@ -63,6 +64,48 @@ def test_encoder_matches_plain_nn_conv_stack():
     ours = Encoder64(16, 24, conv_backend="xla")
     assert jax.tree.map(jnp.shape, jax.eval_shape(ours.init, KEY, images)) == jax.tree.map(jnp.shape, params)
     _assert_same_function(reference, ours, params, images, atol=1e-4, grad_atol=1e-3)
+
+
+def test_narrow_encoder_matches_plain_nn_conv_stack():
+    images = jax.random.randint(KEY, (2, 16, 16, 3), 0, 256).astype(jnp.uint8)
+    reference = PlainEncoder(16, 24, ((5, 8), (3, 12), (3, 99), (3, 99)))
+    params = _perturbed(reference.init(KEY, images), jax.random.PRNGKey(3))
+    ours = Encoder64(16, 24, conv_backend="xla", channels=(8, 12, 99, 99))
+    assert jax.tree.map(jnp.shape, jax.eval_shape(ours.init, KEY, images)) == jax.tree.map(jnp.shape, params)
+    assert params["params"]["Conv_1"]["kernel"].shape == (3, 3, 8, 12)
+    _assert_same_function(reference, ours, params, images, atol=1e-4, grad_atol=1e-3)
+
+
+class PlainDecoder(nn.Module):
+    """A decoder written with nn.ConvTranspose only: the reference for a narrow Decoder64."""
+
+    base: int
+    layers: tuple  # (kernel, channels) of the stride-2 layers
+
+    @nn.compact
+    def __call__(self, latent):
+        x = nn.ConvTranspose(self.base, (4, 4), padding="VALID", name="VectorConvTranspose_0")(
+            latent[:, None, None, :])
+        for index, (kernel, channels) in enumerate(self.layers):
+            x = nn.ConvTranspose(channels, (kernel, kernel), strides=(2, 2), padding="SAME",
+                                 name=f"SubPixelConvTranspose_{index}")(nn.leaky_relu(x))
+        return x
+
+
+def test_narrow_decoder_matches_plain_conv_transpose_stack():
+    latent = jax.random.normal(KEY, (2, 7))
+    reference = PlainDecoder(10, ((3, 6), (5, 3)))  # 16×16: the last two stride-2 layers
+    params = _perturbed(reference.init(KEY, latent), jax.random.PRNGKey(4))
+    ours = Decoder64(16, 3, conv_backend="xla", widths=(10, 99, 6, 6))
+    assert jax.tree.map(jnp.shape, jax.eval_shape(ours.init, KEY, latent)) == jax.tree.map(jnp.shape, params)
+    _assert_same_function(reference, ours, params, latent, atol=1e-4, grad_atol=1e-3)
+
+
+def test_bad_widths_raise():
+    with pytest.raises(ValueError, match="encoder channels must be 4 positive ints"):
+        Encoder64(16, 8, channels=(8, 8)).init(KEY, jnp.zeros((1, 16, 16, 3), jnp.uint8))
+    with pytest.raises(ValueError, match="decoder channels must be 4 positive ints"):
+        Decoder64(16, widths=(8, 0, 8, 8)).init(KEY, jnp.zeros((1, 5)))
 
 
 def test_vector_conv_transpose_matches_valid_conv_transpose():
