@@ -3,8 +3,9 @@
 `--resume RUN_DIR` continues a stopped run from its newest valid checkpoint, with the run's saved
 config (or `--config` if given); `--config.<field>=value` overrides apply to either, and fields that
 cannot change on resume are refused by name (`training.RESUMABLE`). A run stopped before its first
-checkpoint restarts from step 0; a finished one says so. SIGINT / SIGTERM checkpoint and exit with
-128 + the signal; every bad input stops with one line naming it.
+checkpoint restarts from step 0; a finished one says so. SIGINT / SIGTERM in the training loop
+checkpoint and exit with 128 + the signal, a second one exits at once, and one during start-up or
+restore exits at once (`training.StopSignals`); every bad input or fault stops with one line naming it.
 """
 
 from __future__ import annotations
@@ -53,6 +54,12 @@ def main(argv: list[str]) -> None:
         raise app.UsageError("--config is required (e.g. --config urban.py)")
     from jax_interp_drive import training
 
+    with training.StopSignals(stage="during start-up or restore, before the first step"):
+        _train(training)
+
+
+def _train(training) -> None:
+    """Builds (or restores) the run and trains it; every fault ends in one line."""
     try:
         is_run_dir = _RESUME.value and (Path(_RESUME.value) / training.CONFIG_FILE).exists()
         if is_run_dir and not training.has_checkpoint(_RESUME.value):
@@ -70,12 +77,11 @@ def main(argv: list[str]) -> None:
         summary = trainer.run()
     except training.Interrupted as stop:                  # checkpointed; the resume line printed
         sys.exit(stop.exit_code)
-    except FloatingPointError as error:                   # diverged; the latest checkpoint is finite
-        sys.exit(f"error: {error}")
+    except (FloatingPointError, training.CheckpointError) as error:   # diverged, or a checkpoint
+        sys.exit(f"error: {error}")                       # not written; the latest one is valid
     finally:
         trainer.close()
     print("final evaluation: " + ", ".join(f"{k}={v:.4g}" for k, v in summary.items()))
-
 
 if __name__ == "__main__":
     sys.argv = resolve_config_argv(sys.argv)

@@ -10,6 +10,7 @@ experiment config as JSON (:data:`CONFIG_FILE`, :func:`save_config`, :func:`load
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -60,8 +61,16 @@ def _update(target: ml_collections.ConfigDict, overrides: Mapping[str, Any], pre
 
 
 def save_config(config: ml_collections.ConfigDict, run_dir: Path) -> None:
-    """Writes the resolved config as JSON into the run directory."""
-    (run_dir / CONFIG_FILE).write_text(config.to_json_best_effort(indent=2, sort_keys=True))
+    """Writes the resolved config as JSON into the run directory (atomically)."""
+    write_atomic(Path(run_dir) / CONFIG_FILE, config.to_json_best_effort(indent=2, sort_keys=True))
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Writes ``text`` to ``path`` through a rename: a process stopped at any instant leaves the
+    old file or the new one, never a part of it."""
+    partial = path.with_name(f".{path.name}.partial")
+    partial.write_text(text)
+    os.replace(partial, path)
 
 
 def load_config(run_dir: Path) -> ml_collections.ConfigDict:

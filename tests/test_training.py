@@ -169,14 +169,6 @@ def test_signals_at_several_instants_then_resume_exactly(finished_run, tmp_path,
     assert stop.value.exit_code == 143 and trainer.checkpointer.all_steps() == [14, 20]
     trainer.close()
 
-    trainer = training.Trainer(config, run_dir=run_dir, resume=True)
-    _signal_after(trainer, 2, signal.SIGINT, signal.SIGINT)    # a second signal: out at once
-    with pytest.raises(SystemExit) as exit_:
-        trainer.run()
-    assert exit_.value.code == 130 and trainer.checkpointer.latest_step() == 20
-    assert max(r["step"] for r in read_metrics(run_dir)) > 20  # lines the resume must drop
-    trainer.close()
-
     training.Trainer(config, run_dir=run_dir, resume=True).run()
     _assert_same_as_uninterrupted(run_dir, finished_run)
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers
@@ -202,9 +194,23 @@ def test_sigterm_from_outside_then_resume_through_the_cli(finished_run, tmp_path
     assert 10 <= stopped < 40
     assert f"SIGTERM at step {stopped}: checkpoint written; continue with python -m experiments.run " \
            f"--resume {run_dir}" in output
-    result = _run_cli("--resume", str(run_dir), "--config.train.checkpoint_every=10")
+    # Two SIGINTs 0.1 s apart: the second exits at once, whatever the main thread is doing.
+    process = subprocess.Popen([sys.executable, "-m", "experiments.run", "--resume", str(run_dir),
+                                "--config.train.checkpoint_every=10"], stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    while not any(r["step"] > stopped for r in read_metrics(run_dir)):
+        assert process.poll() is None and time.monotonic() < deadline
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    time.sleep(0.1)
+    process.send_signal(signal.SIGINT)
+    output, _ = process.communicate(timeout=600)
+    assert process.returncode == 130, output
+    assert output.strip().splitlines()[-1] == "SIGINT again: exiting at once with 130", output
+    assert "resume with train.checkpoint_every: 20 -> 10" in output
+    assert max(r["step"] for r in read_metrics(run_dir)) > stopped   # lines the resume must drop
+    result = _run_cli("--resume", str(run_dir))
     assert result.returncode == 0, result.stderr
-    assert "resume with train.checkpoint_every: 20 -> 10" in result.stdout
     _assert_same_as_uninterrupted(run_dir, finished_run)
 
 
