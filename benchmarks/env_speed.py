@@ -74,8 +74,9 @@ def _worker(spec):
     if kind == "crashes":
         from jax_interp_drive.envs import town as town_lib
         from jax_interp_drive.envs import traffic as traffic_lib
+        from jax_interp_drive.envs.road_network import FastRoadNetwork
 
-        town = town_lib.build_town(3, 150.0, True, traffic_lib.FastRoadNetwork)
+        town = town_lib.build_town(3, 150.0, True, FastRoadNetwork)
         crashes, stuck, speeds = [], [], []
         for seed in range(spec["episodes"]):
             traffic = traffic_lib.Traffic(town, spec["vehicles"])

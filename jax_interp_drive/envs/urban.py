@@ -29,6 +29,8 @@ from jax_interp_drive.config import merge_config
 from jax_interp_drive.envs import sensors
 from jax_interp_drive.envs import town as town_lib
 from jax_interp_drive.envs import traffic as traffic_lib
+from jax_interp_drive.envs.road_network import FastRoadNetwork
+from jax_interp_drive.envs.vehicles import EgoVehicle
 
 ROUTE_END_M = 2.0  # [m] the route is completed this close to its end
 ROUTE_AHEAD_M = 48.0  # [m] route polyline handed to the sensors
@@ -112,7 +114,7 @@ def validate_config(config=None) -> ml_collections.ConfigDict:
 def max_vehicles(grid: int, spacing: float, roundabout: bool, fast: bool = True) -> int:
     """:meth:`Traffic.capacity` of the town these settings build."""
     town = town_lib.build_town(grid, spacing, roundabout,
-                               traffic_lib.FastRoadNetwork if fast else RoadNetwork)
+                               FastRoadNetwork if fast else RoadNetwork)
     return traffic_lib.Traffic(town, 0, traffic_lights=False, fast=fast).capacity()
 
 
@@ -195,7 +197,7 @@ class UrbanEnv(gym.Env):
         c = self.config
         self.town = town_lib.build_town(
             c.grid, float(c.junction_spacing_m), c.roundabout,
-            traffic_lib.FastRoadNetwork if c.fast else RoadNetwork)
+            FastRoadNetwork if c.fast else RoadNetwork)
         self.traffic = traffic_lib.Traffic(
             self.town, c.num_vehicles, c.dt, traffic_lights=c.traffic_lights and c.fast, fast=c.fast)
         self.rig = sensors.SensorRig(self.town.network, c.sensors)
@@ -208,7 +210,7 @@ class UrbanEnv(gym.Env):
             observation_spaces[name] = spaces.Box(-np.inf, np.inf, (1,), np.float32)
         self.observation_space = spaces.Dict(observation_spaces)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self._ego_cls = traffic_lib.EgoVehicle if c.fast else Vehicle
+        self._ego_cls = EgoVehicle if c.fast else Vehicle
         self._road_ends = frozenset(i[1] for i in self.town.road_lanes)
         self._view_radius = float(np.hypot(c.sensors.view_m / 2, max(c.sensors.ego_offset_m,
                                                                      c.sensors.view_m - c.sensors.ego_offset_m)) + 5.0)
