@@ -5,10 +5,10 @@ must end with the same parameters and metric lines as an uninterrupted run of th
     python benchmarks/soak.py --out /tmp/soak --minutes 10 --interval-s 60 --config urban_cpu.py \
         --set train.total_steps=300 --set env.num_vehicles=8 ...
 
-For `--minutes` from the soak run's start, a random signal (SIGTERM, SIGINT or SIGKILL) is sent
-every `--interval-s` seconds on average (uniform in [0.5, 1.5] x interval), and the run is resumed
-with `python -m experiments.run --resume DIR` after each exit; after that window the run is left
-to finish. Choose `train.total_steps` so that the run outlasts the window. The uninterrupted
+For `--minutes` from the soak run's start (or until `--until HH:MM`), a random signal (SIGTERM,
+SIGINT or SIGKILL) is sent every `--interval-s` seconds on average (uniform in [0.5, 1.5] x
+interval), and the run is resumed with `python -m experiments.run --resume DIR` after each exit;
+after that window the run is left to finish. Choose `train.total_steps` so that the run outlasts the window. The uninterrupted
 reference run (same config, `--out`/reference) runs first, unless `--reference DIR` names one.
 
 Prints each interruption (signal, exit code, checkpoint step), then the comparison: every
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import datetime
 import json
 import random
 import signal
@@ -57,6 +58,10 @@ def soak(args, run_dir: Path) -> list[dict]:
     rng = random.Random(args.seed)
     events, resume = [], False
     end = time.monotonic() + 60 * args.minutes
+    if args.until:                       # a wall-clock end instead, however long the reference took
+        hour, minute = map(int, args.until.split(":"))
+        until = datetime.datetime.now().replace(hour=hour, minute=minute, second=0, microsecond=0)
+        end = time.monotonic() + (until - datetime.datetime.now()).total_seconds()
     log = (run_dir.parent / f"{run_dir.name}.log").open("a")
     while True:
         started = time.monotonic()
@@ -117,7 +122,8 @@ def compare(reference: Path, run_dir: Path) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", required=True, help="directory for the runs and their logs")
-    parser.add_argument("--minutes", type=float, required=True, help="how long signals are sent")
+    parser.add_argument("--minutes", type=float, default=0.0, help="how long signals are sent")
+    parser.add_argument("--until", help="HH:MM (local time): send signals until then instead")
     parser.add_argument("--interval-s", type=float, default=180.0, help="mean seconds between signals")
     parser.add_argument("--config", default="urban_cpu.py")
     parser.add_argument("--set", action="append", default=[], help="FIELD=VALUE config override")
