@@ -1,10 +1,12 @@
 """What policies that learn nothing score on an experiment's evaluation scenarios.
 
     python -m experiments.reference_policies [--config urban_cpu.py] [--episodes N]
+    python -m experiments.reference_policies --split test [--num_vehicles 100]
 
-Each policy drives the same scenarios as every evaluation of a run (episode i reset with seed
-``eval.seed + i``, ``eval.action_repeat``), so its figures sit beside the learning curves of
-``docs/learning.md``: a uniform random policy, standing still, and driving straight ahead at a
+Each policy drives the scenarios of a split (``envs/scenarios.py``; ``validation``, the default,
+is what every evaluation during training drives, at ``eval.action_repeat``), so its figures sit
+beside the learning curves of ``docs/learning.md`` and, on ``test``, beside the final evaluations
+of ``experiments.evaluate``: a uniform random policy, standing still, and driving straight ahead at a
 constant throttle (action = (acceleration, steering) in [-1, 1]).
 """
 
@@ -19,6 +21,7 @@ import ml_collections
 
 from experiments.cli import load_config_file
 from jax_interp_drive import envs, evaluation
+from jax_interp_drive.envs import scenarios
 
 # name -> action (acceleration, steering), or None for uniform random actions.
 POLICIES = {"random": None, "stand still": (0.0, 0.0), "straight, half throttle": (0.5, 0.0),
@@ -44,14 +47,15 @@ class FixedPolicy:
 
 
 def evaluate(config: ml_collections.ConfigDict, action: tuple[float, float] | None, episodes: int,
-             seed: int = 0) -> dict[str, float]:
+             seed: int = 0, split: str = "validation") -> dict[str, float]:
     """Mean route progress, completion, collision rate, return and length (agent steps) of a
-    constant ``action`` (None: uniform random, seeded) over the evaluation scenarios, run by
+    constant ``action`` (None: uniform random, seeded) over the first ``episodes`` scenarios of
+    ``split``, run by
     :func:`jax_interp_drive.evaluation.evaluate` as every run's evaluation is."""
     env = envs.make_env(config.env, action_repeat=config.eval.action_repeat)
     state = types.SimpleNamespace(config=ml_collections.ConfigDict({"inputs": ()}))   # reads no observation
     summary, runs = evaluation.evaluate(FixedPolicy(action), state, env, jax.random.key(seed), episodes=episodes,
-                                        seed=config.eval.seed)
+                                        split=split)
     env.close()
     return dict(route_progress=summary["route_progress"], route_completion=summary["route_completion_rate"],
                 collision_rate=summary["collision_rate"], ret=summary["return"],
@@ -61,15 +65,25 @@ def evaluate(config: ml_collections.ConfigDict, action: tuple[float, float] | No
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--config", default="urban_cpu.py", help="experiment config file")
-    parser.add_argument("--episodes", type=int, default=None, help="default: the config's eval.episodes")
+    parser.add_argument("--split", choices=tuple(scenarios.SIZES), default="validation",
+                        help="the scenarios driven (envs/scenarios.py)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="default: the config's eval.episodes on validation, the split's size on test")
+    parser.add_argument("--num_vehicles", type=int, default=None, help="traffic (default: the config's)")
     args = parser.parse_args(argv)
     config = load_config_file(args.config)
-    episodes = args.episodes or config.eval.episodes
-    print(f"{episodes} evaluation scenarios of {args.config} (seeds {config.eval.seed}…), "
+    if args.num_vehicles is not None:
+        config.env.num_vehicles = args.num_vehicles
+    try:
+        envs.validate_config(config.env)
+    except ValueError as error:
+        raise SystemExit(f"error: {error}") from None
+    episodes = args.episodes or (config.eval.episodes if args.split == "validation" else scenarios.SIZES[args.split])
+    print(f"the first {episodes} {args.split} scenarios of {args.config}, {config.env.num_vehicles} vehicles, "
           f"action repeat {config.eval.action_repeat}")
     print(f"{'policy':<26} {'route progress':>14} {'completion':>10} {'collisions':>10} {'return':>8} {'steps':>6}")
     for name, action in POLICIES.items():
-        r = evaluate(config, action, episodes)
+        r = evaluate(config, action, episodes, split=args.split)
         print(f"{name:<26} {r['route_progress']:14.3f} {r['route_completion']:10.2f} {r['collision_rate']:10.2f} "
               f"{r['ret']:8.1f} {r['length']:6.1f}", flush=True)
 

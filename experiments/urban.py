@@ -54,7 +54,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.eval.episodes = 10
     config.eval.action_repeat = 1            # the paper evaluates every simulator tick
     config.eval.deterministic = False        # the paper evaluates the stochastic policy
-    config.eval.seed = 1_000_000             # episode i of every evaluation uses seed + i
+    config.eval.split = "validation"         # episode i is scenario i of this split (envs/scenarios.py)
     config.eval.record_episodes = 1          # episodes whose frames feed the figures and video
     config.eval.grid_frames = 6              # sampled frames in the true/decoded PNG grid
     config.eval.failure_frames = 8           # frames kept before each collision

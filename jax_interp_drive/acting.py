@@ -23,6 +23,8 @@ import gymnasium as gym
 import jax
 import numpy as np
 
+from jax_interp_drive.envs import scenarios
+
 
 @jax.jit
 def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -91,16 +93,19 @@ class EpisodeStepper:
       env: the environment (an ``EpisodeRecord`` for :meth:`state_dict`).
       filter_state: the agent's initial filter state (``algo.initial_filter_state(state)``).
       rng: the generator of the random phase's actions (None if there is no random phase).
-      first_seed: the seed of the first reset (later resets continue the env's generator).
+      train_stream: the words (run seed, actor, ...) naming this stepper's training scenarios:
+        episode ``k`` resets with ``scenarios.train_seed(train_stream, k)``, a seed of the train
+        split only (None: resets continue the env's generator; evaluation resets explicitly).
       transfer_guard: the ``jax.transfer_guard`` level the policy acts under.
     """
 
     def __init__(self, algo, env: gym.Env, filter_state: Any, rng: np.random.Generator | None = None,
-                 first_seed: int | None = None, transfer_guard: str = "allow"):
+                 train_stream: tuple[int, ...] | None = None, transfer_guard: str = "allow"):
         self.algo, self.env, self.rng, self.transfer_guard = algo, env, rng, transfer_guard
         self.action_dim = int(env.action_space.shape[0])
         self.filter_state = filter_state
-        self.next_seed = first_seed
+        self.train_stream = train_stream
+        self.episodes = 0                                  # episodes begun
         self.obs: dict[str, np.ndarray] | None = None      # None: the next step resets
         self.prev_action = np.zeros(self.action_dim, np.float32)
         self.is_first = True
@@ -110,7 +115,7 @@ class EpisodeStepper:
         """Begins an episode (``seed``: None continues the env's generator); returns its first
         replay record (``o_0``, zero action and reward, ``is_first``)."""
         self.obs, _ = self.env.reset(seed=seed)
-        self.next_seed = None
+        self.episodes += 1
         self.prev_action = np.zeros(self.action_dim, np.float32)
         self.is_first = True
         self.episode_return, self.episode_length = 0.0, 0
@@ -125,7 +130,7 @@ class EpisodeStepper:
         to every record.
         """
         start = time.perf_counter()
-        records = [] if self.obs is not None else [self.reset(self.next_seed)]
+        records = [] if self.obs is not None else [self.reset(self.next_seed())]
         reset_done = time.perf_counter()
         with jax.transfer_guard(self.transfer_guard):
             action, self.filter_state = policy_action(self.algo, state, self.filter_state, self.obs,
@@ -150,6 +155,12 @@ class EpisodeStepper:
         return Step(observation, action, self.filter_state, records, float(reward), bool(terminated),
                     bool(truncated), info, episode, seconds)
 
+    def next_seed(self) -> int | None:
+        """The reset seed of the next episode of the training stream (None without one)."""
+        if self.train_stream is None:
+            return None
+        return scenarios.train_seed(self.train_stream, self.episodes)
+
     @staticmethod
     def _record(obs, action, reward, is_first, is_terminal, is_truncated) -> dict:
         return {**obs, "action": action, "reward": np.float32(reward), "is_first": is_first,
@@ -159,7 +170,7 @@ class EpisodeStepper:
         """Plain data: the environment's episode record, the observation acted on next, the
         previous action, the filter state (host arrays), the counters and the random generator."""
         counters = {"is_first": self.is_first, "episode_return": self.episode_return,
-                    "episode_length": self.episode_length, "next_seed": self.next_seed,
+                    "episode_length": self.episode_length, "episodes": self.episodes,
                     "rng": None if self.rng is None else self.rng.bit_generator.state}
         state = {"env": self.env.state_dict(), "prev_action": self.prev_action,
                  "filter": flax.serialization.to_state_dict(jax.device_get(self.filter_state)),
@@ -172,7 +183,7 @@ class EpisodeStepper:
         """Restores a :meth:`state_dict` into this stepper's fresh environment by replaying its
         episode; ValueError if that does not reproduce the saved observation."""
         counters = json.loads(str(state["counters"]))
-        self.is_first, self.next_seed = counters["is_first"], counters["next_seed"]
+        self.is_first, self.episodes = counters["is_first"], counters["episodes"]
         self.episode_return, self.episode_length = counters["episode_return"], counters["episode_length"]
         if counters["rng"] is not None:
             self.rng.bit_generator.state = counters["rng"]

@@ -3,7 +3,8 @@
 ``train.actors.backend`` picks one: ``inline`` (the Trainer steps its own environment; no actors),
 ``thread`` (actor threads in the learner process), ``process`` (spawned local subprocesses) or
 ``ray`` (Ray actors, on a local instance or a cluster). Each of the ``num_actors`` actors owns an
-environment seeded from the root seed and its index, stepped by its own ``acting.EpisodeStepper``
+environment whose resets draw train-split seeds (``envs.scenarios``) from the root seed and its
+index, stepped by its own ``acting.EpisodeStepper``
 (the one episode loop), and a copy of the policy (host numpy arrays put on its own device, never
 the learner's donated buffers). It sends one message per replay record (the reset observation or
 one environment step) together with the policy version that chose the action, its episode
@@ -102,7 +103,7 @@ class EnvActor:
         self.algo, self.index, self.config = algo, index, config
         self.rng = np.random.default_rng([config.seed, 3, index, *seed_words])
         self.key = jax.random.key(int(self.rng.integers(2**31)))
-        self.first_seed = int(self.rng.integers(2**31))
+        self.train_stream = (config.seed, 3, index, *seed_words)     # its episodes' train-split seeds
         self.random_steps = random_steps       # remaining uniform-random steps of this actor
         self.env = envs.make_env(config.env, action_repeat=config.train.action_repeat)
         self.state = self.stepper = None
@@ -116,7 +117,7 @@ class EnvActor:
         if self.stepper is None:
             self.stepper = acting.EpisodeStepper(
                 self.algo, self.env, self.algo.initial_filter_state(self.state), rng=self.rng,
-                first_seed=self.first_seed, transfer_guard=self.config.train.get("transfer_guard", "disallow"))
+                train_stream=self.train_stream, transfer_guard=self.config.train.get("transfer_guard", "disallow"))
             self._compile_act()
         self.version = version
 

@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 from jax_interp_drive import acting, mask_metrics, viz
+from jax_interp_drive.envs import scenarios
 from jax_interp_drive.envs.sensors import SENSOR_NAMES
 from jax_interp_drive.envs.urban import REWARD_TERMS
 
@@ -77,6 +78,8 @@ class Episode:
     # collision, per kept frame, whether a true vehicle was in view and whether it was decoded.
     mask_counts: list[np.ndarray] = dataclasses.field(default_factory=list)
     collision_marks: tuple[np.ndarray, np.ndarray] | None = None
+    seed: int = -1                                 # the reset seed (the scenario)
+    route_type: str = ""                           # scenarios.route_type of its planned route
 
     def returns_to_go(self, gamma: float) -> np.ndarray:
         """(length,) discounted return from each step to the episode's end, G_t = r_t + γ G_{t+1}."""
@@ -100,11 +103,13 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
     """
     stepper = acting.EpisodeStepper(algo, env, algo.initial_filter_state(state))
     stepper.reset(seed)
+    urban = env.unwrapped
+    kind = scenarios.route_type(urban.route.lanes, urban.town)
     has_decoder = "decode" in algo.CAPABILITIES
     view = env.unwrapped.config.sensors                 # the mask's geometry and colours
     ahead = mask_metrics.ahead_region(view)
     q_value = algo.q_value if "q_value" in algo.CAPABILITIES else None
-    ep = Episode(0.0, 0.0, 0, False, False, 0.0, [], {}, {}, [], [])
+    ep = Episode(0.0, 0.0, 0, False, False, 0.0, [], {}, {}, [], [], seed=seed, route_type=kind)
     discount = 1.0
     while True:
         key, act_key = jax.random.split(key)
@@ -155,9 +160,11 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
 
 
 def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
-    """Average return, episode length, completion and collision rates, e over all frames, and
-    diagnostics: termination by leaving the lane, final |lateral offset|, steering, reward terms,
-    and the critic's Q against the discounted return-to-go (γ per agent step)."""
+    """Average return, episode length, completion and collision rates, e over all frames, the
+    completion, collision rate and route progress of each route type present (``completion/left``,
+    ``collision/left``, ``route_progress/left``, ``episodes/left``, ...), and diagnostics:
+    termination by leaving the lane, final |lateral offset|, steering, reward terms, and the
+    critic's Q against the discounted return-to-go (γ per agent step)."""
     errors = [e for ep in episodes for e in ep.mask_errors]
     summary = {
         "return": float(np.mean([ep.ret for ep in episodes])),
@@ -177,6 +184,13 @@ def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
         summary.update(mask_metrics.class_metrics(np.stack(counts)))
         summary.update(mask_metrics.collision_metrics(
             [ep.collision_marks for ep in episodes if ep.collision_marks is not None]))
+    for kind in scenarios.ROUTE_TYPES:
+        of_kind = [ep for ep in episodes if ep.route_type == kind]
+        if of_kind:
+            summary[f"completion/{kind}"] = float(np.mean([ep.route_completed for ep in of_kind]))
+            summary[f"collision/{kind}"] = float(np.mean([ep.collision for ep in of_kind]))
+            summary[f"route_progress/{kind}"] = float(np.mean([ep.route_progress for ep in of_kind]))
+            summary[f"episodes/{kind}"] = float(len(of_kind))
     if not all(ep.steering for ep in episodes):       # no per-step diagnostics recorded
         return summary
     summary.update({   # diagnostics: how episodes end, how the policy steers
@@ -200,24 +214,38 @@ def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
     return summary
 
 
+def episode_rows(episodes: list[Episode]) -> list[dict]:
+    """One plain row per episode, for statistics over episodes: its scenario (seed, route type),
+    completion, collision, route progress, return, length in ticks and e (None without a mask)."""
+    return [{"seed": ep.seed, "route_type": ep.route_type, "route_completed": bool(ep.route_completed),
+             "collision": bool(ep.collision), "route_progress": ep.route_progress, "return": ep.ret,
+             "length_ticks": ep.ticks,
+             "mask_error_e": float(np.mean(ep.mask_errors)) if ep.mask_errors else None}
+            for ep in episodes]
+
+
 def evaluate(algo, state, env, key: jax.Array, *, episodes: int,
-             seed: int = 0, deterministic: bool = False, gamma: float = 0.99,
+             split: str = "validation", deterministic: bool = False, gamma: float = 0.99,
              record_episodes: int = 0, keep_last: int = 8, min_mask_frames: int = 0
              ) -> tuple[dict[str, float], list[Episode]]:
     """Runs `episodes` episodes (more if needed to reach `min_mask_frames` frames for e).
 
-    Episode i is reset with seed `seed + i`, so every evaluation sees the same scenarios.
+    Episode i is scenario i of `split` (``scenarios.split_seeds``: "validation" or "test"), so
+    every evaluation sees the same scenarios, the first 5·n of them n of each route type.
     Returns the summary and the episodes (frames kept for the first `record_episodes`).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     results: list[Episode] = []
     index = 0
+    seeds = scenarios.split_seeds(split, episodes, env.unwrapped.config)
     while index < episodes or (
             results and results[0].mask_errors and
             sum(len(ep.mask_errors) for ep in results) < min_mask_frames):
         key, episode_key = jax.random.split(key)
-        results.append(run_episode(algo, state, env, episode_key, seed + index, deterministic=deterministic,
+        if index == len(seeds):            # more episodes for e: the split's stream goes on
+            seeds = scenarios.split_seeds(split, 2 * index, env.unwrapped.config)
+        results.append(run_episode(algo, state, env, episode_key, seeds[index], deterministic=deterministic,
                                    gamma=gamma, record=index < record_episodes,
                                    keep_last=keep_last))
         index += 1

@@ -13,7 +13,7 @@ ENV = {"num_vehicles": 8, "max_ticks": 30, "observe_state": True, "sensors": {"i
 def _stepper(state, seed):
     env = envs.EpisodeRecord(envs.make_env(ENV, action_repeat=4))
     return acting.EpisodeStepper(sac_state, env, sac_state.initial_filter_state(state),
-                                 rng=np.random.default_rng(seed), first_seed=5, transfer_guard="disallow")
+                                 rng=np.random.default_rng(seed), train_stream=(5,), transfer_guard="disallow")
 
 
 def _same(a, b):
