@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import signal
 import sys
 import threading
@@ -44,7 +45,7 @@ import numpy as np
 from jax_interp_drive import acting, actors, algorithms, envs, evaluation, sharding
 from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
 from jax_interp_drive.config import (CONFIG_FILE, flatten_named, load_config, lists_to_tuples, merge_config,
-                                     save_config)
+                                     save_config, write_atomic)
 from jax_interp_drive.logger import MetricsLogger, Progress, make_run_dir
 from jax_interp_drive.replay import SIDE_FIELDS, ActorReplay, SequenceReplay
 
@@ -74,6 +75,60 @@ class Interrupted(KeyboardInterrupt):
 
 class _StopRequested(Exception):
     """Raised at a safe point of the loop once a stop signal arrived."""
+
+
+class StopSignals:
+    """SIGINT and SIGTERM of a training process, from start-up to exit (main thread only).
+
+    While a loop accepts stop requests (``on_request`` given), the first signal sets ``requested``
+    and calls ``on_request(signum)`` (the loop honours it at its next safe point) and a second one
+    exits at once; otherwise (start-up, restore) the first one exits at once. Exiting at once
+    prints one line naming the signal and ends the process with 128 + signal, even while the main
+    thread is inside a compilation: a thread counts the deliveries from ``signal.set_wakeup_fd``'s
+    pipe, because Python runs a handler once for all the deliveries of one native call. The run's
+    config, summaries and checkpoints are written by renaming, so none is left half-written.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, on_request=None, stage: str = "during start-up, before the first step"):
+        self.on_request, self.stage = on_request, stage    # on_request(signum): a loop accepts
+        self.requested: int | None = None
+        self._deliveries = 0
+
+    def __enter__(self) -> StopSignals:
+        read_fd, self._write_fd = os.pipe()
+        os.set_blocking(self._write_fd, False)        # set_wakeup_fd's requirement
+        self._previous = {signum: signal.signal(signum, self._handle) for signum in self.SIGNALS}
+        self._previous_fd = signal.set_wakeup_fd(self._write_fd, warn_on_full_buffer=False)
+        threading.Thread(target=self._count, args=(read_fd,), daemon=True, name="stop-signals").start()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        signal.set_wakeup_fd(self._previous_fd)
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        os.close(self._write_fd)                      # the counting thread reads EOF and ends
+
+    def _handle(self, signum, frame) -> None:
+        """The Python-level handler (main thread, between bytecodes): a stop request."""
+        if self.on_request is not None and self.requested is None:
+            self.requested = signum
+            self.on_request(signum)
+
+    def _count(self, read_fd: int) -> None:
+        """Every delivery, as the C-level handler writes it to the wakeup pipe."""
+        with os.fdopen(read_fd, "rb", buffering=0) as pipe:
+            while data := pipe.read(64):
+                for signum in data:
+                    if signum not in self.SIGNALS:
+                        continue
+                    self._deliveries += 1
+                    if self.on_request is None or self._deliveries > 1:
+                        name, code = signal.Signals(signum).name, 128 + signum
+                        line = f"\n{name} {self.stage}: exiting at once with {code}\n"
+                        os.write(sys.stderr.fileno(), line.encode())    # takes no lock
+                        os._exit(code)
 
 
 def validate_config(config: ml_collections.ConfigDict) -> None:
@@ -438,8 +493,8 @@ class Trainer:
         out = self.run_dir / "eval" / f"{self.step:08d}"
         evaluation.write_figures(out, self.algo, self.state, episodes, cfg, figure_key,
                                  step=self.step, dt=self.config.env.dt)
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
-        (out / "episodes.json").write_text(json.dumps(evaluation.episode_rows(episodes), indent=2))
+        write_atomic(out / "summary.json", json.dumps(summary, indent=2))
+        write_atomic(out / "episodes.json", json.dumps(evaluation.episode_rows(episodes), indent=2))
         self._log(self.step, summary, prefix="eval/")
         self.latest["eval_return"] = summary["return"]
         return summary
@@ -469,8 +524,8 @@ class Trainer:
         self._rate_start = (time.perf_counter(), self.step)
         done = self.run_dir / "eval" / f"{self.step:08d}" / "summary.json"   # before a resume
         summary = json.loads(done.read_text()) if self.step and done.exists() else {}
-        try:
-            with self._stop_requests():
+        with self._stop_requests():
+            try:
                 if not self.inline:
                     self.pool = actors.make_pool(self.config, self.actors_config,
                                                  actors.policy_snapshot(self.state), self.updates,
@@ -501,20 +556,20 @@ class Trainer:
                     with self._timed("evaluate"):
                         summary = self.evaluate()
                 self.save()
-        except _StopRequested:
-            self._close_pool()
-            self._check_pending()
-            self.save()
-            name = signal.Signals(self.stop_signal).name
-            message = (f"{name} at step {self.step}: checkpoint written; continue with "
-                       f"python -m experiments.run --resume {self.run_dir}")
-            print("\n" + message, flush=True)
-            raise Interrupted(self.stop_signal, message) from None
-        finally:
-            self._close_pool()
-            progress.close()
-            self._close_logger()
-        final.write_text(json.dumps(summary, indent=2))
+            except _StopRequested:
+                self._close_pool()
+                self._check_pending()
+                self.save()
+                name = signal.Signals(self.stop_signal).name
+                message = (f"{name} at step {self.step}: checkpoint written; continue with "
+                           f"python -m experiments.run --resume {self.run_dir}")
+                print("\n" + message, flush=True)
+                raise Interrupted(self.stop_signal, message) from None
+            finally:
+                self._close_pool()
+                progress.close()
+                self._close_logger()
+        write_atomic(final, json.dumps(summary, indent=2))
         return summary
 
     def _check_stop(self) -> None:
@@ -523,26 +578,21 @@ class Trainer:
 
     @contextlib.contextmanager
     def _stop_requests(self):
-        """While the loop runs, SIGINT and SIGTERM request a stop (honoured by `_check_stop`); a
-        second signal exits at once (SystemExit 128 + signal, no checkpoint). Main thread only."""
+        """While the loop runs and writes its last checkpoint, SIGINT and SIGTERM request a stop
+        (honoured by `_check_stop`); a second signal exits at once (128 + signal, no checkpoint:
+        `StopSignals`). Main thread only."""
         if threading.current_thread() is not threading.main_thread():
             yield
             return
 
-        def request(signum, frame):
-            if self.stop_signal is not None:
-                raise SystemExit(128 + signum)
+        def request(signum):
             self.stop_signal = signum
             print(f"\n{signal.Signals(signum).name}: stopping at the next safe point to write a "
                   f"checkpoint (send it again to exit at once, losing the steps since step "
                   f"{self.checkpointer.latest_step() or 0})", file=sys.stderr, flush=True)
 
-        previous = {signum: signal.signal(signum, request) for signum in (signal.SIGINT, signal.SIGTERM)}
-        try:
+        with StopSignals(request, stage="again"):
             yield
-        finally:
-            for signum, handler in previous.items():
-                signal.signal(signum, handler)
 
     def _log(self, step: int, metrics: dict, prefix: str) -> None:
         if self.logger is None:       # a resumed run first drops lines written after its checkpoint
