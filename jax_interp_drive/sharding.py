@@ -10,7 +10,9 @@ Multi-host: set ``train.sharding.coordinator_address`` (``host:port`` of process
 ``num_processes`` and, per host, ``process_id``; :func:`make_learner` then calls
 ``jax.distributed.initialize`` before anything else runs, the mesh spans every host's devices,
 and each process feeds its own ``B / num_processes`` rows (from its own actors and replay),
-assembled into the global batch with ``jax.make_array_from_process_local_data``.
+assembled into the global batch with ``jax.make_array_from_process_local_data``. On CPU the
+processes' collectives go through ``cpu_collectives`` (gloo, also jax 0.12's default; set
+explicitly). ``benchmarks/two_process_learner.py`` runs two such processes on one machine.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ def default_config() -> ml_collections.ConfigDict:
         "coordinator_address": "",    # multi-host: "host:port" of process 0 ("" = single host)
         "num_processes": 1,
         "process_id": 0,
+        "cpu_collectives": "gloo",    # CPU cross-process collectives: gloo | mpi (jax's spelling)
     })
 
 
@@ -78,7 +81,23 @@ class DataParallelLearner(Learner):
 
     def place_state(self, state: Any) -> Any:
         """The state replicated on every mesh device."""
-        return jax.device_put(state, self.replicated)
+        return self._replicate(state)
+
+    def _replicate(self, tree: Any) -> Any:
+        """``tree`` (the same on every process) as arrays replicated over the mesh. Across
+        processes each one contributes its local copy (``device_put`` refuses committed arrays
+        for devices of other processes); PRNG keys travel as their key data."""
+        if jax.process_count() == 1:
+            return jax.device_put(tree, self.replicated)
+
+        def put(leaf):
+            if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
+                return leaf                                   # already global
+            if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+                return jax.random.wrap_key_data(put(jax.random.key_data(leaf)),
+                                                impl=jax.random.key_impl(leaf))
+            return jax.make_array_from_process_local_data(self.replicated, jax.device_get(leaf))
+        return jax.tree.map(put, tree)
 
     def local_batch_size(self, batch_size: int) -> int:
         if batch_size % self.num_shards:
@@ -96,7 +115,7 @@ class DataParallelLearner(Learner):
         if len(rows) != 1:
             raise ValueError(f"batch fields disagree on the leading (window) size: {sorted(rows)}")
         self.local_batch_size(rows.pop() * jax.process_count())
-        return self._sharded_step(state, self.shard_batch(batch), jax.device_put(key, self.replicated))
+        return self._sharded_step(state, self.shard_batch(batch), self._replicate(key))
 
 
 def make_mesh(num_devices: int = -1, axis: str = "data") -> Mesh:
@@ -117,6 +136,10 @@ def initialize_distributed(config: ml_collections.ConfigDict) -> None:
     if not 0 <= config.process_id < config.num_processes:
         raise ValueError(f"train.sharding.process_id={config.process_id} is outside "
                          f"[0, num_processes={config.num_processes})")
+    try:
+        jax.config.update("jax_cpu_collectives_implementation", config.cpu_collectives)
+    except ValueError as error:
+        raise ValueError(f"train.sharding.cpu_collectives='{config.cpu_collectives}': {error}") from None
     jax.distributed.initialize(coordinator_address=config.coordinator_address,
                                num_processes=config.num_processes, process_id=config.process_id)
 
