@@ -8,7 +8,10 @@ index, stepped by its own ``acting.EpisodeStepper``
 (the one episode loop), and a copy of the policy (host numpy arrays put on its own device, never
 the learner's donated buffers). It sends one message per replay record (the reset observation or
 one environment step) together with the policy version that chose the action, its episode
-statistics when an episode ends, and its own env / act seconds.
+statistics when an episode ends, its own env / act seconds, and its own record counter and a
+CRC-32 of the record (:func:`record_checksum`): the pool checks each actor's counter for gaps and
+duplicates as it hands steps to the learner, chains the checksums per shard, and
+:func:`verify_replay` recomputes that chain from what replay holds.
 
 The learner keeps one replay shard per actor (``replay.ActorReplay``), so a window never mixes two
 actors; a restarted actor begins a new episode (``is_first``) in its own shard, after every step
@@ -16,6 +19,11 @@ its previous incarnation delivered. A pool (:func:`make_pool`) feeds one bounded
 detects actors that died or sent nothing for ``actor_timeout_s`` (``startup_timeout_s`` before
 their first message; time the learner spends back-pressuring does not count), logs them, restarts
 them, and on ``close`` stops every thread, process or Ray actor it started.
+
+Ray actors may be pinned to nodes that offer a custom resource (``ray_actor_resource``, e.g. the
+worker nodes started with ``--resources='{"actor_node": 4}'``). An actor lost with its node is
+restarted like any other; while no live node offers the resource it is placed on any node (logged),
+and it moves back (stopped after its call in flight, restarted there) once a node offers it again.
 """
 
 from __future__ import annotations
@@ -31,6 +39,7 @@ import signal
 import threading
 import time
 import traceback
+import zlib
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -65,6 +74,9 @@ def default_config() -> ml_collections.ConfigDict:
         "ray_address": "",            # "": start a local Ray instance; else e.g. "auto", "ray://h:10001"
         "ray_chunk_steps": 4,         # steps per Ray call
         "ray_actor_cpus": 1.0,
+        # custom resource each Ray actor takes one unit of ("": none); where no live node offers
+        # it, a lost actor restarts on any node and moves back when one does
+        "ray_actor_resource": "",
     })
 
 
@@ -108,6 +120,7 @@ class EnvActor:
         self.env = envs.make_env(config.env, action_repeat=config.train.action_repeat)
         self.state = self.stepper = None
         self.version = -1
+        self.sent = 0                          # records produced by this incarnation
 
     def set_policy(self, snapshot: Any, version: int) -> None:
         """Acts from now on with ``snapshot`` (a host copy of the agent state), put on this actor's device."""
@@ -139,7 +152,44 @@ class EnvActor:
         self.random_steps = max(0, self.random_steps - 1)
         *reset, record = step.records
         messages = [(first, None, {"env": step.seconds["reset"], "act": 0.0}) for first in reset]
-        return messages + [(record, step.episode, {"env": step.seconds["env"], "act": step.seconds["act"]})]
+        messages.append((record, step.episode, {"env": step.seconds["env"], "act": step.seconds["act"]}))
+        out = []
+        for message in messages:
+            out.append((*message, (self.sent, record_checksum(message[0]))))
+            self.sent += 1
+        return out
+
+
+def record_checksum(record: Mapping[str, Any], value: int = 0) -> int:
+    """CRC-32 of a replay record's fields as replay stores them (sorted names; float64 values,
+    e.g. a Python reward, as float32), continuing from ``value``."""
+    for name in sorted(record):
+        array = np.asarray(record[name])
+        if array.dtype == np.float64:
+            array = array.astype(np.float32)
+        value = zlib.crc32(np.ascontiguousarray(array).tobytes(), zlib.crc32(name.encode(), value))
+    return value
+
+
+def verify_replay(stats: Mapping[str, Any], replay) -> list[dict[str, Any]]:
+    """Per actor shard of ``replay`` (a ``replay.ActorReplay``): records stored against records
+    the pool handed over (``stats`` from :meth:`ActorPool.stats`), and whether the CRC chain of
+    the stored records equals the chain of the checksums the actors computed (None once a shard
+    filled up: its oldest records are gone)."""
+    out = []
+    for index, shard in enumerate(replay.shards):
+        data = shard.state_dict()["data"]
+        stored, matches = len(shard), None
+        if stored < shard.capacity:
+            chain = 0
+            for row in range(stored):
+                chain = zlib.crc32(record_checksum({name: data[name][row] for name in data})
+                                   .to_bytes(4, "little"), chain)
+            matches = chain == stats["checksums"][index]
+        out.append({"actor": index, "stored": stored, "handed_over": stats["records"][index],
+                    "checksum_matches": matches, "duplicates": stats["duplicates"][index],
+                    "gaps": stats["gaps"][index]})
+    return out
 
 
 def _make_env_actor(config, index: int, seed_words: tuple, random_steps: int) -> EnvActor:
@@ -149,7 +199,8 @@ def _make_env_actor(config, index: int, seed_words: tuple, random_steps: int) ->
 class ActorPool:
     """The backend-independent part: message queue, liveness clocks, restarts, shutdown.
 
-    Messages from ``get`` are ``(actor, record, episode | None, timings)``. Subclasses implement
+    Messages from ``get`` are ``(actor, record, episode | None, timings)``; what ``get`` handed
+    over is counted per actor (:meth:`stats`). Subclasses implement
     ``_launch(i)``, ``_ended(i)`` (the incarnation is gone and everything it sent is queued),
     ``_kill(i)``, ``_send_policy()`` and ``_stop_all()``.
     """
@@ -167,6 +218,12 @@ class ActorPool:
         self.learner_step = learner_step
         self.incarnation = [0] * self.num_actors
         self.received = [0] * self.num_actors          # env steps delivered, all incarnations
+        self.records = [0] * self.num_actors           # records handed over (reset ones too)
+        self.checksums = [0] * self.num_actors         # CRC chain of their actor-side checksums
+        self.duplicates = [0] * self.num_actors        # records whose counter did not advance
+        self.gaps = [0] * self.num_actors              # records missing inside an incarnation
+        self.last_sent: list[tuple[int, int]] = [(-1, -1)] * self.num_actors  # (incarnation, counter)
+        self.lost_calls = [0] * self.num_actors        # calls in flight when their actor died
         self.last_seen = [0.0] * self.num_actors
         self.started = [False] * self.num_actors      # sent its first message
         self.errors: dict[int, str] = {}
@@ -183,12 +240,31 @@ class ActorPool:
     def get(self, timeout: float) -> tuple | None:
         """The next message, or None after ``timeout`` seconds."""
         try:
-            message = self.messages.get(timeout=timeout)
+            index, record, episode, timings, (incarnation, counter, checksum) = \
+                self.messages.get(timeout=timeout)
         except queue.Empty:
             return None
-        if not message[1]["is_first"]:
-            self.received[message[0]] += 1
-        return message
+        last_incarnation, last_counter = self.last_sent[index]
+        expected = last_counter + 1 if incarnation == last_incarnation else 0
+        if counter < expected:
+            self.duplicates[index] += 1
+            log.error(f"actor {index} sent record {counter} of incarnation {incarnation} twice: dropped")
+            return self.get(timeout)
+        self.gaps[index] += counter - expected
+        self.last_sent[index] = (incarnation, counter)
+        self.records[index] += 1
+        self.checksums[index] = zlib.crc32(checksum.to_bytes(4, "little"), self.checksums[index])
+        if not record["is_first"]:
+            self.received[index] += 1
+        return index, record, episode, timings
+
+    def stats(self) -> dict[str, Any]:
+        """Per actor: records and env steps handed over, their checksum chain, duplicates
+        dropped, gaps, calls lost in flight; restarts in all."""
+        return {"backend": self.backend, "records": list(self.records), "steps": list(self.received),
+                "checksums": list(self.checksums), "duplicates": list(self.duplicates),
+                "gaps": list(self.gaps), "lost_calls": list(self.lost_calls),
+                "restarts": self.restarts}
 
     def push_policy(self, snapshot: Any, version: int) -> None:
         """Makes ``snapshot`` (a :func:`policy_snapshot`) the policy every actor acts with next."""
@@ -248,7 +324,8 @@ class ActorPool:
     def _actor_args(self, index: int) -> tuple:
         """(config, index, seed words, random steps left) for this incarnation."""
         random_left = max(0, self.random_share[index] - self.received[index])
-        return (self.config, index, (self.learner_step, self.incarnation[index]), random_left)
+        hosts = (jax.process_index(),) if jax.process_count() > 1 else ()   # one stream per host
+        return (self.config, index, (*hosts, self.learner_step, self.incarnation[index]), random_left)
 
     def _deliver(self, index: int, incarnation: int, message: tuple) -> bool:
         """Queues a message of ``index``'s ``incarnation``; False (dropped) if that incarnation was
@@ -264,7 +341,8 @@ class ActorPool:
                         return True
                     self.started[index] = True
                     self.last_seen[index] = time.monotonic()
-                    self.messages.put((index, *payload))
+                    *payload, (counter, checksum) = payload
+                    self.messages.put((index, *payload, (incarnation, counter, checksum)))
                     return True
                 now = time.monotonic()
                 for other in range(self.num_actors):    # back-pressure is not a hang
@@ -503,9 +581,10 @@ class ProcessActors(ActorPool):
 class RayActors(ActorPool):
     """Ray actors (one CPU each by default): a receiver thread keeps one ``collect`` call of
     ``ray_chunk_steps`` steps in flight per actor; a new policy is put in the object store once
-    and handed to each actor with its next call."""
+    and handed to each actor with its next call. Env steps are counted per node (``stats``)."""
 
     backend = "ray"
+    RESOURCE_CHECK_S = 2.0                         # how often a displaced actor looks for its node
 
     def __init__(self, *args):
         super().__init__(*args)
@@ -527,6 +606,10 @@ class RayActors(ActorPool):
         self.dead = [False] * self.num_actors
         self.policy_ref = None
         self.policy_ref_version = None
+        self.displaced = [False] * self.num_actors  # placed anywhere: no node offered the resource
+        self.resource_checked = 0.0
+        self.node = [""] * self.num_actors          # node id of each actor's latest call
+        self.steps_by_node: dict[str, int] = {}
         self.receiver = threading.Thread(target=self._receive, name="ray-receiver", daemon=True)
 
     def start(self):
@@ -535,13 +618,38 @@ class RayActors(ActorPool):
 
     def _launch(self, index):
         environment = _actor_environment(self.actors_config)
-        handle = self.remote_class.options(
-            num_cpus=self.actors_config.ray_actor_cpus, max_restarts=0,
-            runtime_env={"env_vars": {k: v for k, v in environment.items() if v}},
-        ).remote(*self._actor_args(index))
+        options = dict(num_cpus=self.actors_config.ray_actor_cpus, max_restarts=0,
+                       runtime_env={"env_vars": {k: v for k, v in environment.items() if v}})
+        resource = self.actors_config.ray_actor_resource
+        displaced = bool(resource) and not self._resource_offered()
+        if resource and not displaced:
+            options["resources"] = {resource: 1}
+        elif displaced:
+            log.warning(f"no live Ray node offers resource '{resource}': ray actor {index} is "
+                        f"placed on any node until one does")
+        handle = self.remote_class.options(**options).remote(*self._actor_args(index))
         with self._lock:
             self.handles[index], self.dead[index], self.sent_version[index] = handle, False, -1
+            self.displaced[index] = displaced
         self._submit(index)
+
+    def _resource_offered(self) -> bool:
+        """Whether a live node of the cluster offers one unit of ``ray_actor_resource``."""
+        self.resource_checked = time.monotonic()
+        return self.ray.cluster_resources().get(self.actors_config.ray_actor_resource, 0) >= 1
+
+    def _move_back(self, index) -> bool:
+        """Stops displaced actor ``index`` (between calls, nothing lost) once a node offers its
+        resource again; ``check`` restarts it there."""
+        if (not self.displaced[index] or time.monotonic() - self.resource_checked < self.RESOURCE_CHECK_S
+                or not self._resource_offered()):
+            return False
+        self.ray.kill(self.handles[index], no_restart=True)
+        with self._lock:
+            self.errors[index] = (f"moves to a node offering resource "
+                                  f"'{self.actors_config.ray_actor_resource}' again")
+            self.dead[index] = True
+        return True
 
     def _submit(self, index):
         with self._lock:
@@ -565,16 +673,27 @@ class RayActors(ActorPool):
                 with self._lock:
                     index, incarnation = self.inflight.pop(ref)
                 try:
-                    steps = self.ray.get(ref)
+                    node, steps = self.ray.get(ref)
                 except Exception as error:      # RayActorError / RayTaskError: the actor is gone
                     with self._lock:
+                        self.lost_calls[index] += 1
                         if incarnation == self.incarnation[index]:
                             self.errors[index] = f"failed: {type(error).__name__}: {error}"[:2000]
                             self.dead[index] = True
                     continue
                 delivered = all([self._deliver(index, incarnation, ("step", *step)) for step in steps])
-                if delivered and not self._closed:
+                if delivered:
+                    with self._lock:
+                        self.node[index] = node
+                        taken = sum(not step[0]["is_first"] for step in steps)
+                        self.steps_by_node[node] = self.steps_by_node.get(node, 0) + taken
+                if delivered and not self._closed and not self._move_back(index):
                     self._submit(index)
+
+    def stats(self):
+        with self._lock:
+            return {**super().stats(), "steps_by_node": dict(self.steps_by_node),
+                    "node_of_actor": list(self.node)}
 
     def _ended(self, index):
         return self.dead[index]
@@ -601,10 +720,14 @@ class _RayEnvActor:
     def __init__(self, config, index, seed_words, random_steps):
         self.actor = _make_env_actor(config, index, seed_words, random_steps)
 
-    def collect(self, num_steps: int, policy: tuple | None) -> list:
+    def collect(self, num_steps: int, policy: tuple | None) -> tuple[str, list]:
+        """(this actor's node id, the messages of ``num_steps`` env steps)."""
+        import ray
+
         if policy is not None:
             self.actor.set_policy(*policy)
-        return [message for _ in range(num_steps) for message in self.actor.step()]
+        messages = [message for _ in range(num_steps) for message in self.actor.step()]
+        return ray.get_runtime_context().get_node_id(), messages
 
 
 POOLS: dict[str, Callable[..., ActorPool]] = {

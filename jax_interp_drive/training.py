@@ -273,6 +273,7 @@ class Trainer:
         self.timings: dict[str, float] = defaultdict(float)     # seconds per loop phase
         self.pool: actors.ActorPool | None = None               # actor mode, while run() runs
         self.actor_events: list[str] = []                       # actor deaths and hangs seen
+        self.actor_stats: dict = {}            # the closed pool's stats, replay verified (actors.json)
         self.policy_lag = 0                                     # updates - version of the last step
         self.stop_signal: int | None = None                     # set by SIGINT / SIGTERM in run()
         self.config_changes: dict[str, tuple] = {}              # resumed with these (honoured)
@@ -612,6 +613,9 @@ class Trainer:
     def _close_pool(self) -> None:
         if self.pool is not None:
             self.pool.close()
+            stats = self.pool.stats()
+            self.actor_stats = {**stats, "replay": actors.verify_replay(stats, self.replay)}
+            (self.run_dir / "actors.json").write_text(json.dumps(self.actor_stats, indent=1))
             self.pool = None
 
     def _transfer_guard(self):
