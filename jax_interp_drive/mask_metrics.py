@@ -1,7 +1,7 @@
 """Per-class metrics of the bird-eye mask: which pixels show road, markings, route, vehicles, ego
 and stop lines, and how many of them a decoded mask gets right.
 
-Classes are read from colours, as ``envs/sensors.py`` draws them (later layers cover earlier
+Classes are read from colours, as ``envs/birdeye.py`` draws them (later layers cover earlier
 ones, so each pixel shows one class): off-road black, road grey, markings white, route blue, stop
 lines cyan / yellow / magenta (by signal state), other vehicles green with their history frames in
 darker greens (a vehicle's trail counts as vehicle), ego red. The mask is drawn supersampled and
@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from jax_interp_drive.envs import sensors
+from jax_interp_drive.envs import birdeye
 
 MASK = "birdeye"  # the observation that is the mask
 CLASSES = ("offroad", "road", "marking", "route", "vehicle", "ego", "stop_line")  # label order
@@ -35,11 +35,11 @@ COLLISION_FRAMES = 4  # frames before impact in which the colliding vehicle may 
 def palette(history_frames: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """The bird-eye colours (P, 3) float in [0, 1] and their class labels (P,) int."""
     greens = [round(255 * (history_frames - age) / history_frames) for age in range(1, history_frames)]
-    entries = [(sensors.BIRDEYE_OFFROAD_RGB, "offroad"), (sensors.BIRDEYE_ROAD_RGB, "road"),
-               (sensors.BIRDEYE_MARKING_RGB, "marking"), (sensors.BIRDEYE_ROUTE_RGB, "route"),
-               (sensors.BIRDEYE_VEHICLE_RGB, "vehicle"), (sensors.BIRDEYE_EGO_RGB, "ego")]
+    entries = [(birdeye.BIRDEYE_OFFROAD_RGB, "offroad"), (birdeye.BIRDEYE_ROAD_RGB, "road"),
+               (birdeye.BIRDEYE_MARKING_RGB, "marking"), (birdeye.BIRDEYE_ROUTE_RGB, "route"),
+               (birdeye.BIRDEYE_VEHICLE_RGB, "vehicle"), (birdeye.BIRDEYE_EGO_RGB, "ego")]
     entries += [((0, green, 0), "vehicle") for green in greens]
-    entries += [(rgb, "stop_line") for rgb in sensors.STOP_LINE_RGB]
+    entries += [(rgb, "stop_line") for rgb in birdeye.STOP_LINE_RGB]
     colours = np.array([rgb for rgb, _ in entries], np.float32) / 255.0
     return colours, np.array([CLASSES.index(name) for _, name in entries], np.int32)
 
