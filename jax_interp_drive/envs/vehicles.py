@@ -27,9 +27,9 @@ def _clip(x, lo, hi):
     return min(max(x, lo), hi)
 
 
-
 class _DeferredLaneMixin(Vehicle):
-    """Skips the per-vehicle closest-lane search while the road batches it (see ``FastRoadMixin.step``)."""
+    """Skips the per-vehicle closest-lane search while the road batches it
+    (``roads.FastRoadMixin.step``)."""
 
     def on_state_update(self) -> None:
         if getattr(self.road, "deferring_lane_updates", False):
