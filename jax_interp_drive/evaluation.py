@@ -103,13 +103,12 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
     """
     stepper = acting.EpisodeStepper(algo, env, algo.initial_filter_state(state))
     stepper.reset(seed)
-    urban = env.unwrapped
-    kind = scenarios.route_type(urban.route.lanes, urban.town)
     has_decoder = "decode" in algo.CAPABILITIES
     view = env.unwrapped.config.sensors                 # the mask's geometry and colours
     ahead = mask_metrics.ahead_region(view)
     q_value = algo.q_value if "q_value" in algo.CAPABILITIES else None
-    ep = Episode(0.0, 0.0, 0, False, False, 0.0, [], {}, {}, [], [], seed=seed, route_type=kind)
+    ep = Episode(0.0, 0.0, 0, False, False, 0.0, [], {}, {}, [], [], seed=seed,
+                 route_type=env.unwrapped.route_type)
     discount = 1.0
     while True:
         key, act_key = jax.random.split(key)

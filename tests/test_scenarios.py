@@ -102,8 +102,9 @@ def test_test_and_validation_splits_are_stratified_by_route_type():
     # Each seed's route type is that of the route an environment plans for it, whatever the traffic.
     env = urban.UrbanEnv(dict(num_vehicles=30, images=False))
     for seed, kind in test[:5]:
-        env.reset(seed=seed)
-        assert scenarios.route_type(env.route.lanes, env.town) == kind
+        _, info = env.reset(seed=seed)
+        assert scenarios.route_type(env.route.lanes, env.town) == info["route_type"] == kind
+        assert env.step(np.zeros(2))[-1]["route_type"] == kind          # in every step's info too
     # A longer prefix extends the same stream; the CPU preset's town has the same splits.
     assert scenarios.split_seeds("test", 70, config)[:60] == tuple(seed for seed, _ in test)
     assert scenarios.split_seeds("test", 60, dict(config, num_vehicles=30)) == tuple(seed for seed, _ in test)

@@ -13,7 +13,7 @@ from jax_interp_drive.envs import urban
 SMALL = {"grid": 2, "num_vehicles": 4}
 TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat")
 INFO_KEYS = (*TERMS, "collision", "out_of_lane", "route_progress", "route_completed", "ran_red_light",
-             "speed", "npc_crashes")
+             "speed", "npc_crashes", "route_type")
 
 
 def _paper_reward(info):

@@ -23,7 +23,7 @@ lane crosses it; its heading change, end minus start wrapped to (−180°, 180°
 above +45° (headings grow clockwise on screen, y down), a left turn below −45°, straight
 otherwise. Entering a roundabout (``J..:in{m}`` → ``J..:re{m}``) is a ``roundabout`` whatever the
 exit. A route with no turn and no roundabout is ``straight``; with exactly one, that one's type;
-with more, ``several``.
+with more, ``several``. ``UrbanEnv`` puts its route's type into every info (``route_type``).
 """
 
 from __future__ import annotations

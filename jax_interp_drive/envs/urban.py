@@ -26,7 +26,7 @@ from highway_env.road.road import LaneIndex, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 
 from jax_interp_drive.config import merge_config
-from jax_interp_drive.envs import sensors
+from jax_interp_drive.envs import scenarios, sensors
 from jax_interp_drive.envs import town as town_lib
 from jax_interp_drive.envs import traffic as traffic_lib
 from jax_interp_drive.envs.road_network import FastRoadNetwork
@@ -237,6 +237,7 @@ class UrbanEnv(gym.Env):
         road.vehicles.append(self.ego)
         self.traffic.ego = self.ego
         self.route = Route(self._plan_route(lane_index, s), self.town)
+        self.route_type = scenarios.route_type(self.route.lanes, self.town)   # in every info
         self.traffic.populate(tries=100)
         self.rig.reset()
         self._segment, self._arc, lateral, heading = self.route.project(self.ego.position, 0, 0, len(self.route.seg_len))
@@ -337,6 +338,7 @@ class UrbanEnv(gym.Env):
             lateral_offset=lateral,
             speed=float(self.ego.speed),
             npc_crashes=self.traffic.npc_crashes,
+            route_type=self.route_type,
         )
 
     # --- sensors -------------------------------------------------------------------------------
