@@ -31,8 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from jax_interp_drive import stats
-
-ROUTE_TYPES = ("straight", "left", "right", "roundabout", "several")   # envs/scenarios.py's
+from jax_interp_drive.envs.scenarios import ROUTE_TYPES
 COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "wall_s", "episodes", "route_progress",
            "route_completion", "collision_rate", "mask_error_e", "mask_iou_vehicle",
            *(f"completion_{kind}" for kind in ROUTE_TYPES))
