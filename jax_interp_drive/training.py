@@ -147,9 +147,10 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     level = config.train.get("transfer_guard", "disallow")
     if level not in TRANSFER_GUARD_LEVELS:
         raise ValueError(f"train.transfer_guard must be one of {TRANSFER_GUARD_LEVELS}, got '{level}'")
-    if config.eval.split != "validation":
+    split = config.eval.get("split")       # None in runs saved before the splits: not resumable
+    if split != "validation":
         raise ValueError(f"eval.split must be 'validation' while training (test is read only by the "
-                         f"final evaluation, experiments.evaluate --split test), got {config.eval.split!r}")
+                         f"final evaluation, experiments.evaluate --split test), got {split!r}")
     envs.validate_config(config.env)
     final, steps = config.train.get("curriculum_vehicles", 0), config.train.get("curriculum_steps", 0)
     if final:

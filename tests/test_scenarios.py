@@ -59,6 +59,9 @@ def test_training_refuses_to_evaluate_on_test(tmp_path):
     config.eval.split = "test"
     with pytest.raises(ValueError, match="eval.split must be 'validation' while training"):
         training.validate_config(config)
+    del config.eval["split"]           # a run saved before the splits existed is not resumed
+    with pytest.raises(ValueError, match="eval.split must be 'validation' while training.*got None"):
+        training.validate_config(config)
 
 
 @pytest.mark.parametrize("lanes, moves, kind", [

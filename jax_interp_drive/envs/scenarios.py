@@ -1,7 +1,7 @@
 """Scenario splits: the episode seeds of training, validation and test, disjoint by construction.
 
 An episode's scenario (signal offsets, the ego's start, its route, the traffic) is fixed by its
-reset seed. Each split owns its own range of seeds (``RANGES``), and no range overlaps another:
+reset seed, for a given env config. Each split owns its own range of seeds (``RANGES``), and no range overlaps another:
 
   train       every training reset (inline loop and actors): episode ``k`` of a stream named by
               integer words (run seed, actor, ...) resets with :func:`train_seed`, a hash of
@@ -12,10 +12,11 @@ reset seed. Each split owns its own range of seeds (``RANGES``), and no range ov
 Validation and test are stratified by route type. :func:`split_seeds` scans the seeds of the
 split's range in order, classifies each planned route and deals them round-robin over
 ``ROUTE_TYPES``: scenario ``i`` has type ``ROUTE_TYPES[i % 5]``, so every prefix of 5·n scenarios
-holds n of each type. ``SIZES`` is the number a split's evaluation runs by default; later
-scenarios continue the same stream (e.g. to reach 10⁴ frames for e). The route of a seed depends
-only on the town and route settings (``ROUTE_FIELDS``), not on the traffic density: the ego is
-placed and its route planned before any other vehicle is spawned.
+holds n of each type. ``SIZES`` is the number the final evaluation runs by default (training
+evaluates the first ``eval.episodes``); later scenarios continue the same stream (e.g. to reach
+10⁴ frames for e). The route of a seed depends only on the town and route settings
+(``ROUTE_FIELDS``), not on the traffic density: the ego is placed and its route planned before
+any other vehicle is spawned.
 
 Route type (:func:`route_type`), from the planned route's lanes: each junction the route passes is
 entered by a lane that starts at an arriving arm's end (``J..:in{m}``). At an intersection that
