@@ -27,6 +27,7 @@ def get_config() -> ml_collections.ConfigDict:
     for name in ("dqn", "ddpg", "td3", "sac"):
         config[name].batch_size = 32
         config[name].seq_len = 8
+        config[name].measurements = ("speed",)   # the latent agent's inputs: camera, lidar, speedometer
     # Levers (docs/learning.md): SAC on the last 4 transitions of every window with 1-step
     # returns, the model pre-trained on the random phase before SAC starts, one train iteration
     # per environment step, and the speedometer (env.measurements) encoded beside the images and

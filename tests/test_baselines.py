@@ -159,6 +159,12 @@ def test_bad_inputs_are_named():
         sac_rnn.init(jax.random.key(0), TINY, {"camera": (32, 32, 3)}, 2)
     with pytest.raises(ValueError, match="unknown config key 'config.lstm'"):
         ddpg.init(jax.random.key(0), {"lstm": 3}, SPEC, 2)
+    with pytest.raises(ValueError, match=r"input 'speed' is not in the observation spec .*env.measurements"):
+        dqn.init(jax.random.key(0), {**DQN_TINY, "measurements": ("speed",)}, SPEC, 2)
+    with pytest.raises(ValueError, match="measurement 'speed' must be a vector"):
+        sac_rnn.init(jax.random.key(0), {**TINY, "measurements": ("speed",)}, {**SPEC, "speed": (1, 1)}, 2)
+    with pytest.raises(ValueError, match="config.measurements must be observation names not in config.inputs"):
+        ddpg.init(jax.random.key(0), {**TINY, "measurements": ("camera",)}, SPEC, 2)
     with pytest.raises(ValueError, match="td_loss"):
         ddpg.init(jax.random.key(0), {**TINY, "td_loss": "l1"}, SPEC, 2)
     batch = random_batch(0)
@@ -170,7 +176,7 @@ def test_bad_inputs_are_named():
 def test_window_features_reset_where_is_first():
     """Features after an episode start do not depend on the steps before it."""
     config = recurrent.make_config(ddpg.default_config(), TINY)
-    params = recurrent.init_encoder(jax.random.key(1), config, 2)
+    params = recurrent.init_encoder(jax.random.key(1), config, recurrent.input_spec(config, SPEC), 2)
     features_of = jax.jit(lambda batch: recurrent.window_features(params, config, batch))
     batch = random_batch(3)
     batch["is_first"][:] = False
@@ -270,3 +276,58 @@ def test_dqn_learns_the_toy_task():
     learned = toy_task.evaluate(eval_env, toy_task.policy(dqn, state, jax.random.key(5)), episodes=20)
     random_return = toy_task.evaluate(eval_env, lambda *_: discrete_sampler(rng, ()), episodes=20)
     assert learned > random_return + 6.0, (learned, random_return)
+
+
+MEASURED_SPEC = {**SPEC, "speed": (1,)}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_speedometer_is_read_acted_on_and_trained(name):
+    """With ``measurements=("speed",)`` (the latent agent's third input) a baseline inits, trains a
+    step on batches that carry the speed, and its features and action change with the speed."""
+    module, tiny = CASES[name]
+    config = {**tiny, "measurements": ("speed",)}
+    state = module.init(jax.random.key(0), config, MEASURED_SPEC, 2)
+    assert state.observations["speed"] == ((1,), jnp.float32)
+    assert "measurement_speed" in state.critic.params["encoder"]["params"]
+    batch = random_batch(0, discrete_sampler if module is dqn else None)
+    batch["speed"] = np.random.default_rng(0).uniform(0, 1, (B, T1, 1)).astype(np.float32)
+    with pytest.raises(ValueError, match=r"batch is missing \['speed'\]"):
+        module.train_step(state, {k: v for k, v in batch.items() if k != "speed"}, jax.random.key(0))
+    state, metrics = module.train_step(state, batch, jax.random.key(0))
+    assert all(np.isfinite(v) for v in host(metrics).values()) and int(state.step) == 1
+    frozen = recurrent.make_config(module.default_config(), config)
+    encoder = state.critic.params["encoder"]
+    camera = random_batch(9)["camera"][0, 0]
+    previous = np.zeros(2, np.float32)
+
+    def features(speed):
+        return recurrent.filter_step(encoder, frozen, recurrent.zero_carry(frozen),
+                                     {"camera": camera, "speed": np.array([speed], np.float32)}, previous, True)[0]
+
+    assert not np.allclose(features(0.0), features(1.0))
+    actions = [np.asarray(module.act(state, module.initial_filter_state(state),
+                                     {"camera": camera, "speed": np.array([speed], np.float32)},
+                                     previous, True, jax.random.key(1), deterministic=True)[0])
+               for speed in np.linspace(0.0, 3.0, 7)]
+    assert all(a.shape == (2,) and np.all(np.abs(a) <= 1.0) for a in actions)
+    if module is dqn:   # a discrete greedy choice may stay on one row: its Q-values must move
+        q = [np.asarray(dqn.Q_HEAD.apply(state.critic.params["q"], features(v))) for v in (0.0, 3.0)]
+        assert not np.allclose(*q)
+    else:
+        assert any(not np.allclose(actions[0], a) for a in actions[1:])
+
+
+def test_dqn_reward_scale_scales_the_reward_in_the_td_target():
+    batch = random_batch(4, discrete_sampler)
+    targets = {}
+    for scale in (1.0, 0.1):
+        state = dqn.init(jax.random.key(0), {**DQN_TINY, "reward_scale": scale}, SPEC, 2)
+        _, metrics = dqn.train_step(state, batch, jax.random.key(0))
+        targets[scale] = float(metrics["critic/target_q"])
+    weight = 1.0 - batch["is_first"][:, -1]
+    mean_reward = float((batch["reward"][:, -1] * weight).sum() / weight.sum())
+    # y = scale · r + discount · max Q̄: the same state, so only the reward term differs
+    np.testing.assert_allclose(targets[1.0] - targets[0.1], 0.9 * mean_reward, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="config.reward_scale must be > 0"):
+        dqn.init(jax.random.key(0), {**DQN_TINY, "reward_scale": 0.0}, SPEC, 2)

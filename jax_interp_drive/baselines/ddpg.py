@@ -93,13 +93,13 @@ def init_with_defaults(key: jax.Array, defaults: ml_collections.ConfigDict, conf
     ``config`` overrides ``defaults``."""
     config = recurrent.make_config(defaults, config)
     _check_config(config)
-    images = recurrent.input_images(config, observation_spec)
+    observations = recurrent.input_spec(config, observation_spec)
     critic, actor = _networks(config, action_dim)
     encoder_key, critic_key, actor_key = jax.random.split(key, 3)
     features = jnp.zeros((1, config.output_dim))
-    critic_params = {"encoder": recurrent.init_encoder(encoder_key, config, action_dim),
+    critic_params = {"encoder": recurrent.init_encoder(encoder_key, config, observations, action_dim),
                      "critic": critic.init(critic_key, features, jnp.zeros((1, action_dim)))}
-    return AgentState.create(config, images, action_dim, critic=TrainState.create(critic_params, config.critic_lr),
+    return AgentState.create(config, observations, action_dim, critic=TrainState.create(critic_params, config.critic_lr),
                              actor=TrainState.create(actor.init(actor_key, features), config.actor_lr),
                              targets=("critic", "actor"))
 

@@ -4,8 +4,10 @@ The Q-network is the shared recurrent encoder (``recurrent.py``) and a Dense lay
 per action. ``act`` returns the continuous, normalised equivalent of the chosen index (acc/3,
 steer/0.3 — the action the environment and the replay receive); ``train_step`` maps the stored
 action back to its index by exact table lookup and rejects an action that is not in the table.
-TD target y = r + discount · max_a Q̄(h̄_T, a) from the target network (Polyak τ every step),
-Huber loss (δ = 1) on Q(h_{T−1}, index(a_T)); ε-greedy exploration (ε = 0.1).
+TD target y = reward_scale · r + discount · max_a Q̄(h̄_T, a) from the target network (Polyak τ
+every step), Huber loss (δ = 1) on Q(h_{T−1}, index(a_T)); ε-greedy exploration (ε = 0.1). The
+reward scale (1 by default) sets the Q-values' scale against Huber's δ: the greedy policy only
+compares them, so a scaled reward changes the learning, not what is optimal.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ Q_HEAD = nn.Dense(NUM_ACTIONS)  # features (..., output_dim) -> Q (..., 9)
 def default_config() -> ml_collections.ConfigDict:
     """DQN: lr 1e-3, ε 0.1, Huber TD loss, Polyak target network."""
     config = recurrent.base_config()
-    config.update({"lr": 1e-3, "epsilon": 0.1, "td_loss": "huber", "action_tolerance": 1e-4})
+    config.update({"lr": 1e-3, "epsilon": 0.1, "td_loss": "huber", "reward_scale": 1.0, "action_tolerance": 1e-4})
     return config
 
 
@@ -85,11 +87,13 @@ def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, 
     config = recurrent.make_config(default_config(), config)
     if not 0.0 <= config.epsilon <= 1.0:
         raise ValueError(f"config.epsilon must be in [0, 1], got {config.epsilon}")
-    images = recurrent.input_images(config, observation_spec)
+    if not config.reward_scale > 0.0:
+        raise ValueError(f"config.reward_scale must be > 0, got {config.reward_scale}")
+    observations = recurrent.input_spec(config, observation_spec)
     encoder_key, q_key = jax.random.split(key)
-    params = {"encoder": recurrent.init_encoder(encoder_key, config, action_dim),
+    params = {"encoder": recurrent.init_encoder(encoder_key, config, observations, action_dim),
               "q": Q_HEAD.init(q_key, jnp.zeros((1, config.output_dim)))}
-    return AgentState.create(config, images, action_dim, critic=TrainState.create(params, config.lr))
+    return AgentState.create(config, observations, action_dim, critic=TrainState.create(params, config.lr))
 
 
 _last_action = jax.jit(lambda action: action[:, -1])   # (B, T, A) -> (B, A) on the device
@@ -113,7 +117,7 @@ def _update(state: AgentState, batch: Mapping[str, jax.Array], action_index: jax
     last = recurrent.last_transition(batch, config.gamma)
     next_features = recurrent.features_at(targets["encoder"], config, batch, 0)  # (B, H)
     next_q = jnp.max(Q_HEAD.apply(targets["q"], next_features), axis=-1)  # (B,)
-    target = last.reward + last.discount * next_q  # (B,)
+    target = config.reward_scale * last.reward + last.discount * next_q  # (B,)
 
     def loss_fn(params: dict) -> tuple[jax.Array, jax.Array]:
         features = recurrent.features_at(params["encoder"], config, batch, 1)  # (B, H)

@@ -1,6 +1,7 @@
 """Pieces shared by the recurrent baselines (DQN, DDPG, TD3, SAC).
 
-Every baseline has one recurrent encoder — a per-sensor ``Encoder64`` for each input, features
+Every baseline has one recurrent encoder — a per-sensor ``Encoder64`` for each input and a
+``MeasurementEncoder`` for each measurement (the speedometer, as the latent agent reads it), features
 summed, concatenated with the previous action, then an LSTM (40) and a Dense (100, relu) — and
 small heads on its output. The encoder is trained by the TD loss of the critic (Q-network); actor
 heads read its features through ``stop_gradient`` (as in SAC-AE / DrQ-v2 and as the latent SAC
@@ -28,7 +29,8 @@ import optax
 from flax import struct
 
 from jax_interp_drive.config import merge_config
-from jax_interp_drive.networks import Encoder64, check_conv_backend, compute_dtype
+from jax_interp_drive.networks import (ENCODER_CHANNELS, Encoder64, MeasurementEncoder, check_channels,
+                                       check_conv_backend, compute_dtype)
 from jax_interp_drive.sac import weighted_mean
 from jax_interp_drive.train_state import AgentState
 
@@ -42,8 +44,10 @@ def base_config() -> ml_collections.ConfigDict:
     """Settings every baseline shares (paper: batch 256, 11-step windows, LSTM 40, Dense 100)."""
     return ml_collections.ConfigDict({
         "inputs": ("camera", "lidar"),  # observation names encoded (features summed)
+        "measurements": (),  # float32 vector observations (e.g. ("speed",)) encoded beside the images
         "image_size": 64,
         "feature_dim": 256,  # Encoder64 output per sensor
+        "encoder_channels": ENCODER_CHANNELS,  # Encoder64's stride-2 widths (the paper's)
         "lstm_size": 40,
         "output_dim": 100,  # Dense after the LSTM
         "hidden_dim": 256,  # hidden width of the Q / actor heads
@@ -61,6 +65,9 @@ def make_config(defaults: ml_collections.ConfigDict, overrides: Any) -> ml_colle
     config = merge_config(defaults, overrides)
     if not config.inputs or not all(isinstance(name, str) for name in config.inputs):
         raise ValueError(f"config.inputs must be a non-empty tuple of observation names, got {config.inputs!r}")
+    if not all(isinstance(name, str) for name in config.measurements) or set(config.measurements) & set(config.inputs):
+        raise ValueError(f"config.measurements must be observation names not in config.inputs, got "
+                         f"{config.measurements!r}")
     for name in ("feature_dim", "lstm_size", "output_dim", "hidden_dim", "batch_size"):
         if config[name] < 1:
             raise ValueError(f"config.{name} must be positive, got {config[name]}")
@@ -72,20 +79,28 @@ def make_config(defaults: ml_collections.ConfigDict, overrides: Any) -> ml_colle
         raise ValueError(f"config.td_loss must be one of {TD_LOSSES}, got {config.td_loss!r}")
     compute_dtype(config.compute_dtype)
     check_conv_backend(config.conv_backend)
+    check_channels("config.encoder_channels", config.encoder_channels, len(ENCODER_CHANNELS))
     return ml_collections.FrozenConfigDict(config)
 
 
-def input_images(config: ml_collections.FrozenConfigDict,
-                 observation_spec: Mapping[str, tuple[int, int, int]]) -> dict[str, tuple[tuple[int, ...], Any]]:
-    """name -> ((S, S, 3), uint8) of the input sensors, S = image_size; ValueError when one is
-    missing from ``observation_spec`` or has another shape."""
+def input_spec(config: ml_collections.FrozenConfigDict,
+               observation_spec: Mapping[str, tuple[int, ...]]) -> dict[str, tuple[tuple[int, ...], Any]]:
+    """name -> (shape, dtype) of what the encoder reads: ((S, S, 3), uint8) per input sensor,
+    S = image_size, and ((M,), float32) per measurement; ValueError when one is missing from
+    ``observation_spec`` or has another shape."""
     expected = (config.image_size, config.image_size, 3)
-    for name in config.inputs:
+    for name in (*config.inputs, *config.measurements):
         if name not in observation_spec:
-            raise ValueError(f"input '{name}' is not in the observation spec (has: {sorted(observation_spec)})")
+            raise ValueError(f"input '{name}' is not in the observation spec (has: {sorted(observation_spec)})"
+                             + (" (env.measurements turns it on)" if name in config.measurements else ""))
+    for name in config.inputs:
         if tuple(observation_spec[name]) != expected:
             raise ValueError(f"observation '{name}' has shape {tuple(observation_spec[name])}, expected {expected}")
-    return {name: (expected, jnp.uint8) for name in config.inputs}
+    for name in config.measurements:
+        if len(observation_spec[name]) != 1:
+            raise ValueError(f"measurement '{name}' must be a vector (M,), has shape {tuple(observation_spec[name])}")
+    return {**{name: (expected, jnp.uint8) for name in config.inputs},
+            **{name: (tuple(observation_spec[name]), jnp.float32) for name in config.measurements}}
 
 
 class _ResettingLSTM(nn.Module):
@@ -111,15 +126,22 @@ class RecurrentEncoder(nn.Module):
     output_dim: int
     dtype: Any = jnp.float32
     conv_backend: str = "auto"
+    encoder_channels: tuple[int, ...] = ENCODER_CHANNELS
+    measurements: tuple[str, ...] = ()
+    hidden_dim: int = 256  # of the measurement encoders
 
     @nn.compact
     def __call__(self, carry: Carry, observations: Mapping[str, jax.Array], prev_action: jax.Array,
                  is_first: jax.Array) -> tuple[Carry, jax.Array]:
-        """carry (B, L) pair; observations name -> uint8 (B, T, S, S, 3); prev_action (B, T, A);
-        is_first (B, T) bool -> (final carry, features (B, T, output_dim) float32)."""
+        """carry (B, L) pair; observations name -> uint8 (B, T, S, S, 3) per input, float32
+        (B, T, M) per measurement; prev_action (B, T, A); is_first (B, T) bool -> (final carry,
+        features (B, T, output_dim) float32)."""
         embedded = sum(Encoder64(self.image_size, self.feature_dim, self.dtype, self.conv_backend,
-                                 name=f"encoder_{name}")(
+                                 tuple(self.encoder_channels), name=f"encoder_{name}")(
             observations[name]) for name in self.inputs)  # (B, T, F)
+        for name in self.measurements:
+            embedded = embedded + MeasurementEncoder(self.feature_dim, self.hidden_dim, self.dtype,
+                                                     name=f"measurement_{name}")(observations[name])
         x = jnp.concatenate([embedded, prev_action.astype(jnp.float32)], axis=-1)  # (B, T, F + A)
         scan = nn.scan(_ResettingLSTM, variable_broadcast="params", split_rngs={"params": False},
                        in_axes=1, out_axes=1)
@@ -129,7 +151,9 @@ class RecurrentEncoder(nn.Module):
 
 def make_encoder(config: ml_collections.FrozenConfigDict) -> RecurrentEncoder:
     return RecurrentEncoder(tuple(config.inputs), config.image_size, config.feature_dim, config.lstm_size,
-                            config.output_dim, compute_dtype(config.compute_dtype), config.conv_backend)
+                            config.output_dim, compute_dtype(config.compute_dtype), config.conv_backend,
+                            tuple(config.encoder_channels), measurements=tuple(config.measurements),
+                            hidden_dim=config.hidden_dim)
 
 
 def zero_carry(config: ml_collections.FrozenConfigDict, batch_shape: tuple[int, ...] = ()) -> Carry:
@@ -137,10 +161,10 @@ def zero_carry(config: ml_collections.FrozenConfigDict, batch_shape: tuple[int, 
     return zeros, zeros
 
 
-def init_encoder(key: jax.Array, config: ml_collections.FrozenConfigDict, action_dim: int) -> dict:
-    """Encoder parameters from a one-step dummy input."""
-    size = config.image_size
-    observations = {name: jnp.zeros((1, 1, size, size, 3), jnp.uint8) for name in config.inputs}
+def init_encoder(key: jax.Array, config: ml_collections.FrozenConfigDict,
+                 spec: Mapping[str, tuple[tuple[int, ...], Any]], action_dim: int) -> dict:
+    """Encoder parameters from a one-step dummy input; ``spec`` is :func:`input_spec`'s."""
+    observations = {name: jnp.zeros((1, 1) + shape, dtype) for name, (shape, dtype) in spec.items()}
     return make_encoder(config).init(key, zero_carry(config, (1,)), observations,
                                      jnp.zeros((1, 1, action_dim)), jnp.zeros((1, 1), bool))
 
@@ -179,7 +203,7 @@ def last_transition(batch: Mapping[str, jax.Array], gamma: float) -> Transition:
 def window_features(encoder_params: dict, config: ml_collections.FrozenConfigDict,
                     batch: Mapping[str, jax.Array]) -> jax.Array:
     """Runs the encoder over each window from a zero carry -> features (B, T+1, output_dim)."""
-    observations = {name: batch[name] for name in config.inputs}
+    observations = {name: batch[name] for name in (*config.inputs, *config.measurements)}
     carry = zero_carry(config, batch["action"].shape[:1])
     _, features = make_encoder(config).apply(encoder_params, carry, observations, batch["action"],
                                              batch["is_first"])
@@ -191,7 +215,7 @@ def features_at(encoder_params: dict, config: ml_collections.FrozenConfigDict,
     """h[T − steps_before_end] (B, output_dim), encoding only the steps up to it: 0 gives h[T],
     1 gives h[T−1] (the last step's images are then never encoded)."""
     length = batch["action"].shape[1] - steps_before_end
-    window = {key: batch[key][:, :length] for key in (*config.inputs, "action", "is_first")}
+    window = {key: batch[key][:, :length] for key in (*config.inputs, *config.measurements, "action", "is_first")}
     return window_features(encoder_params, config, window)[:, -1]
 
 
@@ -199,15 +223,15 @@ def filter_step(encoder_params: dict, config: ml_collections.FrozenConfigDict, c
                 observation: Mapping[str, jax.Array], prev_action: jax.Array,
                 is_first: jax.Array) -> tuple[jax.Array, Carry]:
     """One acting step over any leading batch shape N (() for one environment): observation
-    name -> uint8 (*N, S, S, 3), prev_action (*N, A), is_first (*N) -> (features (*N, output_dim),
-    carry); the carry is reset where ``is_first``."""
+    name -> uint8 (*N, S, S, 3) per input, float32 (*N, M) per measurement, prev_action (*N, A),
+    is_first (*N) -> (features (*N, output_dim), carry); the carry is reset where ``is_first``."""
     lead = jnp.shape(prev_action)[:-1]
 
     def flat(x):                                              # (*N, ...) -> (N, 1, ...)
         x = jnp.asarray(x)
         return x.reshape((-1, 1) + x.shape[len(lead):])
 
-    observations = {name: flat(observation[name]) for name in config.inputs}
+    observations = {name: flat(observation[name]) for name in (*config.inputs, *config.measurements)}
     flat_carry = jax.tree.map(lambda c: c.reshape(-1, c.shape[-1]), carry)  # (N, L)
     first = flat(jnp.broadcast_to(jnp.asarray(is_first, bool), lead))       # (N, 1)
     flat_carry, features = make_encoder(config).apply(

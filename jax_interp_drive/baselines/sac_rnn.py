@@ -42,14 +42,14 @@ def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, 
     """Fresh critic (encoder and twin critic), actor and α train states (``config`` overrides
     :func:`default_config`), the target critic equal to the critic."""
     config = recurrent.make_config(default_config(), config)
-    images = recurrent.input_images(config, observation_spec)
+    observations = recurrent.input_spec(config, observation_spec)
     networks = _networks(config, action_dim)
     encoder_key, critic_key, actor_key = jax.random.split(key, 3)
     features = jnp.zeros((1, config.output_dim))
-    critic_params = {"encoder": recurrent.init_encoder(encoder_key, config, action_dim),
+    critic_params = {"encoder": recurrent.init_encoder(encoder_key, config, observations, action_dim),
                      "critic": networks.critic.init(critic_key, features, jnp.zeros((1, action_dim)))}
     return AgentState.create(
-        config, images, action_dim, critic=TrainState.create(critic_params, config.critic_lr),
+        config, observations, action_dim, critic=TrainState.create(critic_params, config.critic_lr),
         actor=TrainState.create(networks.actor.init(actor_key, features), config.actor_lr),
         alpha=TrainState.create(jnp.asarray(config.init_log_alpha, jnp.float32), config.alpha_lr))
 
