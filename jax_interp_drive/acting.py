@@ -45,8 +45,14 @@ def policy_action(algo, state: Any, filter_state: Any, obs: Mapping[str, np.ndar
     (:func:`policy_inputs`), the previous action and ``is_first`` go to the device in one
     explicit ``device_put``, the action comes back in one ``device_get``; nothing else crosses
     (safe under ``jax.transfer_guard("disallow")``). Returns (action float32 (A,), new filter state)."""
+    inputs = policy_inputs(state.config)
+    missing = [name for name in inputs if name not in obs]
+    if missing:
+        raise ValueError(f"the observation has no {', '.join(map(repr, missing))}: the policy reads "
+                         f"{', '.join(inputs)} (the observation has {', '.join(obs)}); "
+                         f"policy.make_env() makes an environment that provides them")
     device_obs, device_prev, device_first = jax.device_put(
-        ({name: obs[name] for name in policy_inputs(state.config)}, prev_action, np.bool_(is_first)))
+        ({name: obs[name] for name in inputs}, prev_action, np.bool_(is_first)))
     action, filter_state = algo.act(state, filter_state, device_obs, device_prev, device_first, key,
                                     deterministic=deterministic)
     return np.asarray(jax.device_get(action), np.float32), filter_state

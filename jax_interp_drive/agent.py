@@ -76,20 +76,32 @@ def _spec_dict(observation_spec) -> dict[str, tuple[int, ...]]:
     return {name: tuple(getattr(value, "shape", value)) for name, value in spaces.items()}
 
 
+def check_config(config: ml_collections.ConfigDict) -> None:
+    """The rules of a merged config alone (no observation spec): ValueError whose message begins
+    with the field it names (``training.validate_config`` prefixes the group)."""
+    latent_model.check_config(config)
+    num_stride_layers(config.image_size)
+    if not 1 <= config.model_batch <= config.batch_size:
+        raise ValueError(f"model_batch must be in [1, batch_size], got {config.model_batch}, "
+                         f"{config.batch_size}")
+    if config.seq_len < 2:
+        raise ValueError(f"seq_len must be >= 2 (a window needs one transition), got {config.seq_len}")
+    check_sac_window(config)
+
+
+def check_sac_window(config: ml_collections.ConfigDict) -> None:
+    """The SAC transitions of a window fit in it: ``sac_transitions + n_step <= seq_len``."""
+    if config.sac_transitions < 1 or config.n_step < 1 or (
+            config.sac_transitions + config.n_step > config.seq_len):
+        raise ValueError(f"sac_transitions + n_step <= seq_len is required (each >= 1); got "
+                         f"{config.sac_transitions} + {config.n_step} and seq_len {config.seq_len}")
+
+
 def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
          observation_spec: Mapping[str, tuple[int, int, int]], action_dim: int) -> AgentState:
     """A fresh agent. ``observation_spec``: name -> (H, W, C) (or a gymnasium Dict space)."""
     config = merge_config(default_config(), config, "agent")
-    latent_model.check_config(config)
-    num_stride_layers(config.image_size)
-    if not 1 <= config.model_batch <= config.batch_size:
-        raise ValueError(f"need 1 <= model_batch <= batch_size, got {config.model_batch}, {config.batch_size}")
-    if config.seq_len < 2:
-        raise ValueError(f"seq_len must be >= 2 (a window needs one transition), got {config.seq_len}")
-    if config.sac_transitions < 1 or config.n_step < 1 or (
-            config.sac_transitions + config.n_step > config.seq_len):
-        raise ValueError(f"need sac_transitions >= 1, n_step >= 1 and sac_transitions + n_step <= "
-                         f"seq_len; got {config.sac_transitions}, {config.n_step}, {config.seq_len}")
+    check_config(config)
     if int(action_dim) < 1:
         raise ValueError(f"action_dim must be >= 1, got {action_dim}")
     spec = _spec_dict(observation_spec)

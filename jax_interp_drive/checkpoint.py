@@ -14,9 +14,11 @@ Everything is arrays, numbers and strings: nothing read back is unpickled or exe
 Saves are synchronous and atomic: orbax writes into ``<step>.orbax-checkpoint-tmp*`` and renames it
 to ``<step>`` only once everything is written; older checkpoints beyond ``max_to_keep`` are deleted
 only after that rename, and leftover tmp directories of interrupted saves are removed when a
-``Checkpointer`` opens the directory. Restore compares the stored manifest with the caller's
-template and the data with its checksums, and raises :class:`CheckpointError` naming the first
-mismatching leaf path. Restoring the latest checkpoint falls back to the newest valid one when newer
+``Checkpointer`` opens the directory; a save that fails raises :class:`CheckpointWriteError` naming
+the directory and the error. A symbolic link in the directory is refused by name when it opens, so
+neither restore nor the cleanup of old checkpoints ever follows one. Restore compares the stored
+manifest with the caller's template and the data with its checksums, and raises
+:class:`CheckpointError` naming the first mismatching leaf path. Restoring the latest checkpoint falls back to the newest valid one when newer
 ones are corrupt or truncated (:class:`CorruptCheckpointError`): each skipped one is named in a
 one-line warning on stderr and moved to ``<directory>_corrupt/<step>`` (once a valid one is found),
 so later saves can reuse its step; a template mismatch or another format is never skipped (every
@@ -25,6 +27,8 @@ checkpoint of a run has the same tree and format).
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import shutil
 import sys
 import zlib
@@ -52,6 +56,10 @@ class CorruptCheckpointError(CheckpointError):
     """A checkpoint's files are damaged: unreadable, truncated, or failing a checksum."""
 
 
+class CheckpointWriteError(CheckpointError):
+    """A checkpoint could not be written (the checkpoints already complete are untouched)."""
+
+
 class Checkpointer:
     """Saves and restores ``(step, agent_state, host_state)`` under ``directory``.
 
@@ -66,6 +74,11 @@ class Checkpointer:
         self.read_only = read_only
         if read_only and not self.directory.is_dir():
             raise CheckpointError(f"no checkpoint directory {self.directory}")
+        entries = list(self.directory.iterdir()) if self.directory.is_dir() else []
+        links = sorted(p.name for p in entries if p.is_symlink())
+        if links:      # orbax would read a link as a step and its cleanup would delete through it
+            raise CheckpointError(f"{self.directory / links[0]} is a symbolic link: a checkpoint directory "
+                                  f"holds step directories only (links are never followed); remove it")
         options = ocp.CheckpointManagerOptions(
             max_to_keep=None if read_only else max_to_keep,     # read-only: orbax's own settings
             save_interval_steps=0 if read_only else 1,
@@ -74,7 +87,8 @@ class Checkpointer:
             create=not read_only,
             read_only=read_only,
         )
-        self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
+        with _without_read_only_notice():
+            self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
 
     def latest_step(self) -> int | None:
         """The newest complete checkpoint's step, or None if there is none."""
@@ -98,6 +112,7 @@ class Checkpointer:
         Raises:
           ValueError: a step not above the latest checkpoint's, a typed PRNG key leaf, two leaves
             with the same name, or an unsupported host_state value (named by its path).
+          CheckpointWriteError: the write failed (one line: the directory and the error).
         """
         if self.read_only:
             raise ValueError(f"{self.directory} was opened read-only")
@@ -128,9 +143,15 @@ class Checkpointer:
             items["agent"] = ocp.args.StandardSave(agent_arrays)
         if host_arrays:
             items["host"] = ocp.args.StandardSave(host_arrays)
-        if not self._manager.save(step, args=ocp.args.Composite(**items)):
+        try:
+            saved = self._manager.save(step, args=ocp.args.Composite(**items))
+            self._manager.wait_until_finished()
+        except Exception as error:      # a full disk, a read-only or vanished directory, ...
+            raise CheckpointWriteError(
+                f"cannot write checkpoint step {step} in {self.directory}: {type(error).__name__}: "
+                f"{_first_line(error)} (the latest complete checkpoint: step {latest})") from error
+        if not saved:
             raise RuntimeError(f"orbax declined to save step {step} in {self.directory}")
-        self._manager.wait_until_finished()
 
     def restore(self, agent_template: Any, step: int | None = None, host: bool = True
                 ) -> tuple[int, Any, dict[str, Any]]:
@@ -172,6 +193,8 @@ class Checkpointer:
                 if not self.read_only:
                     aside = self.directory.with_name(self.directory.name + "_corrupt") / str(bad)
                     aside.parent.mkdir(exist_ok=True)
+                    if aside.is_symlink():          # never delete or move through a link
+                        aside.unlink()
                     shutil.rmtree(aside, ignore_errors=True)
                     shutil.move(self.directory / str(bad), aside)
                     moved = f"; moved step {bad} to {aside}"
@@ -234,6 +257,21 @@ class Checkpointer:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
+
+
+@contextlib.contextmanager
+def _without_read_only_notice():
+    """Drops orbax's "Given directory is read only" warning, logged whenever a read-only manager
+    opens (a policy loads); every other message passes."""
+    def keep(record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Given directory is read only")
+
+    logger = logging.getLogger("absl")
+    logger.addFilter(keep)
+    try:
+        yield
+    finally:
+        logger.removeFilter(keep)
 
 
 def leaf_name(path: tuple) -> str:

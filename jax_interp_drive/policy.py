@@ -5,7 +5,8 @@
 from what the checkpoint says the agent observes: no environment is built, neither the replay nor
 the host state is read, and nothing is written. The policy then acts on the raw observation dict
 of the run's environment (:meth:`Policy.make_env`), running the agent's filter (its latent or
-recurrent state) itself::
+recurrent state) itself. The config and every parameter are checked at load: a mistyped or
+unknown field, or a non-finite leaf, is one error naming it::
 
     policy = load_policy("runs/urban_cpu_20261213-131118")
     env = policy.make_env()
@@ -32,7 +33,7 @@ import numpy as np
 
 from jax_interp_drive import acting, algorithms, envs
 from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
-from jax_interp_drive.config import load_config
+from jax_interp_drive.config import CONFIG_FILE, load_config
 
 
 class PolicyState(NamedTuple):
@@ -121,11 +122,18 @@ def load_policy(run_dir: str | Path, step: int | None = None) -> Policy:
 
     Raises:
       FileNotFoundError: ``run_dir`` has no ``config.json``.
-      CheckpointError: no (valid) checkpoint, another checkpoint format, or a checkpoint that
-        does not match the run's config.
+      ValueError: ``config.json`` has an unknown field or a badly typed value (named by its path).
+      CheckpointError: no (valid) checkpoint, another checkpoint format, a checkpoint that does
+        not match the run's config, or a non-finite parameter (named by its leaf path).
     """
+    from jax_interp_drive import training     # the one validator of an experiment config
+
     run_dir = Path(run_dir)
     config = load_config(run_dir)
+    try:
+        training.validate_config(config)
+    except ValueError as error:
+        raise ValueError(f"{run_dir / CONFIG_FILE}: {error}") from None
     algorithm = algorithms.get(config.agent)
     agent_config = config[config.agent]
 
@@ -139,4 +147,9 @@ def load_policy(run_dir: str | Path, step: int | None = None) -> Policy:
 
     with Checkpointer(run_dir / "checkpoints", read_only=True) as checkpointer:
         step, agent_state, _ = checkpointer.restore(template, step, host=False)
+    for path, leaf in jax.tree_util.tree_flatten_with_path(jax.device_get(agent_state))[0]:
+        if np.issubdtype(np.asarray(leaf).dtype, np.inexact) and not np.all(np.isfinite(leaf)):
+            raise CheckpointError(f"checkpoint step {step} in {run_dir / 'checkpoints'}: agent leaf "
+                                  f"{jax.tree_util.keystr(path)} is not finite (a diverged state "
+                                  f"cannot act): load another step")
     return Policy(config, step, agent_state)

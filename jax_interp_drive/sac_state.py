@@ -37,15 +37,19 @@ def default_config() -> ml_collections.ConfigDict:
     ))
 
 
+def check_config(config: ml_collections.ConfigDict) -> None:
+    """The rules of a merged config alone; ValueError whose message begins with the field."""
+    if tuple(config.inputs) != (STATE,):
+        raise ValueError(f"inputs must be ('{STATE}',): sac_state reads only the '{STATE}' "
+                         f"observation, got {tuple(config.inputs)}")
+    agent.check_sac_window(config)
+
+
 def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
          observation_spec: Mapping[str, tuple[int, ...]], action_dim: int) -> AgentState:
     """A fresh oracle; ``observation_spec`` must hold ``state: (D,)``."""
     config = merge_config(default_config(), config, "sac_state")
-    if tuple(config.inputs) != (STATE,):
-        raise ValueError(f"sac_state reads only the '{STATE}' observation, got inputs={tuple(config.inputs)}")
-    if config.sac_transitions < 1 or config.n_step < 1 or config.sac_transitions + config.n_step > config.seq_len:
-        raise ValueError(f"need sac_transitions >= 1, n_step >= 1 and sac_transitions + n_step <= "
-                         f"seq_len; got {config.sac_transitions}, {config.n_step}, {config.seq_len}")
+    check_config(config)
     spec = agent._spec_dict(observation_spec)
     if STATE not in spec or len(spec[STATE]) != 1:
         raise ValueError(f"sac_state needs a '{STATE}' observation of shape (D,) (env.observe_state"

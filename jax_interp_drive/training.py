@@ -133,10 +133,16 @@ class StopSignals:
 
 def validate_config(config: ml_collections.ConfigDict) -> None:
     """Cheap checks of a whole experiment config, before anything is built or written; raises
-    ValueError naming the field (the environment's own checks included)."""
-    algorithms.get(config.agent)
+    ValueError naming the field by its full path (the agent's `check_config` and the
+    environment's own checks included)."""
+    algo = algorithms.get(config.agent)
     if config.agent not in config:
         raise ValueError(f"config has no group '{config.agent}' for agent '{config.agent}'")
+    group = merge_config(algo.default_config(), config[config.agent], config.agent)
+    try:
+        algo.check_config(group)        # the agent's own rules, cross-field ones included
+    except ValueError as error:         # named relative to the group: give the full path
+        raise ValueError(f"{config.agent}.{str(error).removeprefix('config.')}") from None
     for field in POSITIVE_INTS:
         group, name = field.split(".")
         value = config[group][name]

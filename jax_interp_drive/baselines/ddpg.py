@@ -81,6 +81,11 @@ def _check_config(config: ml_collections.FrozenConfigDict) -> None:
         raise ValueError(f"config.noise_damping must be in (0, 1], got {config.noise_damping}")
 
 
+def check_config(config: Any, defaults: ml_collections.ConfigDict | None = None) -> None:
+    """The rules of a config alone (the shared recurrent ones, critics, delay, noise)."""
+    _check_config(recurrent.make_config(default_config() if defaults is None else defaults, config))
+
+
 def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, int, int]],
          action_dim: int) -> AgentState:
     """Fresh DDPG parameters (``config`` overrides :func:`default_config`)."""

@@ -78,6 +78,15 @@ def action_to_index(action: np.ndarray, tolerance: float = 1e-4) -> np.ndarray:
     return np.argmin(distance, axis=-1).astype(np.int32)
 
 
+def check_config(config: Any) -> None:
+    """The rules of a config alone (the shared recurrent ones and ε); ValueError naming the field."""
+    config = recurrent.make_config(default_config(), config)
+    if not 0.0 <= config.epsilon <= 1.0:
+        raise ValueError(f"config.epsilon must be in [0, 1], got {config.epsilon}")
+    if not config.reward_scale > 0.0:
+        raise ValueError(f"config.reward_scale must be > 0, got {config.reward_scale}")
+
+
 def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, int, int]],
          action_dim: int) -> AgentState:
     """Fresh parameters (``config`` overrides :func:`default_config`), target equal to them: the
@@ -85,10 +94,7 @@ def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, 
     if action_dim != ACTIONS.shape[1]:
         raise ValueError(f"DQN's discrete table is for action_dim {ACTIONS.shape[1]}, got {action_dim}")
     config = recurrent.make_config(default_config(), config)
-    if not 0.0 <= config.epsilon <= 1.0:
-        raise ValueError(f"config.epsilon must be in [0, 1], got {config.epsilon}")
-    if not config.reward_scale > 0.0:
-        raise ValueError(f"config.reward_scale must be > 0, got {config.reward_scale}")
+    check_config(config)
     observations = recurrent.input_spec(config, observation_spec)
     encoder_key, q_key = jax.random.split(key)
     params = {"encoder": recurrent.init_encoder(encoder_key, config, observations, action_dim),

@@ -37,6 +37,11 @@ def _networks(config: ml_collections.FrozenConfigDict, action_dim: int) -> sac.N
     return sac.Networks(actor=Actor(action_dim, config.hidden_dim), critic=TwinCritic(config.hidden_dim))
 
 
+def check_config(config: Any) -> None:
+    """The rules of a config alone (the shared recurrent ones); ValueError naming the field."""
+    recurrent.make_config(default_config(), config)
+
+
 def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, int, int]],
          action_dim: int) -> AgentState:
     """Fresh critic (encoder and twin critic), actor and α train states (``config`` overrides

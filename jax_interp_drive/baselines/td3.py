@@ -29,6 +29,11 @@ def default_config() -> ml_collections.ConfigDict:
     return config
 
 
+def check_config(config: Any) -> None:
+    """The rules of a config alone, as DDPG's with TD3's defaults."""
+    ddpg.check_config(config, default_config())
+
+
 def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, int, int]],
          action_dim: int) -> AgentState:
     """Fresh TD3 parameters (``config`` overrides :func:`default_config`)."""
