@@ -60,6 +60,10 @@ METHODS = {
                                        "latent_sac.sac_transitions=4", "latent_sac.n_step=3"]),
     "latent_sac_no_levers": ("latent_sac", ["latent_sac.sac_transitions=1", "latent_sac.n_step=1",
                                             "latent_sac.model_pretrain_steps=0", "train.train_every=2"]),
+    # DQN's reward scale (its validation sweep with `dqn` at 1): rewards of ~10 per step put half of
+    # its TD errors beyond Huber's δ = 1, and its greedy action is one action in every state.
+    "dqn_reward_scale0.1": ("dqn", ["dqn.reward_scale=0.1"]),
+    "dqn_reward_scale0.01": ("dqn", ["dqn.reward_scale=0.01"]),
 }
 
 # The grids that `--preset` names: method -> seeds, the overrides of every cell, the test densities.
@@ -67,6 +71,9 @@ PRESETS = {
     # The comparison: latent SAC on 5 seeds, every baseline and the oracle on 3, the same budget.
     "grid": {"cells": {"latent_sac": range(5), **{m: range(3) for m in ("dqn", "ddpg", "td3", "sac", "sac_state")}},
              "sets": ["train.total_steps=6000"], "densities": (30, 100)},
+    # DQN's tuning sweep on validation (no test evaluation): reward scale 1, 0.1, 0.01, 2 seeds each.
+    "dqn_sweep": {"cells": {m: range(2) for m in ("dqn", "dqn_reward_scale0.1", "dqn_reward_scale0.01")},
+                  "sets": ["train.total_steps=6000"], "densities": ()},
 }
 TEST_SPLIT = "test"
 REFERENCE = "reference"          # OUT/reference/<policy>/seed0: the reference policies

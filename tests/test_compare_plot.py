@@ -1,5 +1,7 @@
 """The comparison grid's command lines, and the figure and table from synthetic logs."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -134,6 +136,10 @@ def test_compare_grid_preset_cells_overrides_and_densities():
     assert seeds == {"latent_sac": [0, 1, 2, 3, 4], **{m: [0, 1, 2] for m in ("dqn", "ddpg", "td3", "sac", "sac_state")}}
     assert args.set == ["train.total_steps=6000"] and args.densities == [30, 100]
     assert compare.parse_args(["--preset", "grid", "--densities", "100"]).densities == [100]
+    sweep = compare.parse_args(["--preset", "dqn_sweep"])
+    assert sweep.densities == [] and len(sweep.cells) == 6
+    assert compare.cell_command("dqn_reward_scale0.01", 1, Path("r"), "urban_cpu.py", sweep.set)[-3:] == [
+        "--config.train.name=dqn_reward_scale0.01", "--config.dqn.reward_scale=0.01", "--config.train.total_steps=6000"]
     plain = compare.parse_args(["--methods", "dqn", "--seeds", "3,4"])
     assert plain.cells == [("dqn", 3), ("dqn", 4)] and plain.densities == []
     with pytest.raises(SystemExit):
