@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# Every figure of issue 11 in one quiet window (≤ 12 min on the 2-core machine, nothing else running):
+# The train-step and end-to-end figures of the convolution backends in one quiet window (≤ 12 min on
+# 2 cores with nothing else running):
 #   1. benchmarks/train_step.py: paper and CPU-preset configs × conv backend (xla, onednn) ×
 #      compute dtype (float32, bfloat16), one process, the fp32 matmul measured in the same run;
 #   2. benchmarks/end_to_end.py: the CPU preset's inline loop (env steps/s) on xla/float32,
 #      onednn/float32 and onednn/bfloat16;
-# then a compact table and the issue's targets. Outputs under OUT_DIR: train_step.json,
+# then a compact table and the targets, met or not (paper step ≤ 2 s, utilisation ≥ 0.5,
+# oneDNN bf16 ≥ 1.7× oneDNN fp32; CPU-preset step ≤ 0.06 s). Outputs under OUT_DIR: train_step.json,
 # end_to_end.json, *.log, meta.json.
 #
 #   benchmarks/quiet_window.sh OUT_DIR                            # the real run

@@ -39,7 +39,7 @@ METHODS = {
     "sac": ("sac", []),
     # The privileged-state oracle: how much of the gap is perception.
     "sac_state": ("sac_state", []),
-    # Ablations of the CPU preset's levers (docs/learning.md), one switched off each, and all.
+    # Ablations of the CPU preset's levers (CHANGELOG.md), one switched off each, and all.
     "latent_sac_1transition": ("latent_sac", ["latent_sac.sac_transitions=1"]),
     "latent_sac_1step": ("latent_sac", ["latent_sac.n_step=1"]),
     "latent_sac_3step": ("latent_sac", ["latent_sac.n_step=3"]),

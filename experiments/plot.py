@@ -1,7 +1,7 @@
 """The paper's comparison figure and table from a (possibly unfinished) grid.
 
-    python -m experiments.plot --grid runs/compare [--out docs/compare]
-    python -m experiments.plot --grid runs/learning --learning --out docs/learning
+    python -m experiments.plot --grid runs/compare [--out runs/compare/comparison]
+    python -m experiments.plot --grid runs/learning --learning [--include docs/history/learning_2026-12-18.csv]
 
 Reads OUT/<method>/seed<k>/metrics.jsonl, draws average evaluation return against environment
 steps (mean over seeds, shaded standard deviation, one line per method) as PNG and SVG, and writes

@@ -5,7 +5,7 @@
 
 Each policy drives the scenarios of a split (``envs/scenarios.py``; ``validation``, the default,
 is what every evaluation during training drives, at ``eval.action_repeat``), so its figures sit
-beside the learning curves of ``docs/learning.md`` and, on ``test``, beside the final evaluations
+beside the learning curves of ``docs/results.md`` and, on ``test``, beside the final evaluations
 of ``experiments.evaluate``: a uniform random policy, standing still, and driving straight ahead at a
 constant throttle (action = (acceleration, steering) in [-1, 1]).
 """

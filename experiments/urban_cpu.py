@@ -2,8 +2,8 @@
 
 Trade-offs against `urban.py`: 32x32 images over 16 m instead of 64x64 over 32 m (the same 0.5 m
 per pixel, 12 m ahead instead of 20 m), 30 vehicles, batch
-32 (SAC) / 8 (model) windows of 8 steps, a 2e4-step replay; plus the levers measured in
-docs/learning.md and an evaluation consistent with training. The README's main command runs it
+32 (SAC) / 8 (model) windows of 8 steps, a 2e4-step replay; plus the levers measured on it
+(CHANGELOG.md) and an evaluation consistent with training. The README's main command runs it
 for a bounded budget.
 """
 
@@ -18,7 +18,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.env.num_vehicles = 30
     config.env.sensors.image_size = 32      # every agent's image_size follows this field
     # 0.5 m per pixel as in the paper (over 16 m instead of 32 m, 12 m ahead): at 1 m per pixel
-    # the lane margin is 2 pixels and the latent agent learned to stand still (docs/learning.md).
+    # the lane margin is 2 pixels and the latent agent learned to stand still (CHANGELOG.md).
     config.env.sensors.view_m = 16.0
     config.env.sensors.ego_offset_m = 4.0
     config.latent_sac.batch_size = 32
@@ -28,15 +28,16 @@ def get_config() -> ml_collections.ConfigDict:
         config[name].batch_size = 32
         config[name].seq_len = 8
         config[name].measurements = ("speed",)   # the latent agent's inputs: camera, lidar, speedometer
-    # Levers (docs/learning.md): SAC on the last 4 transitions of every window with 1-step
+    # Levers (CHANGELOG.md): SAC on the last 4 transitions of every window with 1-step
     # returns, the model pre-trained on the random phase before SAC starts, one train iteration
     # per environment step, and the speedometer (env.measurements) encoded beside the images and
     # reconstructed precisely (std 0.02 of speed / 8 m/s = 0.16 m/s). Without the speedometer both
     # seeds drove (0.50 / 0.47 route progress at 2000 steps) and then collapsed into standing still;
     # with it reconstructed loosely (std 0.1) they collapsed too; with it precise, seed 0 keeps its
-    # lane and reaches 0.61 at 4000 steps (seed 1: 0.25). 1-step instead of 3-step returns (session
-    # 7): 0.87 / 0.74 route progress at 6000 steps, 70 % / 40 % of the routes completed (3-step:
-    # 0.73 / 0.75 and 30 % / 30 % on the Intel machine, 0.56 and 0 % for seed 0 on the AMD one).
+    # lane and reaches 0.61 at 4000 steps (seed 1: 0.25). 1-step instead of 3-step returns
+    # (2026-12-18, df30451): 0.87 / 0.74 route progress at 6000 steps, 70 % / 40 % of the routes
+    # completed (3-step: 0.73 / 0.75 and 30 % / 30 % on the Intel Xeon, 0.56 and 0 % for seed 0 on
+    # the AMD EPYC).
     config.latent_sac.sac_transitions = 4
     config.latent_sac.n_step = 1
     config.latent_sac.model_pretrain_steps = 500
@@ -44,7 +45,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.latent_sac.measurement_std = 0.02
     # XLA's convolutions: at 32x32 the oneDNN kernels gain nothing end to end (benchmarks/README.md:
     # 4.53 env steps/s on xla/fp32 vs 4.05 on onednn/fp32 in one quiet window), and the learning
-    # runs of docs/learning.md ran on XLA. urban.py keeps "auto" (oneDNN where it loads).
+    # runs of CHANGELOG.md ran on XLA. urban.py keeps "auto" (oneDNN where it loads).
     for name in ("latent_sac", "dqn", "ddpg", "td3", "sac"):
         config[name].conv_backend = "xla"
     config.replay.capacity = 20_000

@@ -1,10 +1,10 @@
-"""Fixtures shared by the test files: one tiny training run, trained once per session; and a
-compilation cache for the session.
+"""Fixtures shared by the test files: one tiny training run, trained once per run of the suite;
+and a compilation cache for that run.
 
 Many tests build their own agent from the same tiny configs, so XLA compiled the same programs
 over and over, and so did the command-line runs that tests start as subprocesses. The suite
 therefore shares one JAX persistent compilation cache with them, in a fresh temporary directory
-per pytest session (nothing carries over between runs of the suite); set
+per run (nothing carries over between runs of the suite); set
 JID_TEST_COMPILATION_CACHE=0 to compile everything afresh.
 
 The programs of the tests are tiny and compiled once each, so XLA compiles them without LLVM's
