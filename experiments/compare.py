@@ -114,31 +114,25 @@ def reference_command(policy: str, vehicles: int, out: Path, config: str) -> lis
 
 
 def evaluate_reference(policy: str, vehicles: int, out: Path, config_file: str) -> Path:
-    """Drives reference policy ``policy`` over the test scenarios among ``vehicles`` vehicles and
-    writes its summary with the episode rows, as `experiments.evaluate` does, to summary.json."""
-    import types
-
-    import jax
-    import ml_collections
-
+    """Drives reference policy ``policy`` (``experiments.reference_policies``) over the test
+    scenarios among ``vehicles`` vehicles; writes its summary with the episode rows, in the keys
+    of `experiments.evaluate`'s, to summary.json."""
     from experiments import reference_policies
     from experiments.cli import load_config_file
-    from jax_interp_drive import envs, evaluation
+    from jax_interp_drive import envs
     from jax_interp_drive.envs import scenarios
 
     config = load_config_file(config_file)
     config.env.num_vehicles = vehicles
     envs.validate_config(config.env)
-    env = envs.make_env(config.env, action_repeat=config.eval.action_repeat)
-    state = types.SimpleNamespace(config=ml_collections.ConfigDict({"inputs": ()}))   # reads no observation
-    summary, episodes = evaluation.evaluate(
-        reference_policies.FixedPolicy(reference_policies.POLICIES[policy]), state, env, jax.random.key(0),
-        episodes=scenarios.SIZES[TEST_SPLIT], split=TEST_SPLIT)
-    env.close()
+    figures, rows = reference_policies.evaluate(config, reference_policies.POLICIES[policy],
+                                                scenarios.SIZES[TEST_SPLIT], split=TEST_SPLIT)
+    summary = {"route_progress": figures["route_progress"], "route_completion_rate": figures["route_completion"],
+               "collision_rate": figures["collision_rate"], "return": figures["ret"],
+               **{key: value for key, value in figures.items() if key.startswith("completion/")},
+               "split": TEST_SPLIT, "num_vehicles": vehicles, "step": 0, "rows": rows}
     directory = evaluation_dir(reference_dir(out, policy), vehicles)
     directory.mkdir(parents=True, exist_ok=True)
-    summary = {**summary, "split": TEST_SPLIT, "num_vehicles": vehicles, "step": 0,
-               "rows": evaluation.episode_rows(episodes)}
     (directory / "summary.json").write_text(json.dumps(summary, indent=2))
     return directory
 
