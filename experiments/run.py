@@ -83,6 +83,7 @@ def _train(training) -> None:
         trainer.close()
     print("final evaluation: " + ", ".join(f"{k}={v:.4g}" for k, v in summary.items()))
 
+
 if __name__ == "__main__":
     sys.argv = resolve_config_argv(sys.argv)
     app.run(main, flags_parser=parse_flags)
