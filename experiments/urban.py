@@ -33,6 +33,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.train.random_steps = 1000         # uniform random actions before the policy acts
     config.train.learning_starts = 1000      # first train iteration after this many steps
     config.train.train_every = 1             # environment steps per train iteration
+    config.train.updates_per_step = 1        # train iterations each time one is due
     config.train.log_every = 1000            # environment steps between metric lines
     config.train.checkpoint_every = 5000
     config.train.log_dir = "runs"

@@ -24,9 +24,16 @@ def get_config() -> ml_collections.ConfigDict:
     config.latent_sac.batch_size = 32
     config.latent_sac.model_batch = 8
     config.latent_sac.seq_len = 8
+    # Networks sized for 32x32 pixels (benchmarks/README.md, "CPU preset widths"): half the paper's
+    # encoder widths, a decoder from 64 channels at 4x4, and 4 of each window's 8 frames
+    # reconstructed (the ELBO's image terms scaled by 8 / 4): 14.0 -> 3.4 GFLOP per train step.
+    config.latent_sac.encoder_channels = (16, 32, 64, 128)
+    config.latent_sac.decoder_channels = (64, 64, 32, 16)
+    config.latent_sac.decode_frames = 4
     for name in ("dqn", "ddpg", "td3", "sac"):
         config[name].batch_size = 32
         config[name].seq_len = 8
+        config[name].encoder_channels = config.latent_sac.encoder_channels
         config[name].measurements = ("speed",)   # the latent agent's inputs: camera, lidar, speedometer
     # Levers (CHANGELOG.md): SAC on the last 4 transitions of every window with 1-step
     # returns, the model pre-trained on the random phase before SAC starts, one train iteration

@@ -55,14 +55,14 @@ TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_e
 # environment (restored mid-episode), agent, replay, seed and action repeat shape the saved state.
 RESUMABLE = ("train.total_steps", "train.log_every", "train.checkpoint_every", "train.log_dir",
              "train.name", "train.transfer_guard", "train.random_steps", "train.learning_starts",
-             "train.train_every", "train.actors", "train.sharding", "eval",
+             "train.train_every", "train.updates_per_step", "train.actors", "train.sharding", "eval",
              # the convolution backend: same parameters and function on either
              *(f"{name}.conv_backend" for name, algo in algorithms.ALGORITHMS.items()
                if "conv_backend" in algo.default_config()))
 NOT_RESUMABLE = ("train.actors.num_actors", "train.sharding.num_processes",
                  "train.sharding.process_id")          # one replay shard per actor / per host
-POSITIVE_INTS = ("train.total_steps", "train.action_repeat", "train.train_every", "train.log_every",
-                 "train.checkpoint_every", "eval.every", "eval.episodes", "eval.action_repeat")
+POSITIVE_INTS = ("train.total_steps", "train.action_repeat", "train.train_every", "train.updates_per_step",
+                 "train.log_every", "train.checkpoint_every", "eval.every", "eval.episodes", "eval.action_repeat")
 
 
 class Interrupted(KeyboardInterrupt):
@@ -549,7 +549,8 @@ class Trainer:
                     if (self.step >= cfg.learning_starts and self.step % cfg.train_every == 0
                             and self.replay.can_sample()):
                         self.pretrain_model()
-                        self._train()
+                        for _ in range(cfg.updates_per_step):
+                            self._train()
                     if self.step % self.config.eval.every == 0:
                         self._check_pending()
                         with self._timed("evaluate"):

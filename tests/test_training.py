@@ -384,11 +384,14 @@ def test_model_pretraining_runs_once_before_sac_and_is_logged(finished_run):
 def test_state_oracle_trains_through_the_same_loop(tmp_path):
     config = tiny_config(tmp_path, total_steps=20)
     config.agent = "sac_state"
+    config.train.updates_per_step = 2
     trainer = training.Trainer(config)
     summary = trainer.run()
     assert training.load_config(trainer.run_dir).env.observe_state      # saved as run
     assert trainer.replay.sample(2)["state"].dtype == np.float32
-    assert int(trainer.state.step) > 0 and "q_bias" in summary and "mask_error_e" not in summary
+    # Train iterations are due at steps 10, 12, ..., 20 (learning_starts 10, train_every 2): two each.
+    assert int(trainer.state.step) == 2 * ((20 - 10) // 2 + 1)
+    assert "q_bias" in summary and "mask_error_e" not in summary
 
 
 def test_speedometer_measurement_trains_through_the_same_loop(tmp_path):
