@@ -160,9 +160,10 @@ class EnvActor:
         return out
 
 
-def record_checksum(record: Mapping[str, Any], value: int = 0) -> int:
-    """CRC-32 of a replay record's fields as replay stores them (sorted names; float64 values,
-    e.g. a Python reward, as float32), continuing from ``value``."""
+def record_checksum(record: Mapping[str, Any]) -> int:
+    """CRC-32 of a replay record's names and fields as replay stores them (sorted names; float64
+    values, e.g. a Python reward, as float32)."""
+    value = 0
     for name in sorted(record):
         array = np.asarray(record[name])
         if array.dtype == np.float64:
