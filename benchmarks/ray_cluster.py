@@ -226,6 +226,7 @@ def main() -> None:
             ray.shutdown()
         for node in [*workers, head]:
             node.stop()
+    print(f"run directories (actors.json) and node logs under {root}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2))
 

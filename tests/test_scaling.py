@@ -4,6 +4,7 @@ collectives, a local coordinator) equals the 1-process learner on the same globa
 resource, with replay verified against the actors' own counters and checksums."""
 
 import json
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -78,6 +79,7 @@ def test_ray_cluster_places_actors_on_the_resource_node_and_replay_matches_them(
             if node.process is not None:
                 node.stop()
     assert not any(p.is_running() for node in nodes for p in node.processes())
+    shutil.rmtree(root, ignore_errors=True)                         # the nodes' sessions and logs
 
 
 def test_bad_cpu_collectives_is_refused_by_name():
