@@ -5,11 +5,19 @@ Rows: every encoder and decoder layer, forward+backward on the model batch (32 w
 encoder, forward only on the SAC remainder (224 × 11 = 2464 frames). Each layer runs as the
 library computes it (``networks.py``) with each conv backend ("xla", "onednn"; variant names) and
 each compute dtype asked for, and, with ``--compare``, as XLA's plain
-``lax.conv_general_dilated`` / ``conv_transpose`` of the same function and, for the stride-2
-encoder layers, the lowerings tried (im2col + dot, space-to-depth), so before/after come from one run. Times are medians; GFLOP/s counts the nominal MACs of the layer (2 FLOPs each).
+``lax.conv_general_dilated`` / ``conv_transpose`` of the same function, for the stride-2
+encoder layers the lowerings tried (im2col + dot, space-to-depth) and, for the decoder layers, the
+former oneDNN lowering (``subpixel``: a oneDNN convolution with the sub-pixel kernel, zero taps
+included, then depth-to-space), so before/after come from one run. Times are medians; GFLOP/s counts the nominal MACs of the layer (2 FLOPs each).
+
+``--step`` times instead the whole paper-config train step on oneDNN fp32, as the library computes
+it and with the former lowerings swapped in (decoders as oneDNN sub-pixel convs; the posterior as a
+scan of ``latent.filter_step``), the runs interleaved step by step, beside the same run's fp32 matmul
+peak; GFLOP/s are XLA's cost analysis of the XLA-backend step.
 
     python benchmarks/profile_train_step.py [--dtypes float32,bfloat16] [--backends xla,onednn] [--frames 352]
         [--layers enc1,dec4] [--compare] [--json PATH]
+    python benchmarks/profile_train_step.py --step [--steps 3] [--json PATH]
 """
 
 from __future__ import annotations
@@ -22,7 +30,9 @@ import time
 import jax
 import jax.numpy as jnp
 
-from jax_interp_drive import networks
+import train_step as step_bench  # benchmarks/train_step.py, beside this script
+from jax_interp_drive import latent, latent_sac, networks, train_state
+from jax_interp_drive.envs.sensors import SENSOR_NAMES
 from jax_interp_drive.ops import onednn
 
 ENC_SHAPES = ((64, 3, 5, 32), (32, 32, 3, 64), (16, 64, 3, 128), (8, 128, 3, 256))  # (H_in, C_in, k, C_out)
@@ -69,6 +79,81 @@ def space_to_depth_conv(x, kernel, dtype):
     kernel = jnp.pad(kernel, ((0, 2 * half - k), (0, 2 * half - k), (0, 0), (0, 0)))
     kernel = kernel.reshape(half, 2, half, 2, c, -1).transpose(0, 2, 1, 3, 4, 5).reshape(half, half, 4 * c, -1)
     return plain_conv(x, kernel, 1, "VALID", dtype)
+
+
+def subpixel_onednn(x, kernel, dtype):
+    """The former oneDNN lowering of a SAME stride-2 transposed conv: the sub-pixel kernel's oneDNN
+    convolution (computing its zero taps) followed by depth-to-space."""
+    combined, (low, high) = networks.subpixel_kernel(kernel)
+    return networks.depth_to_space(onednn.conv2d(x, combined, (1, 1), ((low, high), (low, high)), dtype))
+
+
+def filter_step_posterior(params, config, features, actions, is_first, key):
+    """The former posterior: a scan of ``latent.filter_step`` (same keys, same function)."""
+    is_first = jnp.asarray(is_first, bool).at[:, 0].set(True)
+    keys = jax.random.split(key, features.shape[1])
+
+    def step(prev_latent, inputs):
+        feature, action, first, step_key = inputs
+        new_latent, stats = latent.filter_step(params, config, prev_latent, action, feature, first, step_key)
+        return new_latent, (new_latent, stats)
+
+    init = jnp.zeros((features.shape[0], latent.latent_dim(config)), jnp.float32)
+    _, (latents, stats) = jax.lax.scan(step, init, jax.tree.map(lambda x: x.swapaxes(0, 1),
+                                                                (features, actions, is_first)) + (keys,))
+    return latents.swapaxes(0, 1), jax.tree.map(lambda x: x.swapaxes(0, 1), stats)
+
+
+def subpixel_conv_transpose_2x(x, kernel, dtype, backend="auto"):
+    return subpixel_onednn(x, kernel, dtype)
+
+
+def step_rows(steps: int) -> dict:
+    """The paper-config train step (oneDNN fp32) with today's and the former lowerings, interleaved."""
+    variants = {"before (sub-pixel decoders, filter_step scan)": (subpixel_conv_transpose_2x, filter_step_posterior),
+                "deconvolution decoders, filter_step scan": (networks.conv_transpose_2x, filter_step_posterior),
+                "after (deconvolution decoders, posterior)": (networks.conv_transpose_2x, latent.posterior)}
+    library = (networks.conv_transpose_2x, latent.posterior)
+    config = latent_sac.default_config()
+    config.update(conv_backend="onednn", compute_dtype="float32")
+    spec = {image: (config.image_size,) * 2 + (3,) for image in SENSOR_NAMES}
+    state = latent_sac.init(jax.random.PRNGKey(0), config, spec, 2)
+    batch = jax.device_put(train_state.validate_batch(state, step_bench.random_batch(state.config, spec, 2)))
+    key = jax.random.PRNGKey(1)
+    peak = step_bench.matmul_gflops()
+    xla_config = config.copy_and_resolve_references()
+    xla_config.conv_backend = "xla"
+    xla_state = latent_sac.init(jax.random.PRNGKey(0), xla_config, spec, 2)
+    flops = step_bench.flops_of(latent_sac._train_step_jit.lower(xla_state, batch, key).compile())
+    fresh = lambda tree: jax.tree.map(lambda x: jnp.array(x, copy=True), tree)  # noqa: E731  (the step donates it)
+    compiled = {}
+    for name, (conv_transpose, posterior) in variants.items():
+        networks.conv_transpose_2x, latent.posterior = conv_transpose, posterior
+        jax.clear_caches()  # trace again with this variant's functions
+        try:
+            start = time.perf_counter()
+            compiled[name] = latent_sac._train_step_jit.lower(state, batch, key).compile()
+            print(f"compiled {name} in {time.perf_counter() - start:.1f} s", flush=True)
+        finally:
+            networks.conv_transpose_2x, latent.posterior = library
+        jax.block_until_ready(compiled[name](fresh(state), batch, key))  # warm-up
+    times = {name: [] for name in variants}
+    for step in range(steps):
+        for name, fn in compiled.items():
+            start = time.perf_counter()
+            jax.block_until_ready(fn(fresh(state), batch, jax.random.PRNGKey(step)))
+            times[name].append(time.perf_counter() - start)
+    before = statistics.median(times[next(iter(variants))])
+    rows = []
+    for name, seconds in times.items():
+        median = statistics.median(seconds)
+        rows.append(dict(variant=name, seconds_per_step=median, seconds_all=seconds,
+                         gflops_per_second=flops / median / 1e9,
+                         utilisation=flops / median / 1e9 / peak, speedup=before / median))
+        print(f"{name:<48} {median:7.3f} s/step {flops / median / 1e9:6.1f} GFLOP/s util {rows[-1]['utilisation']:.2f} "
+              f"x{before / median:.2f} (all: {', '.join(f'{t:.2f}' for t in seconds)})", flush=True)
+    print(f"XLA-counted GFLOP/step {flops / 1e9:.1f}; fp32 matmul 4096² {peak:.1f} GFLOP/s (same run)")
+    return dict(rows=rows, flops=flops, matmul_gflops_per_second=peak)
 
 
 def plain_conv_transpose(x, kernel, dtype):
@@ -143,8 +228,10 @@ def layer_rows(frames: int, sac_frames: int, dtype, backends: tuple[str, ...], r
         macs = size * size * k * k * c_in * c_out
         x = jax.random.normal(key, (frames, size, size, c_in))
         ours = [(shown[b], lambda x, w, b=b: networks.conv_transpose_2x(x, w, dtype, b)) for b in backends]
-        variants = ours + ([("plain", lambda x, w: plain_conv_transpose(x, w, dtype))]
-                                          if compare else [])
+        tried = [("plain", lambda x, w: plain_conv_transpose(x, w, dtype))]
+        if runs_on.get("onednn") == "onednn":
+            tried.append(("subpixel", lambda x, w: subpixel_onednn(x, w, dtype)))
+        variants = ours + (tried if compare else [])
         for variant, apply in variants:
             add(name, variant, apply, x, kernel, macs)
     return rows
@@ -160,8 +247,18 @@ def main() -> None:
     parser.add_argument("--compare", action="store_true",
                         help="also time XLA's plain lowering of each layer and the lowerings tried")
     parser.add_argument("--layers", default="", help="comma list of layer-name prefixes, e.g. enc1,dec4")
+    parser.add_argument("--step", action="store_true", help="time the whole train step before/after instead")
+    parser.add_argument("--steps", type=int, default=3, help="timed steps per variant with --step")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
+    if args.step:
+        print(f"jax {jax.__version__}; {onednn.status()}")
+        result = step_rows(args.steps)
+        if args.json:
+            with open(args.json, "w") as file:
+                json.dump(dict(result, jax=jax.__version__, onednn=onednn.status(), config="paper",
+                               conv_backend="onednn", compute_dtype="float32"), file, indent=2)
+        return
     dtypes = [networks.compute_dtype(name) for name in args.dtypes.split(",")]
     backends = tuple(networks.check_conv_backend(name) for name in args.backends.split(","))
     if "onednn" in backends and not onednn.available():

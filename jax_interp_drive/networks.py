@@ -12,8 +12,9 @@ the im2col and space-to-depth forms that were measured, with the 3-channel first
 zero-padded to 4 channels (:func:`encoder_conv`).
 
 Convolution backend (``conv_backend``, same parameters and function either way): ``"xla"`` is the
-lowering above; ``"onednn"`` runs the stride-2 encoder convs and the decoders' sub-pixel convs
-(forward, backward-data, backward-weights) as oneDNN kernels through XLA FFI
+lowering above; ``"onednn"`` runs the stride-2 encoder convs as oneDNN convolutions and the
+decoders' stride-2 transposed convs as oneDNN deconvolutions (no zero taps; the 3-channel image
+layer stays a sub-pixel conv), forward, backward-data and backward-weights of each, through XLA FFI
 (:mod:`jax_interp_drive.ops.onednn`), bf16 on AVX-512 BF16 / AMX. ``"auto"`` (the default) is
 ``"onednn"`` where that extension loads and runs the compute dtype, ``"xla"`` otherwise, silently;
 ``"onednn"`` falls back to ``"xla"`` there with a warning that says why (:func:`resolve_conv_backend`).
@@ -52,6 +53,9 @@ ENCODER_CHANNELS = tuple(channels for _, channels in ENCODER_LAYERS)
 DECODER_CHANNELS = (256,) + tuple(channels for _, channels in DECODER_LAYERS[:-1])
 BASE_SIZE = 4  # spatial size of the 4×4 VALID layer at the bottom of both stacks
 MIN_CONV_CHANNELS = 4  # XLA encoder convs on fewer input channels are zero-padded up to this
+# oneDNN runs a stride-2 transposed conv with fewer output channels (the 3-channel image layer) faster
+# as the sub-pixel conv, whose 4·C_out channels fill AVX2's 8 lanes (benchmarks/profile_train_step.py)
+MIN_DECONV_CHANNELS = 8
 CONV_BACKENDS = ("auto", "xla", "onednn")
 FORCE_CONV_BACKEND_ENV = "JID_CONV_BACKEND"  # where set, the backend of every conv in the process
 
@@ -198,6 +202,14 @@ class Encoder64(nn.Module):
         return x.reshape(lead + (self.feature_dim,)).astype(jnp.float32)
 
 
+def conv_transpose_padding(kernel: int, stride: int) -> tuple[int, int]:
+    """(low, high) padding of the ``stride``-dilated input in ``lax.conv_transpose``'s SAME, whose
+    output is ``stride`` times the input size."""
+    total = kernel + stride - 2
+    low = kernel - 1 if stride > kernel - 1 else int(np.ceil(total / 2))
+    return low, total - low
+
+
 def subpixel_kernel(kernel: jax.Array, stride: int = 2) -> tuple[jax.Array, tuple[int, int]]:
     """Rewrites a SAME stride-``stride`` conv-transpose kernel as one ordinary conv kernel.
 
@@ -208,7 +220,7 @@ def subpixel_kernel(kernel: jax.Array, stride: int = 2) -> tuple[jax.Array, tupl
     spatial padding ``(−d_lo, d_hi)`` of that correlation.
     """
     k = kernel.shape[0]
-    pad_a = k - 1 if stride > k - 1 else int(np.ceil((k + stride - 2) / 2))  # as lax.conv_transpose
+    pad_a, _ = conv_transpose_padding(k, stride)
     d_lo = -((pad_a) // stride)
     d_hi = (k - 1 + stride - 1 - pad_a) // stride
     offsets = np.arange(d_lo, d_hi + 1)  # (D,)
@@ -233,10 +245,19 @@ def depth_to_space(x: jax.Array, stride: int = 2) -> jax.Array:
 
 
 def conv_transpose_2x(x: jax.Array, kernel: jax.Array, dtype: Any, backend: str = "auto") -> jax.Array:
-    """SAME stride-2 conv-transpose (N, H, W, C_in) x (k, k, C_in, C_out) -> (N, 2H, 2W, C_out) float32,
-    as one ordinary convolution with the :func:`subpixel_kernel` followed by depth-to-space."""
+    """SAME stride-2 conv-transpose (N, H, W, C_in) x (k, k, C_in, C_out) -> (N, 2H, 2W, C_out) float32.
+
+    On oneDNN with at least :data:`MIN_DECONV_CHANNELS` output channels: its deconvolution with the
+    kernel flipped (``nn.ConvTranspose`` correlates the dilated input, a deconvolution scatters),
+    cropped by ``k − 1 −`` lax's padding. Otherwise one ordinary convolution (oneDNN's or XLA's)
+    with the :func:`subpixel_kernel` followed by depth-to-space.
+    """
+    onednn_backend = resolve_conv_backend(backend, dtype) == "onednn"
+    if onednn_backend and kernel.shape[-1] >= MIN_DECONV_CHANNELS:
+        crop = tuple(kernel.shape[0] - 1 - pad for pad in conv_transpose_padding(kernel.shape[0], 2))
+        return onednn.conv2d_transpose(x, kernel[::-1, ::-1], (2, 2), (crop, crop), dtype)
     combined, (low, high) = subpixel_kernel(kernel)
-    if resolve_conv_backend(backend, dtype) == "onednn":
+    if onednn_backend:
         return depth_to_space(onednn.conv2d(x, combined, (1, 1), ((low, high), (low, high)), dtype))
     y = _f32_conv(x.astype(dtype), combined.astype(dtype), window_strides=(1, 1),
                   padding=((low, high), (low, high)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
@@ -244,8 +265,9 @@ def conv_transpose_2x(x: jax.Array, kernel: jax.Array, dtype: Any, backend: str 
 
 
 class SubPixelConvTranspose(nn.Module):
-    """Exactly ``nn.ConvTranspose(features, (k, k), strides=2, padding="SAME")`` (same params),
-    computed as one ordinary convolution followed by depth-to-space (fast on XLA:CPU)."""
+    """Exactly ``nn.ConvTranspose(features, (k, k), strides=2, padding="SAME")`` (same params), via
+    :func:`conv_transpose_2x`: a oneDNN deconvolution, or on XLA one ordinary convolution followed by
+    depth-to-space (fast on XLA:CPU)."""
 
     features: int
     kernel_size: int

@@ -8,6 +8,7 @@ import sys
 import textwrap
 import warnings
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -69,6 +70,55 @@ def test_values_and_gradients_match_xla(case, dtype):
         assert _relative_error(got, want) <= TOLERANCE[dtype.name]
 
 
+# name: (x shape NHWC, kernel shape HWIO, strides, crop) — the decoders' transposed convs, odd batches.
+TRANSPOSED_CASES = {
+    "dec 3x3/2": ((3, 4, 4, 16), (3, 3, 16, 8), (2, 2), ((0, 1), (0, 1))),
+    "dec 5x5/2": ((2, 8, 8, 8), (5, 5, 8, 3), (2, 2), ((1, 2), (1, 2))),
+    "odd sizes, uneven crop": ((1, 5, 3, 4), (3, 3, 4, 6), (2, 2), ((2, 0), (0, 1))),
+}
+
+
+def _xla_transposed(x, kernel, strides, crop, dtype):
+    """A deconvolution as XLA's correlation of the dilated input with the flipped kernel."""
+    k = kernel.shape[:2]
+    padding = [(k[i] - 1 - crop[i][0], k[i] - 1 - crop[i][1]) for i in range(2)]
+    return jax.lax.conv_transpose(x.astype(dtype), kernel[::-1, ::-1].astype(dtype), strides, padding,
+                                  dimension_numbers=("NHWC", "HWIO", "NHWC"), preferred_element_type=jnp.float32)
+
+
+@needs_onednn
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("case", list(TRANSPOSED_CASES))
+def test_transposed_values_and_gradients_match_xla(case, dtype):
+    x_shape, kernel_shape, strides, crop = TRANSPOSED_CASES[case]
+    x, kernel = _operands(x_shape, kernel_shape, seed=1)
+    dtype = jnp.dtype(dtype)
+    ours = jax.jit(onednn.conv2d_transpose, static_argnums=(2, 3, 4))(x, kernel, strides, crop, dtype)
+    reference = _xla_transposed(x, kernel, strides, crop, jnp.float32)
+    assert ours.shape == reference.shape == onednn.transposed_output_shape(x.shape, kernel.shape, strides, crop)
+    assert ours.dtype == jnp.float32 and _relative_error(ours, reference) <= TOLERANCE[dtype.name]
+    grads = jax.jit(jax.grad(_loss(onednn.conv2d_transpose, strides, crop, dtype), (0, 1)))(x, kernel)
+    expected = jax.grad(_loss(_xla_transposed, strides, crop, jnp.float32), (0, 1))(x, kernel)
+    for got, want in zip(grads, expected):
+        assert got.shape == want.shape and got.dtype == jnp.float32
+        assert _relative_error(got, want) <= TOLERANCE[dtype.name]
+
+
+@needs_onednn
+@pytest.mark.parametrize("kernel_size,features", [(3, 8), (5, 3)])  # a deconvolution; a sub-pixel conv
+def test_conv_transpose_layer_matches_flax_on_onednn(kernel_size, features):
+    x = jax.random.normal(jax.random.PRNGKey(5), (2, 4, 4, 6))
+    reference = nn.ConvTranspose(features, (kernel_size, kernel_size), strides=(2, 2), padding="SAME")
+    params = reference.init(jax.random.PRNGKey(6), x)
+    layer = networks.SubPixelConvTranspose(features, kernel_size, conv_backend="onednn")
+    assert jax.tree.structure(layer.init(jax.random.PRNGKey(6), x)) == jax.tree.structure(params)
+    loss = lambda p, m: jnp.sum(jnp.sin(m.apply(p, x)))  # noqa: E731
+    assert _relative_error(jax.jit(layer.apply)(params, x), reference.apply(params, x)) <= 1e-5
+    grads = jax.jit(jax.grad(loss), static_argnums=1)(params, layer)
+    for got, want in zip(jax.tree.leaves(grads), jax.tree.leaves(jax.grad(loss)(params, reference))):
+        assert _relative_error(got, want) <= 1e-5
+
+
 @needs_onednn_bf16
 def test_bf16_forward_is_an_f32_accumulation_of_bf16_operands():
     x_shape, kernel_shape, strides, padding = CASES["enc 3x3/2"]
@@ -100,6 +150,10 @@ def test_bad_shapes_raise_errors_naming_the_problem():
         onednn.output_shape(x.shape, kernel.shape, (2, 2), ((0, 1), (0, 1)))
     with pytest.raises(ValueError, match="NHWC|N, H, W"):
         onednn.output_shape((8, 8, 3), kernel.shape, (2, 2), ((0, 1), (0, 1)))
+    with pytest.raises(ValueError, match="conv2d_transpose: x has 3 channels but the kernel expects 4"):
+        onednn.transposed_output_shape(x.shape, kernel.shape, (2, 2), ((0, 1), (0, 1)))
+    with pytest.raises(ValueError, match="conv2d_transpose: no output"):
+        onednn.transposed_output_shape((1, 1, 1, 4), kernel.shape, (2, 2), ((2, 2), (0, 0)))
     config = latent.default_config()
     config.conv_backend = "cuda"
     with pytest.raises(ValueError, match="conv_backend must be one of"):

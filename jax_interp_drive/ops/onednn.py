@@ -2,8 +2,10 @@
 
 :func:`conv2d` is ``lax.conv_general_dilated`` for NHWC inputs and HWIO kernels (strides, explicit
 padding, no dilation) with float32 accumulation and output; its gradient runs oneDNN's
-backward-data and backward-weights primitives (``jax.custom_vjp``). With ``dtype=jnp.bfloat16`` the
-operands are cast to bf16 and oneDNN runs them on AMX where the CPU has it.
+backward-data and backward-weights primitives (``jax.custom_vjp``). :func:`conv2d_transpose` is
+oneDNN's deconvolution (the transposed convolution, no zero taps computed), likewise with both
+backward passes. With ``dtype=jnp.bfloat16`` the operands are cast to bf16 and oneDNN runs them on
+AMX where the CPU has it.
 
 The extension is compiled with the machine's C++ compiler (``$CXX``, else ``c++``/``g++``) into
 ``$JID_CACHE_DIR`` (default ``~/.cache/jax_interp_drive``), keyed by a hash of the source, the
@@ -33,7 +35,9 @@ import numpy as np
 
 SOURCE = pathlib.Path(__file__).with_name("onednn_conv.cc")
 TARGETS = {"forward": "JidConvForward", "backward_data": "JidConvBackwardData",
-           "backward_weights": "JidConvBackwardWeights"}
+           "backward_weights": "JidConvBackwardWeights", "transposed_forward": "JidDeconvForward",
+           "transposed_backward_data": "JidDeconvBackwardData",
+           "transposed_backward_weights": "JidDeconvBackwardWeights"}
 Padding = tuple[tuple[int, int], tuple[int, int]]
 
 
@@ -141,7 +145,7 @@ def bfloat16_status() -> str:
 
 
 def supports(dtype) -> bool:
-    """Whether :func:`conv2d` runs with operands of ``dtype`` (float32, or bfloat16 where the CPU has it)."""
+    """Whether :func:`conv2d` and :func:`conv2d_transpose` run with operands of ``dtype`` (float32, or bfloat16 where the CPU has it)."""
     return available() and (jnp.dtype(dtype) != jnp.bfloat16 or not bfloat16_status())
 
 
@@ -180,19 +184,51 @@ def conv2d(x: jax.Array, kernel: jax.Array, strides: tuple[int, int], padding: P
     return _forward(x, kernel, strides, padding, dtype)[0]
 
 
-def _forward(x, kernel, strides, padding, dtype):
-    shape = output_shape(x.shape, kernel.shape, strides, padding)
+def _forward(x, kernel, strides, padding, dtype, transposed=False):
+    shape = (transposed_output_shape if transposed else output_shape)(x.shape, kernel.shape, strides, padding)
     xc, kc = x.astype(dtype), kernel.astype(dtype)
     dtypes = (jnp.zeros((0,), x.dtype), jnp.zeros((0,), kernel.dtype))  # residuals carry arrays only
-    return _call("forward", shape, xc, kc, strides, padding), (xc, kc, dtypes)
+    prefix = "transposed_" if transposed else ""
+    return _call(prefix + "forward", shape, xc, kc, strides, padding), (xc, kc, dtypes)
 
 
-def _backward(strides, padding, dtype, residuals, grad):
+def _backward(strides, padding, dtype, residuals, grad, transposed=False):
     xc, kc, (x_like, kernel_like) = residuals
     g = grad.astype(dtype)  # (N, H_out, W_out, C_out)
-    dx = _call("backward_data", xc.shape, g, kc, strides, padding)
-    dk = _call("backward_weights", kc.shape, xc, g, strides, padding)
+    prefix = "transposed_" if transposed else ""
+    dx = _call(prefix + "backward_data", xc.shape, g, kc, strides, padding)
+    dk = _call(prefix + "backward_weights", kc.shape, xc, g, strides, padding)
     return dx.astype(x_like.dtype), dk.astype(kernel_like.dtype)
 
 
 conv2d.defvjp(_forward, _backward)
+
+
+def transposed_output_shape(x_shape: Sequence[int], kernel_shape: Sequence[int], strides: tuple[int, int],
+                            padding: Padding) -> tuple[int, int, int, int]:
+    """(N, H_out, W_out, C_out) of an NHWC × HWIO transposed convolution, H_out = stride · (H − 1) + KH −
+    pad_top − pad_bottom; raises ValueError on mismatched shapes."""
+    if len(x_shape) != 4 or len(kernel_shape) != 4:
+        raise ValueError(f"conv2d_transpose needs x (N, H, W, C_in) and kernel (KH, KW, C_in, C_out), "
+                         f"got {tuple(x_shape)} and {tuple(kernel_shape)}")
+    if x_shape[3] != kernel_shape[2]:
+        raise ValueError(f"conv2d_transpose: x has {x_shape[3]} channels but the kernel expects {kernel_shape[2]}")
+    spatial = [strides[i] * (x_shape[1 + i] - 1) + kernel_shape[i] - sum(padding[i]) for i in range(2)]
+    if min(spatial) < 1 or min(strides) < 1 or min(min(pair) for pair in padding) < 0:
+        raise ValueError(f"conv2d_transpose: no output for x {tuple(x_shape)}, kernel {tuple(kernel_shape)}, "
+                         f"strides {strides}, padding {padding}")
+    return x_shape[0], spatial[0], spatial[1], kernel_shape[3]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def conv2d_transpose(x: jax.Array, kernel: jax.Array, strides: tuple[int, int], padding: Padding,
+                     dtype=jnp.float32) -> jax.Array:
+    """Transposed convolution (the gradient of :func:`conv2d` w.r.t. its input, with the kernel's
+    in/out roles swapped): x (N, H, W, C_in), HWIO kernel (KH, KW, C_in, C_out) -> (N, H_out, W_out,
+    C_out) float32, ``y[s·i − pad_low + tap] += x[i] · kernel[tap]`` per axis. ``padding`` is
+    ((top, bottom), (left, right)), cropped from the full output; operands are cast to ``dtype``.
+    """
+    return _forward(x, kernel, strides, padding, dtype, transposed=True)[0]
+
+
+conv2d_transpose.defvjp(functools.partial(_forward, transposed=True), functools.partial(_backward, transposed=True))

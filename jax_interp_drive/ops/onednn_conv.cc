@@ -1,7 +1,10 @@
-// oneDNN 2-D convolutions as XLA FFI custom calls: forward, backward-data, backward-weights.
+// oneDNN 2-D convolutions and transposed convolutions (oneDNN's deconvolution) as XLA FFI custom
+// calls: forward, backward-data, backward-weights of each.
 //
 // Layouts (NHWC end to end, as the Flax networks hold them):
 //   x  (N, H, W, C_in)     dy (N, H_out, W_out, C_out)     w (KH, KW, C_in, C_out)  (HWIO)
+// A transposed convolution scatters x[i] to y[stride · i − pad_low + tap]: H_out =
+// stride · (H − 1) + KH − pad_top − pad_bottom; it computes no zero taps.
 // Inputs are f32 or bf16 (both of one call the same); results are f32 or bf16 (oneDNN accumulates
 // in f32). Attributes: stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right (int64).
 //
@@ -33,10 +36,11 @@ enum class Pass { kForward, kBackwardData, kBackwardWeights };
 
 struct Problem {
   Pass pass;
+  bool transposed;  // deconvolution (transposed convolution) rather than convolution
   memory::data_type in_type, out_type;
   memory::dims src, weights, dst;  // logical oneDNN dims: {N, C, H, W}, {O, I, KH, KW}, {N, O, Ho, Wo}
   memory::dims strides, pad_l, pad_r;
-  auto key() const { return std::tie(pass, in_type, out_type, src, weights, dst, strides, pad_l, pad_r); }
+  auto key() const { return std::tie(pass, transposed, in_type, out_type, src, weights, dst, strides, pad_l, pad_r); }
   bool operator<(const Problem& other) const { return key() < other.key(); }
 };
 
@@ -68,19 +72,22 @@ memory::desc any_weights(const memory::dims& dims, memory::data_type type) {
 
 // oneDNN 3 takes the engine and all shapes in primitive_desc; oneDNN 2 takes an op descriptor first.
 #if DNNL_VERSION_MAJOR >= 3
-#define DNNL_PD(primitive, engine, ...) primitive::primitive_desc(engine, __VA_ARGS__)
-#define DNNL_PD_HINT(primitive, engine, hint, ...) primitive::primitive_desc(engine, __VA_ARGS__, hint)
+#define DNNL_PD(primitive, engine, ...) typename primitive::primitive_desc(engine, __VA_ARGS__)
+#define DNNL_PD_HINT(primitive, engine, hint, ...) typename primitive::primitive_desc(engine, __VA_ARGS__, hint)
 #else
-#define DNNL_PD(primitive, engine, ...) primitive::primitive_desc(primitive::desc(__VA_ARGS__), engine)
+#define DNNL_PD(primitive, engine, ...) \
+  typename primitive::primitive_desc(typename primitive::desc(__VA_ARGS__), engine)
 #define DNNL_PD_HINT(primitive, engine, hint, ...) \
-  primitive::primitive_desc(primitive::desc(__VA_ARGS__), engine, hint)
+  typename primitive::primitive_desc(typename primitive::desc(__VA_ARGS__), engine, hint)
 #endif
 
-std::unique_ptr<Plan> make_plan(const Problem& p) {
+// One plan for convolution (Fwd = convolution_forward, ...) or deconvolution primitives: their
+// descriptors take the same arguments.
+template <class Fwd, class BwdData, class BwdWeights>
+std::unique_ptr<Plan> make_plan_of(const Problem& p, dnnl::algorithm direct) {
   auto& rt = runtime();
   auto plan = std::make_unique<Plan>();
   const memory::dims dilation = {0, 0};
-  const auto direct = dnnl::algorithm::convolution_direct;
   const bool forward = p.pass == Pass::kForward;
   // Forward reads in_type src/weights and writes out_type dst; backward-data reads in_type dst
   // and weights, writes out_type src; backward-weights reads in_type src and dst, writes out_type weights.
@@ -91,34 +98,43 @@ std::unique_ptr<Plan> make_plan(const Problem& p) {
   plan->weights_md = plain(p.weights, weights_type, true);
   plan->dst_md = plain(p.dst, dst_type, false);
   // The forward primitive (for backward passes: the hint, all in in_type as a forward would run).
-  auto fwd_pd = DNNL_PD(dnnl::convolution_forward, rt.engine, dnnl::prop_kind::forward_training, direct,
+  auto fwd_pd = DNNL_PD(Fwd, rt.engine, dnnl::prop_kind::forward_training, direct,
                         plain(p.src, p.in_type, false), any_weights(p.weights, p.in_type),
                         plain(p.dst, forward ? p.out_type : p.in_type, false), p.strides, dilation, p.pad_l,
                         p.pad_r);
   if (forward) {
     plan->blocked_md = fwd_pd.weights_desc();
-    plan->conv = dnnl::convolution_forward(fwd_pd);
+    plan->conv = Fwd(fwd_pd);
     plan->reorder = dnnl::reorder(dnnl::reorder::primitive_desc(rt.engine, plan->weights_md, rt.engine,
                                                                  plan->blocked_md));
   } else if (p.pass == Pass::kBackwardData) {
-    auto pd = DNNL_PD_HINT(dnnl::convolution_backward_data, rt.engine, fwd_pd, direct, plan->src_md,
+    auto pd = DNNL_PD_HINT(BwdData, rt.engine, fwd_pd, direct, plan->src_md,
                            any_weights(p.weights, p.in_type), plan->dst_md, p.strides, dilation, p.pad_l,
                            p.pad_r);
     plan->blocked_md = pd.weights_desc();
-    plan->conv = dnnl::convolution_backward_data(pd);
+    plan->conv = BwdData(pd);
     plan->reorder = dnnl::reorder(dnnl::reorder::primitive_desc(rt.engine, plan->weights_md, rt.engine,
                                                                  plan->blocked_md));
   } else {
-    auto pd = DNNL_PD_HINT(dnnl::convolution_backward_weights, rt.engine, fwd_pd, direct, plan->src_md,
+    auto pd = DNNL_PD_HINT(BwdWeights, rt.engine, fwd_pd, direct, plan->src_md,
                            any_weights(p.weights, p.out_type), plan->dst_md, p.strides, dilation, p.pad_l,
                            p.pad_r);
     plan->blocked_md = pd.diff_weights_desc();
-    plan->conv = dnnl::convolution_backward_weights(pd);
+    plan->conv = BwdWeights(pd);
     plan->reorder = dnnl::reorder(dnnl::reorder::primitive_desc(rt.engine, plan->blocked_md, rt.engine,
                                                                  plan->weights_md));
   }
   plan->blocked = memory(plan->blocked_md, rt.engine);
   return plan;
+}
+
+std::unique_ptr<Plan> make_plan(const Problem& p) {
+  if (p.transposed) {
+    return make_plan_of<dnnl::deconvolution_forward, dnnl::deconvolution_backward_data,
+                        dnnl::deconvolution_backward_weights>(p, dnnl::algorithm::deconvolution_direct);
+  }
+  return make_plan_of<dnnl::convolution_forward, dnnl::convolution_backward_data,
+                      dnnl::convolution_backward_weights>(p, dnnl::algorithm::convolution_direct);
 }
 
 std::mutex& conv_mutex() {
@@ -141,7 +157,7 @@ ffi::ErrorOr<memory::data_type> dnnl_type(ffi::DataType type, const char* what) 
 memory::dims activation_dims(ffi::AnyBuffer::Dimensions d) { return {d[0], d[3], d[1], d[2]}; }
 memory::dims weight_dims(ffi::AnyBuffer::Dimensions d) { return {d[3], d[2], d[0], d[1]}; }
 
-ffi::Error run(Pass pass, ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::AnyBuffer out, int64_t stride_h,
+ffi::Error run(Pass pass, bool transposed, ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::AnyBuffer out, int64_t stride_h,
                int64_t stride_w, int64_t pad_top, int64_t pad_bottom, int64_t pad_left, int64_t pad_right) {
   if (a.dimensions().size() != 4 || b.dimensions().size() != 4 || out.dimensions().size() != 4) {
     return ffi::Error::InvalidArgument("onednn conv: every operand must have rank 4 (NHWC / HWIO)");
@@ -157,7 +173,7 @@ ffi::Error run(Pass pass, ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::AnyBuffer out
   const ffi::AnyBuffer* x = pass == Pass::kBackwardData ? &out : &a;
   const ffi::AnyBuffer* w = pass == Pass::kBackwardWeights ? &out : &b;
   const ffi::AnyBuffer* y = pass == Pass::kForward ? &out : (pass == Pass::kBackwardData ? &a : &b);
-  Problem problem{pass, in_type.value(), out_type.value(), activation_dims(x->dimensions()),
+  Problem problem{pass, transposed, in_type.value(), out_type.value(), activation_dims(x->dimensions()),
                   weight_dims(w->dimensions()), activation_dims(y->dimensions()),
                   {stride_h, stride_w}, {pad_top, pad_left}, {pad_bottom, pad_right}};
   try {
@@ -188,10 +204,10 @@ ffi::Error run(Pass pass, ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::AnyBuffer out
   return ffi::Error::Success();
 }
 
-template <Pass pass>
+template <Pass pass, bool transposed>
 ffi::Error conv_handler(ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::Result<ffi::AnyBuffer> out, int64_t stride_h,
                    int64_t stride_w, int64_t pad_top, int64_t pad_bottom, int64_t pad_left, int64_t pad_right) {
-  return run(pass, a, b, *out, stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right);
+  return run(pass, transposed, a, b, *out, stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right);
 }
 
 #define CONV_BINDING             \
@@ -208,9 +224,13 @@ ffi::Error conv_handler(ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::Result<ffi::Any
 
 }  // namespace
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JidConvForward, conv_handler<Pass::kForward>, CONV_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JidConvBackwardData, conv_handler<Pass::kBackwardData>, CONV_BINDING);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JidConvBackwardWeights, conv_handler<Pass::kBackwardWeights>, CONV_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JidConvForward, (conv_handler<Pass::kForward, false>), CONV_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JidConvBackwardData, (conv_handler<Pass::kBackwardData, false>), CONV_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JidConvBackwardWeights, (conv_handler<Pass::kBackwardWeights, false>), CONV_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JidDeconvForward, (conv_handler<Pass::kForward, true>), CONV_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JidDeconvBackwardData, (conv_handler<Pass::kBackwardData, true>), CONV_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JidDeconvBackwardWeights, (conv_handler<Pass::kBackwardWeights, true>),
+                              CONV_BINDING);
 
 // Creates the CPU engine; returns "" or why it could not be created (checked once, at load time).
 extern "C" const char* JidOnednnInit() {
@@ -238,14 +258,15 @@ extern "C" const char* JidOnednnVersion() {
   return text.c_str();
 }
 
-// Whether this CPU runs bf16 convolutions (forward, backward-data, backward-weights, f32 results):
+// Whether this CPU runs bf16 convolutions and deconvolutions (every pass, f32 results):
 // "" where it does, else oneDNN's reason (e.g. no AVX-512 BF16 / AMX). Checked once, on first use.
 extern "C" const char* JidOnednnBf16Error() {
   static std::string error = [] {
     const auto bf16 = memory::data_type::bf16, f32 = memory::data_type::f32;
     try {
       for (Pass pass : {Pass::kForward, Pass::kBackwardData, Pass::kBackwardWeights}) {
-        make_plan(Problem{pass, bf16, f32, {1, 4, 8, 8}, {4, 4, 3, 3}, {1, 4, 4, 4}, {2, 2}, {1, 1}, {0, 0}});
+        make_plan(Problem{pass, false, bf16, f32, {1, 4, 8, 8}, {4, 4, 3, 3}, {1, 4, 4, 4}, {2, 2}, {1, 1}, {0, 0}});
+        make_plan(Problem{pass, true, bf16, f32, {1, 4, 4, 4}, {4, 4, 3, 3}, {1, 4, 8, 8}, {2, 2}, {0, 0}, {1, 1}});
       }
       return std::string();
     } catch (const dnnl::error& e) {
