@@ -226,25 +226,75 @@ def filter_step(params: dict, config: ml_collections.ConfigDict, prev_latent: ja
     return jnp.concatenate([z1, z2], -1), stats
 
 
+def _dense(layer: Mapping[str, jax.Array], x: jax.Array, dtype) -> jax.Array:
+    """A Dense layer's ``{"kernel", "bias"}`` on x (..., in) -> (..., out) float32, as networks.py's."""
+    return jnp.dot(x.astype(dtype), layer["kernel"].astype(dtype), preferred_element_type=jnp.float32) + layer["bias"]
+
+
+def _head_after_first(head: Mapping[str, dict], hidden: jax.Array, dtype) -> tuple[jax.Array, jax.Array]:
+    """A :class:`GaussianHead` given its first Dense's output (..., hidden) -> (mean, std) (..., size)."""
+    x = jax.nn.leaky_relu(hidden).astype(dtype)
+    x = jax.nn.leaky_relu(_dense(head["Dense_1"], x, dtype)).astype(dtype)
+    mean, raw_std = jnp.split(_dense(head["Dense_2"], x, dtype).astype(jnp.float32), 2, axis=-1)
+    return mean, jax.nn.softplus(raw_std) + 1e-5
+
+
 def posterior(params: dict, config: ml_collections.ConfigDict, features: jax.Array, actions: jax.Array,
               is_first: jax.Array, key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Filters a window: features (B, T, F), actions (B, T, A), is_first (B, T) bool.
 
     Step 0 of every window is treated as a first step. Returns latents (B, T, z) and the z1
-    statistics of :func:`filter_step`, each (B, T, z1).
+    statistics of :func:`filter_step`, each (B, T, z1): a scan of :func:`filter_step` (same keys,
+    same function), with fewer sequential ops: q(z1_1 | f) and the first layers' feature and action
+    terms are computed for all steps at once before the scan, and per step the first layers that
+    read z2_{t-1} (of q(z1), p(z1), p(z2)) are one matmul, those that read z1_t (p(z2_1), p(z2)) another.
     """
     batch, steps = features.shape[:2]
+    dtype = compute_dtype(config.compute_dtype)
+    z1_dim, z2_dim, feature_dim = config.z1_dim, config.z2_dim, features.shape[-1]
     is_first = jnp.asarray(is_first, bool).at[:, 0].set(True)
     keys = jax.random.split(key, steps)
+    heads = {name: params[name]["params"] for name in ("z1_post", "z1_prior", "z2_first", "z2_prior")}
+    post, prior, z2_prior = (heads[name]["Dense_0"] for name in ("z1_post", "z1_prior", "z2_prior"))
+    hidden = post["kernel"].shape[-1]
+    # Rows of each first-layer kernel per input: q(z1): (f, z2, a); p(z1): (z2, a); p(z2): (z1, z2, a).
+    feature_rows, action_rows = slice(0, feature_dim), slice(feature_dim + z2_dim, None)
+    from_z2 = jnp.concatenate([post["kernel"][feature_dim:feature_dim + z2_dim], prior["kernel"][:z2_dim],
+                               z2_prior["kernel"][z1_dim:z1_dim + z2_dim]], axis=1)  # (z2, 3H)
+    from_z1 = jnp.concatenate([heads["z2_first"]["Dense_0"]["kernel"], z2_prior["kernel"][:z1_dim]], axis=1)  # (z1, 2H)
+    z1_bias = jnp.concatenate([heads["z2_first"]["Dense_0"]["bias"], jnp.zeros((hidden,))])  # (2H,)
+    dense = lambda kernel, bias, x: _dense(dict(kernel=kernel, bias=bias), x, dtype)
+    first_mean, first_std = modules(config).z1_post_first.apply(params["z1_post_first"], features)  # (B, T, z1)
+    post_in = dense(post["kernel"][feature_rows], post["bias"], features) + dense(
+        post["kernel"][action_rows], 0.0, actions)  # (B, T, H)
+    prior_in = dense(prior["kernel"][z2_dim:], prior["bias"], actions)  # (B, T, H)
+    z2_in = dense(z2_prior["kernel"][z1_dim + z2_dim:], z2_prior["bias"], actions)  # (B, T, H)
 
     def step(prev_latent, inputs):
-        feature, action, first, step_key = inputs
-        latent, stats = filter_step(params, config, prev_latent, action, feature, first, step_key)
-        return latent, (latent, stats)
+        first_mean, first_std, post_in, prior_in, z2_in, first, step_key = inputs
+        first = first[:, None]  # (B, 1)
+        key_z1, key_z2 = jax.random.split(step_key)
+        h_post, h_prior, h_z2 = jnp.split(dense(from_z2, 0.0, prev_latent[:, z1_dim:]), 3, axis=-1)  # (B, H) each
+        post_mean_next, post_std_next = _head_after_first(heads["z1_post"], post_in + h_post, dtype)
+        prior_mean_next, prior_std_next = _head_after_first(heads["z1_prior"], prior_in + h_prior, dtype)
+        post_mean = jnp.where(first, first_mean, post_mean_next)  # (B, z1)
+        post_std = jnp.where(first, first_std, post_std_next)
+        prior_mean = jnp.where(first, 0.0, prior_mean_next)
+        prior_std = jnp.where(first, 1.0, prior_std_next)
+        z1 = post_mean + post_std * jax.random.normal(key_z1, post_mean.shape)
+        g_first, g_next = jnp.split(dense(from_z1, z1_bias, z1), 2, axis=-1)  # (B, H) each
+        z2_mean_first, z2_std_first = _head_after_first(heads["z2_first"], g_first, dtype)
+        z2_mean_next, z2_std_next = _head_after_first(heads["z2_prior"], g_next + z2_in + h_z2, dtype)
+        z2_mean = jnp.where(first, z2_mean_first, z2_mean_next)  # (B, z2)
+        z2_std = jnp.where(first, z2_std_first, z2_std_next)
+        z2 = z2_mean + z2_std * jax.random.normal(key_z2, z2_mean.shape)
+        latent = jnp.concatenate([z1, z2], -1)
+        return latent, (latent, dict(post_mean=post_mean, post_std=post_std, prior_mean=prior_mean,
+                                     prior_std=prior_std))
 
     init = jnp.zeros((batch, latent_dim(config)), jnp.float32)
-    time_major = (features.swapaxes(0, 1), actions.swapaxes(0, 1), is_first.swapaxes(0, 1), keys)
-    _, (latents, stats) = jax.lax.scan(step, init, time_major)
+    time_major = jax.tree.map(lambda x: x.swapaxes(0, 1), (first_mean, first_std, post_in, prior_in, z2_in, is_first))
+    _, (latents, stats) = jax.lax.scan(step, init, time_major + (keys,))
     return latents.swapaxes(0, 1), jax.tree.map(lambda x: x.swapaxes(0, 1), stats)
 
 

@@ -87,6 +87,37 @@ def test_posterior_shapes_and_first_step_priors(setup):
     assert not np.allclose(stats["prior_std"][:, 1], 1.0)
 
 
+def test_posterior_equals_a_scan_of_filter_step_with_its_gradients():
+    """The batched posterior is the same function as filtering step by step (same keys), values and
+    parameter gradients to fp32 tolerance, with episode starts inside the windows."""
+    config = tiny_config()
+    params = latent.init_params(jax.random.PRNGKey(0), config, SPEC, A)
+    params = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(jax.random.PRNGKey(5), x.shape), params)  # biases ≠ 0
+    features = jax.random.normal(jax.random.PRNGKey(1), (B, T, TINY["feature_dim"]))
+    actions = jax.random.uniform(jax.random.PRNGKey(2), (B, T, A), minval=-1.0)
+    is_first = np.zeros((B, T), bool)
+    is_first[0, 2] = is_first[1, 1] = is_first[1, 4] = True
+    key = jax.random.PRNGKey(3)
+
+    def stepwise(params):
+        first = jnp.asarray(is_first).at[:, 0].set(True)
+        latent_t, outputs = jnp.zeros((B, TINY["z1_dim"] + TINY["z2_dim"])), []
+        for t, step_key in enumerate(jax.random.split(key, T)):
+            latent_t, stats = latent.filter_step(params, config, latent_t, actions[:, t], features[:, t], first[:, t],
+                                                 step_key)
+            outputs.append((latent_t, stats))
+        return jax.tree.map(lambda *xs: jnp.stack(xs, axis=1), *outputs)
+
+    batched = lambda params: latent.posterior(params, config, features, actions, is_first, key)  # noqa: E731
+    for got, want in zip(jax.tree.leaves(jax.jit(batched)(params)), jax.tree.leaves(stepwise(params))):
+        assert got.shape == want.shape
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    loss = lambda fn: lambda params: jnp.sum(jnp.sin(fn(params)[0])) + jnp.sum(fn(params)[1]["post_std"])  # noqa: E731
+    grads, expected = jax.grad(loss(batched))(params), jax.grad(loss(stepwise))(params)
+    for got, want in zip(jax.tree.leaves(grads), jax.tree.leaves(expected)):
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
 def test_episode_start_inside_window_cuts_the_past(setup):
     """With is_first[t], latents from t on do not depend on anything before t."""
     _, params, jitted = setup
