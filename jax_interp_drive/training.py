@@ -145,7 +145,10 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"{config.agent}.{str(error).removeprefix('config.')}") from None
     for field in POSITIVE_INTS:
         group, name = field.split(".")
-        value = config[group][name]
+        value = config[group].get(name)
+        if value is None:
+            raise ValueError(f"{field} is missing: the config predates the field (a run saved by an "
+                             f"older version cannot be resumed or loaded)")
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{field} must be a positive int, got {value!r}")
     actors.validate_config(merge_config(actors.default_config(), config.train.get("actors"),

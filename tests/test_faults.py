@@ -214,3 +214,11 @@ def test_load_policy_logs_nothing_and_names_what_an_observation_lacks(finished_r
             "the observation has no 'speed': the policy reads camera, lidar, speed (the observation "
             "has camera, lidar, birdeye); policy.make_env() makes an environment that provides them")):
         policy.predict(observation)
+
+
+def test_a_config_missing_a_newer_field_is_refused_by_name():
+    from experiments import urban_cpu
+    config = urban_cpu.get_config()
+    del config.train["updates_per_step"]          # as saved before the field existed
+    with pytest.raises(ValueError, match=r"^train\.updates_per_step is missing"):
+        training.validate_config(config)
