@@ -3,7 +3,7 @@
 Parts, at the batch shape of ``experiments/urban_cpu.py`` (its whole ``latent_sac`` group, the
 speedometer and SAC's transitions per window included), for each conv backend × compute dtype:
 
-- ``step``: the whole ``agent.train_step`` (model Adam step + posterior of the other windows + SAC);
+- ``step``: the whole ``latent_sac.train_step`` (model Adam step + posterior of the other windows + SAC);
 - ``model``: the model's Adam step on the ELBO of the first ``model_batch`` windows, and inside it,
   forward + backward w.r.t. the parameters: ``model.encode`` (every input image of M × L frames),
   ``model.posterior`` (the ``lax.scan`` filter over L steps, given the features), ``model.decode``
@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from experiments import urban_cpu
-from jax_interp_drive import agent, networks, train_state
+from jax_interp_drive import latent_sac, networks, sac, train_state
 from jax_interp_drive import latent as latent_model
 from jax_interp_drive.envs.sensors import SENSOR_NAMES
 from train_step import random_batch   # benchmarks/ is on sys.path when run as a script
@@ -42,7 +42,7 @@ def preset_state(conv_backend: str, compute_dtype: str):
     size = group.image_size
     spec = {name: (size, size, 3) for name in SENSOR_NAMES}
     spec.update({name: (1,) for name in group.measurements})
-    state = agent.init(jax.random.PRNGKey(0), group, spec, 2)
+    state = latent_sac.init(jax.random.PRNGKey(0), group, spec, 2)
     batch = random_batch(state.config, spec, 2)
     return state, jax.device_put(train_state.validate_batch(state, batch))
 
@@ -58,7 +58,7 @@ def parts(state, batch) -> dict:
     latents, _ = latent_model.posterior(params, config, features, model_batch["action"],
                                         model_batch["is_first"], jax.random.PRNGKey(0))  # (M, L, z)
     full_latents = jnp.concatenate([latents] * (config.batch_size // m + 1))[: config.batch_size]
-    transition = agent.sac_transition(full_latents, batch, config.gamma, config.sac_transitions, config.n_step)
+    transition = sac.window_transitions(full_latents, batch, config.gamma, config.sac_transitions, config.n_step)
 
     def grad_of(loss):
         return jax.jit(lambda p, key: jax.grad(loss)(p, key))
@@ -78,13 +78,13 @@ def parts(state, batch) -> dict:
         return latent_model.posterior(p, config, feats, rest["action"], rest["is_first"], key)[0]
 
     return {
-        "step": (jax.jit(lambda s, key: agent._train_step(s, batch, key)), state),
-        "model": (jax.jit(lambda s, key: agent._model_update(s, batch, key)[0]), state),
+        "step": (jax.jit(lambda s, key: latent_sac._train_step(s, batch, key)), state),
+        "model": (jax.jit(lambda s, key: latent_sac._model_update(s, batch, key)[0]), state),
         "model.encode": (grad_of(encode_loss), params),
         "model.posterior": (grad_of(posterior_loss), params),
         "model.decode": (grad_of(decode_loss), params),
         "rest": (jax.jit(rest_forward), params),
-        "sac": (jax.jit(lambda s, key: agent.sac_update(s, transition, key)[0]), state),
+        "sac": (jax.jit(lambda s, key: sac.update(s, transition, key)[0]), state),
     }
 
 

@@ -1,4 +1,4 @@
-"""Seconds per agent.train_step for each conv backend × compute dtype, utilisation, bf16 speed-up.
+"""Seconds per latent_sac.train_step for each conv backend × compute dtype, utilisation, bf16 speed-up.
 
 Configs: "paper" (batch 256/32 windows of 11 steps, 2 encoders, 3 decoders, 64×64) and "cpu" (the
 ``latent_sac`` group of ``experiments/urban_cpu.py``: 32×32, batch 32/8, 8 steps). Each config runs
@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_interp_drive import agent, networks, train_state
+from jax_interp_drive import latent_sac, networks, train_state
 from jax_interp_drive.envs.sensors import SENSOR_NAMES
 from jax_interp_drive.networks import CONV_BACKENDS
 from jax_interp_drive.ops import onednn
@@ -78,16 +78,16 @@ def matmul_gflops(dtype=jnp.float32, size: int = 4096, repeats: int = 5) -> floa
 
 
 def bench_step(overrides: dict, backend: str, dtype: str, steps: int) -> dict:
-    """Compile and time agent.train_step for one config, conv backend and compute dtype."""
-    config = agent.default_config()
+    """Compile and time latent_sac.train_step for one config, conv backend and compute dtype."""
+    config = latent_sac.default_config()
     config.update(overrides, compute_dtype=dtype, conv_backend=backend)
     size = config.image_size
     spec = {image: (size, size, 3) for image in SENSOR_NAMES}
-    state = agent.init(jax.random.PRNGKey(0), config, spec, 2)
+    state = latent_sac.init(jax.random.PRNGKey(0), config, spec, 2)
     batch = jax.device_put(train_state.validate_batch(state, random_batch(state.config, spec, 2)))
     key = jax.random.PRNGKey(1)
     start = time.perf_counter()
-    compiled = agent._train_step_jit.lower(state, batch, key).compile()
+    compiled = latent_sac._train_step_jit.lower(state, batch, key).compile()
     compile_seconds = time.perf_counter() - start
     flops = flops_of(compiled)
     state, metrics = compiled(state, batch, key)  # warm-up

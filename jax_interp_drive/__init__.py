@@ -16,8 +16,8 @@ Importing the package registers the gymnasium id ``jax_interp_drive/Urban-v0``.
 """
 
 from jax_interp_drive import envs  # noqa: F401  (registers jax_interp_drive/Urban-v0)
-from jax_interp_drive.agent import (AgentState, FilterState, act, decode, default_config,
-                                    init, initial_filter_state, predict, train_step)
+from jax_interp_drive.latent_sac import (AgentState, FilterState, act, decode, default_config,
+                                              init, initial_filter_state, predict, train_step)
 from jax_interp_drive.latent import elbo
 from jax_interp_drive.policy import Policy, PolicyState, load_policy
 

@@ -16,10 +16,10 @@ from typing import Any, Protocol, runtime_checkable
 import jax
 import ml_collections
 
-from jax_interp_drive import agent, sac_state
-from jax_interp_drive.baselines import ddpg, dqn, sac_rnn, td3
+from jax_interp_drive import latent_sac, sac_state
+from jax_interp_drive.baselines import ddpg, dqn, sac_lstm, td3
 
-# name -> what the function does (its signature is the latent agent's, agent.py):
+# name -> what the function does (its signature is the latent agent's, latent_sac.py):
 OPTIONAL = {
     "decode": "decode(state, latent) -> {name: image in [0, 1]}: the latent model's reconstructions",
     "predict": "predict(state, latent, actions, key) -> latents: the open-loop prior rollout",
@@ -59,9 +59,9 @@ class Agent(Protocol):
 
 
 ALGORITHMS: dict[str, ModuleType] = {
-    "latent_sac": agent,      # the paper's method
-    "sac_state": sac_state,   # the privileged-state oracle (not in the paper)
-    "dqn": dqn, "ddpg": ddpg, "td3": td3, "sac": sac_rnn,   # the recurrent baselines
+    "latent_sac": latent_sac,   # the paper's method
+    "sac_state": sac_state,     # the privileged-state oracle (not in the paper)
+    "dqn": dqn, "ddpg": ddpg, "td3": td3, "sac": sac_lstm,   # the recurrent baselines
 }
 
 

@@ -1,6 +1,9 @@
-"""Soft actor-critic on latents: critic, actor and temperature losses, Polyak update.
+"""Soft actor-critic on latents: critic, actor and temperature losses, Polyak update, and the
+SAC agent pieces shared by latent SAC (``latent_sac.py``) and the state oracle (``sac_state.py``):
+their networks, fresh state, window transitions and update.
 
 Pure functions of parameters and arrays; the agent composes them inside its one jitted step.
+The Linen modules of a config are built once (:func:`networks`, cached by the frozen config).
 Each loss averages over transitions with a per-transition ``weight`` (0 where a window has no
 valid last transition), so the losses are well defined for any mix of weights. Metric names follow
 the scheme every agent uses: ``critic/…``, ``actor/…``, ``alpha/…`` (and ``model/…``, ``batch/…``,
@@ -9,13 +12,16 @@ the scheme every agent uses: ``critic/…``, ``actor/…``, ``alpha/…`` (and `
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 
-from jax_interp_drive.networks import Actor, TwinCritic, tanh_gaussian
+from jax_interp_drive.networks import Actor, TwinCritic, compute_dtype, tanh_gaussian
+from jax_interp_drive.train_state import AgentState, TrainState
 
 
 class Networks(NamedTuple):
@@ -92,3 +98,132 @@ SAC_LOSSES = ("critic/loss", "actor/loss", "alpha/loss")
 def finite_flag(metrics: Mapping[str, jax.Array], names: tuple[str, ...]) -> jax.Array:
     """1.0 when every named loss is finite, else 0.0 (the ``loss/finite`` metric of every agent)."""
     return jnp.all(jnp.isfinite(jnp.stack([metrics[name] for name in names]))).astype(jnp.float32)
+
+
+def step_metrics(metrics: Mapping[str, jax.Array], losses: tuple[str, ...]) -> dict[str, jax.Array]:
+    """A train step's metrics as every agent returns them: float32 scalars plus ``loss/finite``
+    over the named ``losses``."""
+    metrics = {**metrics, "loss/finite": finite_flag(metrics, losses)}
+    return {name: jnp.asarray(value).astype(jnp.float32) for name, value in metrics.items()}
+
+
+@functools.cache
+def networks(config: ml_collections.FrozenConfigDict, action_dim: int) -> Networks:
+    """The actor and twin critic of a SAC config (``hidden_dim``, ``log_std_min`` /
+    ``log_std_max``, ``compute_dtype``), built once per (config, action_dim)."""
+    dtype = compute_dtype(config.compute_dtype)
+    return Networks(
+        actor=Actor(action_dim, config.hidden_dim, config.log_std_min, config.log_std_max, dtype),
+        critic=TwinCritic(config.hidden_dim, 2, dtype))
+
+
+def target_entropy(config: ml_collections.FrozenConfigDict, action_dim: int) -> float:
+    """The config's ``target_entropy``, or −action_dim where it is None."""
+    return -float(action_dim) if config.target_entropy is None else float(config.target_entropy)
+
+
+def check_window(config: ml_collections.ConfigDict) -> None:
+    """The SAC transitions of a window fit in it: ``sac_transitions + n_step <= seq_len``."""
+    if config.sac_transitions < 1 or config.n_step < 1 or (
+            config.sac_transitions + config.n_step > config.seq_len):
+        raise ValueError(f"sac_transitions + n_step <= seq_len is required (each >= 1); got "
+                         f"{config.sac_transitions} + {config.n_step} and seq_len {config.seq_len}")
+
+
+def new_state(key: jax.Array, config: ml_collections.ConfigDict,
+              observations: Mapping[str, tuple[tuple[int, ...], Any]], action_dim: int,
+              input_dim: int, model: TrainState | None) -> AgentState:
+    """Fresh actor, twin critic (and its target copy) and α train states for SAC on
+    ``input_dim``-vectors, beside ``model`` (None for an agent without a latent model)."""
+    key_actor, key_critic = jax.random.split(key)
+    modules = networks(ml_collections.FrozenConfigDict(config), action_dim)
+    inputs = jnp.zeros((1, input_dim))
+    actor = TrainState.create(modules.actor.init(key_actor, inputs), config.actor_lr)
+    critic = TrainState.create(modules.critic.init(key_critic, inputs, jnp.zeros((1, action_dim))),
+                               config.critic_lr)
+    alpha = TrainState.create(jnp.asarray(config.init_log_alpha, jnp.float32), config.alpha_lr)
+    return AgentState.create(config, observations, action_dim, critic=critic, actor=actor, alpha=alpha,
+                             model=model)
+
+
+def window_transitions(latents: jax.Array, batch: Mapping[str, jax.Array], gamma: float,
+                       num_transitions: int = 1, n_step: int = 1) -> Transition:
+    """SAC transitions from inputs (B, L, z) of windows of L steps (posterior latents, or state
+    vectors), stop-gradient.
+
+    Transition j (the last ``num_transitions`` starts that leave room for ``n_step`` steps,
+    j = L − n_step − num_transitions + 1 … L − n_step) is ``(z[j−1], action[j], R_j, z[j+m−1])``
+    with the m-step return ``R_j = Σ_{i<m} γ^i reward[j+i]`` and discount
+    ``γ^m·(1 − is_terminal[j+m−1])``, where m ≤ n_step stops early at an episode end (a terminal
+    step, or the next step being ``is_first``: a time-limit truncation, bootstrapped). Weight 0
+    where ``is_first[j]`` (no transition into step j). With 1 and 1 this is the paper's
+    ``(z[T−1], action[T], reward[T], z[T])``. Fields are flattened to (B·num_transitions, ...).
+    """
+    latents = jax.lax.stop_gradient(latents)
+    steps = latents.shape[1]
+    starts = jnp.arange(steps - n_step - num_transitions + 1, steps - n_step + 1)  # (K,)
+    reward = batch["reward"]  # (B, L)
+    is_first = batch["is_first"].astype(jnp.float32)
+    is_terminal = batch["is_terminal"].astype(jnp.float32)
+    alive = jnp.ones((latents.shape[0], num_transitions), jnp.float32)  # (B, K) step j+i included
+    ret = jnp.zeros_like(alive)
+    last = jnp.broadcast_to(starts, alive.shape)  # (B, K) index of the bootstrap latent
+    horizon = jnp.zeros_like(alive)  # (B, K) steps included, m
+    for i in range(n_step):
+        index = starts + i
+        if i > 0:
+            alive = alive * (1.0 - is_first[:, index]) * (1.0 - is_terminal[:, index - 1])
+        ret = ret + alive * gamma**i * reward[:, index]
+        last = jnp.where(alive > 0, index, last)
+        horizon = horizon + alive
+    take = lambda x, index: jnp.take_along_axis(x, index.reshape(index.shape + (1,) * (x.ndim - 2)), axis=1)
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])  # (B, K, ...) -> (B·K, ...)
+    return Transition(
+        latent=flat(latents[:, starts - 1]), action=flat(batch["action"][:, starts]),
+        reward=flat(ret), next_latent=flat(take(latents, last)),
+        discount=flat(gamma**horizon * (1.0 - take(is_terminal, last))),
+        weight=flat(1.0 - is_first[:, starts]))
+
+
+def update(state: AgentState, transition: Transition, key: jax.Array) -> tuple[AgentState, dict]:
+    """Critic, actor and α Adam steps on ``transition`` and the Polyak update of the target
+    critic; ``state.step`` + 1. Shared by latent SAC and the state-based oracle."""
+    config = state.config
+    modules = networks(config, state.action_dim)
+    key_critic, key_actor = jax.random.split(key)
+    log_alpha = state.alpha.params
+    (_, critic_metrics), critic_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+        state.critic.params, state.target["critic"], state.actor.params, log_alpha, modules,
+        transition, key_critic)
+    critic = state.critic.apply_gradients(critic_grads)
+
+    (_, (actor_metrics, log_prob)), actor_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+        state.actor.params, critic.params, log_alpha, modules, transition.latent, transition.weight,
+        key_actor)
+    actor = state.actor.apply_gradients(actor_grads)
+
+    (_, alpha_metrics), alpha_grad = jax.value_and_grad(alpha_loss, has_aux=True)(
+        log_alpha, log_prob, target_entropy(config, state.action_dim), transition.weight)
+    metrics = {**critic_metrics, **actor_metrics, **alpha_metrics}
+    metrics["batch/reward"] = weighted_mean(transition.reward, transition.weight)
+    metrics["batch/valid_fraction"] = jnp.mean(transition.weight)
+    new_state = state.replace(
+        critic=critic, actor=actor, alpha=state.alpha.apply_gradients(alpha_grad),
+        target={"critic": polyak_update(state.target["critic"], critic.params, config.tau)},
+        step=state.step + 1)
+    return new_state, metrics
+
+
+def policy_action(state: AgentState, inputs: jax.Array, key: jax.Array, deterministic: bool) -> jax.Array:
+    """π's action at inputs (..., z): tanh of the mean if ``deterministic``, else a sample (..., A)."""
+    modules = networks(state.config, state.action_dim)
+    if deterministic:
+        mean, _ = modules.actor.apply(state.actor.params, inputs)
+        return jnp.tanh(mean)
+    return sample_action(modules, state.actor.params, inputs, key)[0]
+
+
+def min_q(state: AgentState, inputs: jax.Array, action: jax.Array) -> jax.Array:
+    """min_i Q_i(inputs, action) of the state's twin critic: (...)."""
+    return jnp.min(networks(state.config, state.action_dim).critic.apply(state.critic.params, inputs, action),
+                   axis=0)

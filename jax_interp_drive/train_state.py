@@ -15,7 +15,8 @@ name), the step count and the static settings.
 A batch follows the step convention (CONTRIBUTING.md): ``(batch_size, seq_len, ...)`` arrays of
 the observations the agent reads, ``action`` float32 (…, A), ``reward`` float32 and the bool flags
 ``is_first`` / ``is_terminal`` (``is_truncated`` bootstraps and is not read). Every agent checks it
-on the host, before its jitted update, with :func:`validate_batch`.
+on the host, before its jitted update, with :func:`validate_batch`; its ``act`` checks one
+step's inputs with :func:`validate_act_inputs` before its jitted core.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import jax.numpy as jnp
 import ml_collections
 import optax
 
-FLAG_KEYS = ("is_first", "is_terminal")
+UPDATE_FLAGS = ("is_first", "is_terminal")   # the bool flags of a batch an update reads
 
 
 @functools.cache
@@ -90,6 +91,14 @@ class AgentState(flax.struct.PyTreeNode):
         return {name: (shape, jnp.dtype(dtype)) for name, shape, dtype in self.observation_spec}
 
 
+def observation_shapes(observation_spec: Any) -> dict[str, tuple[int, ...]]:
+    """name -> shape of an observation spec: a mapping of shapes or a gymnasium Dict space."""
+    spaces = getattr(observation_spec, "spaces", observation_spec)
+    if not isinstance(spaces, Mapping):
+        raise ValueError(f"observation_spec must map names to shapes; got {type(observation_spec).__name__}")
+    return {name: tuple(getattr(value, "shape", value)) for name, value in spaces.items()}
+
+
 def validate_batch(state: AgentState, batch: Mapping[str, Any]) -> dict[str, Any]:
     """Checks keys, shapes and dtypes of a train step's batch on the host (no device transfer)
     against the state's observations and its config's ``(batch_size, seq_len)``; returns the
@@ -97,7 +106,7 @@ def validate_batch(state: AgentState, batch: Mapping[str, Any]) -> dict[str, Any
     lead = (state.config.batch_size, state.config.seq_len)
     spec = {name: (lead + shape, dtype) for name, (shape, dtype) in state.observations.items()}
     spec.update(action=(lead + (state.action_dim,), jnp.float32), reward=(lead, jnp.float32))
-    spec.update({name: (lead, jnp.bool_) for name in FLAG_KEYS})
+    spec.update({name: (lead, jnp.bool_) for name in UPDATE_FLAGS})
     missing = [name for name in spec if name not in batch]
     if missing:
         raise ValueError(f"batch is missing {missing} (needs {list(spec)})")
@@ -107,3 +116,22 @@ def validate_batch(state: AgentState, batch: Mapping[str, Any]) -> dict[str, Any
             raise ValueError(f"batch['{name}'] must be {jnp.dtype(dtype)} of shape {shape}; got "
                              f"dtype {value.dtype}, shape {tuple(value.shape)}")
     return {name: batch[name] for name in spec}
+
+
+def validate_act_inputs(state: AgentState, observation: Mapping[str, Any], prev_action: Any,
+                        lead: tuple[int, ...], names: tuple[str, ...]) -> tuple[dict[str, Any], jax.Array]:
+    """Checks one acting step's inputs on the host: ``observation[name]`` of each of ``names``
+    has the state's dtype and shape ``lead + (per-step shape)``, ``prev_action`` is
+    ``lead + (A,)``. Returns (the named observations, prev_action as float32); ValueError names
+    the first problem."""
+    for name in names:
+        if name not in observation:
+            raise ValueError(f"observation is missing '{name}'")
+        shape, dtype = state.observations[name]
+        value = observation[name]
+        if tuple(value.shape) != lead + shape or value.dtype != dtype:
+            raise ValueError(f"observation['{name}'] must be {jnp.dtype(dtype)} {lead + shape}, got "
+                             f"{value.dtype} {tuple(value.shape)}")
+    if tuple(jnp.shape(prev_action)) != lead + (state.action_dim,):
+        raise ValueError(f"prev_action must have shape {lead + (state.action_dim,)}, got {jnp.shape(prev_action)}")
+    return {name: observation[name] for name in names}, jnp.asarray(prev_action, jnp.float32)

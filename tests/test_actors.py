@@ -10,7 +10,7 @@ import numpy as np
 import psutil
 import pytest
 
-from jax_interp_drive import actors, agent, training
+from jax_interp_drive import actors, latent_sac, training
 from tiny import tiny_config
 
 def actor_config(log_dir, backend, total_steps=40, **actor_fields):
@@ -70,7 +70,7 @@ def test_config_errors_name_the_field():
 def test_policy_snapshot_is_a_host_copy_without_optimizer_state():
     config = tiny_config("unused").latent_sac
     config.measurements = ()                                          # images only
-    state = agent.init(jax.random.key(0), config, {"camera": (16, 16, 3), "lidar": (16, 16, 3),
+    state = latent_sac.init(jax.random.key(0), config, {"camera": (16, 16, 3), "lidar": (16, 16, 3),
                                                    "birdeye": (16, 16, 3)}, 2)
     snapshot = actors.policy_snapshot(state)
     leaves = jax.tree_util.tree_leaves_with_path(snapshot)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from jax_interp_drive import algorithms
-from jax_interp_drive.baselines import ddpg, dqn, recurrent, sac_rnn, td3
+from jax_interp_drive.baselines import ddpg, dqn, recurrent, sac_lstm, td3
 from jax_interp_drive.envs import DiscreteActions
 import toy_task
 from synthetic import random_batch as synthetic_batch
@@ -41,14 +41,14 @@ def discrete_sampler(rng, shape):
 
 
 def jitted_update(module):
-    return dqn._update if module is dqn else ddpg._train_step_jit if module is td3 else module._train_step_jit
+    return ddpg._train_step_jit if module is td3 else module._train_step_jit
 
 
 def host(tree):
     return jax.tree.map(np.array, tree)
 
 
-CASES = {"dqn": (dqn, DQN_TINY), "ddpg": (ddpg, TINY), "td3": (td3, TINY), "sac": (sac_rnn, TINY)}
+CASES = {"dqn": (dqn, DQN_TINY), "ddpg": (ddpg, TINY), "td3": (td3, TINY), "sac": (sac_lstm, TINY)}
 
 
 def groups(state):
@@ -119,10 +119,10 @@ def test_configs_hold_the_papers_settings():
     assert (d.td_loss, d.exploration_noise, d.noise_damping, d.num_critics, d.policy_delay) == ("huber", 0.2, 0.15, 1, 1)
     assert (t.num_critics, t.policy_delay, t.target_noise, t.target_noise_clip, t.exploration_noise,
             t.noise_damping) == (2, 2, 0.2, 0.5, 0.1, 1.0)
-    for module in (dqn, ddpg, td3, sac_rnn):
+    for module in (dqn, ddpg, td3, sac_lstm):
         c = module.default_config()
         assert (c.batch_size, c.seq_len, c.gamma, c.tau, c.lstm_size, c.output_dim) == (256, 11, 0.99, 0.005, 40, 100)
-    assert algorithms.get("sac") is sac_rnn
+    assert algorithms.get("sac") is sac_lstm
     with pytest.raises(ValueError, match="unknown agent 'ppo'"):
         algorithms.get("ppo")
 
@@ -156,13 +156,13 @@ def test_bad_inputs_are_named():
     with pytest.raises(ValueError, match="input 'lidar' is not in the observation spec"):
         td3.init(jax.random.key(0), {**TINY, "inputs": ("camera", "lidar")}, SPEC, 2)
     with pytest.raises(ValueError, match="observation 'camera' has shape"):
-        sac_rnn.init(jax.random.key(0), TINY, {"camera": (32, 32, 3)}, 2)
+        sac_lstm.init(jax.random.key(0), TINY, {"camera": (32, 32, 3)}, 2)
     with pytest.raises(ValueError, match="unknown config key 'config.lstm'"):
         ddpg.init(jax.random.key(0), {"lstm": 3}, SPEC, 2)
     with pytest.raises(ValueError, match=r"input 'speed' is not in the observation spec .*env.measurements"):
         dqn.init(jax.random.key(0), {**DQN_TINY, "measurements": ("speed",)}, SPEC, 2)
     with pytest.raises(ValueError, match="measurement 'speed' must be a vector"):
-        sac_rnn.init(jax.random.key(0), {**TINY, "measurements": ("speed",)}, {**SPEC, "speed": (1, 1)}, 2)
+        sac_lstm.init(jax.random.key(0), {**TINY, "measurements": ("speed",)}, {**SPEC, "speed": (1, 1)}, 2)
     with pytest.raises(ValueError, match="config.measurements must be observation names not in config.inputs"):
         ddpg.init(jax.random.key(0), {**TINY, "measurements": ("camera",)}, SPEC, 2)
     with pytest.raises(ValueError, match="td_loss"):

@@ -157,5 +157,5 @@ def test_oracle_beats_random_on_a_state_task():
     random = episode_return(PointMass(7), lambda o: rng.uniform(-1, 1, 2))
     assert trained > random + 5.0, (trained, random)
     q = sac_state.q_value(state, sac_state.initial_filter_state(state).replace(
-        latent=jnp.zeros(2)), jnp.zeros(2))
+        state_vector=jnp.zeros(2)), jnp.zeros(2))
     assert q.shape == () and np.isfinite(float(q))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from jax_interp_drive import agent
+from jax_interp_drive import latent_sac
 
 
 class PointMassEnv:
@@ -81,7 +81,7 @@ def evaluate(env: PointMassEnv, policy, episodes: int) -> float:
 
 def policy(algo, state, key):
     """A stateful closure acting with ``algo``'s filter (stochastic, as in the paper), where
-    ``algo`` is a module with the agent API (``agent`` or a baseline)."""
+    ``algo`` is a module with the agent API (``latent_sac`` or a baseline)."""
     filter_state, keys = [algo.initial_filter_state(state)], iter(jax.random.split(key, 100_000))
 
     def act(observation, prev_action, is_first):
@@ -96,14 +96,14 @@ def train(config: dict, env_steps: int, random_steps: int, seed: int = 0):
     env, rng = PointMassEnv(config["image_size"], seed=seed), np.random.default_rng(seed)
     key = jax.random.PRNGKey(seed)
     key, init_key = jax.random.split(key)
-    state = agent.init(init_key, config, {"camera": (config["image_size"],) * 2 + (3,)}, 2)
+    state = latent_sac.init(init_key, config, {"camera": (config["image_size"],) * 2 + (3,)}, 2)
     store = StepStore()
     observation, prev_action, is_first = env.reset(), np.zeros(2, np.float32), True
-    filter_state = agent.initial_filter_state(state)
+    filter_state = latent_sac.initial_filter_state(state)
     for step in range(env_steps):
         store.add(observation, prev_action, 0.0 if is_first else store_reward, is_first)
         key, act_key, train_key = jax.random.split(key, 3)
-        action, filter_state = agent.act(state, filter_state, observation, prev_action, is_first, act_key)
+        action, filter_state = latent_sac.act(state, filter_state, observation, prev_action, is_first, act_key)
         if step < random_steps:
             action = rng.uniform(-1.0, 1.0, 2).astype(np.float32)
         observation, store_reward, truncated = env.step(np.asarray(action))
@@ -112,5 +112,5 @@ def train(config: dict, env_steps: int, random_steps: int, seed: int = 0):
             store.add(observation, prev_action, store_reward, False)
             observation, prev_action, is_first = env.reset(), np.zeros(2, np.float32), True
         if step >= random_steps:
-            state, _ = agent.train_step(state, store.sample(rng, config["batch_size"], config["seq_len"]), train_key)
+            state, _ = latent_sac.train_step(state, store.sample(rng, config["batch_size"], config["seq_len"]), train_key)
     return state

@@ -16,8 +16,8 @@ uncorrelated Gaussian noise of TD3 (σ 0.1).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
-from functools import partial
 from typing import Any
 
 import flax.linen as nn
@@ -29,7 +29,7 @@ from jax_interp_drive import train_state
 from jax_interp_drive.baselines import recurrent
 from jax_interp_drive.baselines.recurrent import CAPABILITIES, FilterState, initial_filter_state
 from jax_interp_drive.networks import TwinCritic
-from jax_interp_drive.sac import finite_flag, polyak_update, weighted_mean
+from jax_interp_drive.sac import polyak_update, step_metrics, weighted_mean
 from jax_interp_drive.train_state import AgentState, TrainState
 
 __all__ = ["default_config", "init", "train_step", "initial_filter_state", "act", "CAPABILITIES",
@@ -67,7 +67,9 @@ class DeterministicActor(nn.Module):
         return jnp.tanh(nn.Dense(self.action_dim)(x))
 
 
-def _networks(config: ml_collections.FrozenConfigDict, action_dim: int) -> tuple[TwinCritic, DeterministicActor]:
+@functools.cache
+def networks(config: ml_collections.FrozenConfigDict, action_dim: int) -> tuple[TwinCritic, DeterministicActor]:
+    """The critic ensemble and the actor of a config, built once per (config, action_dim)."""
     return TwinCritic(config.hidden_dim, config.num_critics), DeterministicActor(action_dim, config.hidden_dim)
 
 
@@ -99,7 +101,7 @@ def init_with_defaults(key: jax.Array, defaults: ml_collections.ConfigDict, conf
     config = recurrent.make_config(defaults, config)
     _check_config(config)
     observations = recurrent.input_spec(config, observation_spec)
-    critic, actor = _networks(config, action_dim)
+    critic, actor = networks(config, action_dim)
     encoder_key, critic_key, actor_key = jax.random.split(key, 3)
     features = jnp.zeros((1, config.output_dim))
     critic_params = {"encoder": recurrent.init_encoder(encoder_key, config, observations, action_dim),
@@ -119,7 +121,7 @@ def train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array
 def _train_step(state: AgentState, batch: Mapping[str, jax.Array], key: jax.Array
                 ) -> tuple[AgentState, dict[str, jax.Array]]:
     config, targets = state.config, state.target
-    critic, actor = _networks(config, state.action_dim)
+    critic, actor = networks(config, state.action_dim)
     transition = recurrent.last_transition(batch, config.gamma)
 
     next_features = recurrent.features_at(targets["critic"]["encoder"], config, batch, 0)  # (B, H)
@@ -152,25 +154,24 @@ def _train_step(state: AgentState, batch: Mapping[str, jax.Array], key: jax.Arra
                "critic/q": weighted_mean(jnp.mean(q, axis=0), transition.weight),
                "critic/target_q": weighted_mean(target, transition.weight),
                "actor/updated": is_policy_step.astype(jnp.float32)}
-    metrics["loss/finite"] = finite_flag(metrics, ("critic/loss", "actor/loss"))
     new_state = state.replace(critic=trained, actor=new_actor, target=new_targets, step=state.step + 1)
-    return new_state, metrics
+    return new_state, step_metrics(metrics, ("critic/loss", "actor/loss"))
 
 
 _train_step_jit = jax.jit(_train_step, donate_argnums=0)
 
 
-@partial(jax.jit, static_argnames="deterministic")
-def act(state: AgentState, filter_state: FilterState, observation: Mapping[str, jax.Array], prev_action: jax.Array,
-        is_first: jax.Array, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
-    """π(h_t) plus the exploration noise (none when ``deterministic``) -> action (..., A) in [−1, 1]."""
+def _act_head(state, filter_state, features, carry, is_first, key, deterministic):
+    """π(h_t) plus the exploration noise (none when ``deterministic``) -> action (..., A) in [−1, 1]
+    (inputs checked on the host, then one jitted core: ``recurrent.make_act``)."""
     config = state.config
-    features, carry = recurrent.filter_step(state.critic.params["encoder"], config, filter_state.carry,
-                                            observation, prev_action, is_first)
-    _, actor = _networks(config, state.action_dim)
+    _, actor = networks(config, state.action_dim)
     action = actor.apply(state.actor.params, features)  # (..., A)
     noise = jnp.where(jnp.asarray(is_first)[..., None], 0.0, filter_state.noise)  # (..., A)
     if not deterministic:
         noise = (1.0 - config.noise_damping) * noise + config.exploration_noise * jax.random.normal(key, noise.shape)
         action = jnp.clip(action + noise, -1.0, 1.0)
     return action, FilterState(carry, noise)
+
+
+act = recurrent.make_act(_act_head)

@@ -3,7 +3,9 @@
 The Q-network is the shared recurrent encoder (``recurrent.py``) and a Dense layer to one value
 per action. ``act`` returns the continuous, normalised equivalent of the chosen index (acc/3,
 steer/0.3 — the action the environment and the replay receive); ``train_step`` maps the stored
-action back to its index by exact table lookup and rejects an action that is not in the table.
+action back to its index by nearest table row on the device (so it runs under the data-parallel
+learner), rejects a host batch with an action that is not in the table, and counts such actions
+of a device batch in the metric ``batch/off_table_actions``.
 TD target y = reward_scale · r + discount · max_a Q̄(h̄_T, a) from the target network (Polyak τ
 every step), Huber loss (δ = 1) on Q(h_{T−1}, index(a_T)); ε-greedy exploration (ε = 0.1). The
 reward scale (1 by default) sets the Q-values' scale against Huber's δ: the greedy policy only
@@ -13,7 +15,6 @@ compares them, so a scaled reward changes the learning, not what is optimal.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from functools import partial
 from typing import Any
 
 import flax.linen as nn
@@ -24,10 +25,10 @@ import numpy as np
 
 from jax_interp_drive import train_state
 from jax_interp_drive.baselines import recurrent
-from jax_interp_drive.baselines.recurrent import FilterState, initial_filter_state
+from jax_interp_drive.baselines.recurrent import initial_filter_state
 from jax_interp_drive.envs import DiscreteActions
 from jax_interp_drive.envs import default_config as env_default_config
-from jax_interp_drive.sac import finite_flag, polyak_update, weighted_mean
+from jax_interp_drive.sac import polyak_update, step_metrics, weighted_mean
 from jax_interp_drive.train_state import AgentState, TrainState
 
 __all__ = ["default_config", "init", "train_step", "initial_filter_state", "act", "ACTIONS",
@@ -102,25 +103,31 @@ def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, 
     return AgentState.create(config, observations, action_dim, critic=TrainState.create(params, config.lr))
 
 
-_last_action = jax.jit(lambda action: action[:, -1])   # (B, T, A) -> (B, A) on the device
+def table_index(action: jax.Array, tolerance: float) -> tuple[jax.Array, jax.Array]:
+    """On the device: action (..., 2) -> (index (...) int32 of the nearest table row, the number
+    of actions farther than ``tolerance`` from every row, () float32)."""
+    distance = jnp.max(jnp.abs(action[..., None, :] - jnp.asarray(ACTIONS)), axis=-1)  # (..., 9)
+    off_table = jnp.sum(jnp.min(distance, axis=-1) > tolerance).astype(jnp.float32)
+    return jnp.argmin(distance, axis=-1).astype(jnp.int32), off_table
 
 
 def train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array
                ) -> tuple[AgentState, dict[str, jax.Array]]:
-    """Validates the batch and maps ``batch["action"][:, -1]`` to table indices on the host
-    (ValueError on an action not in the table), then runs the jitted TD update."""
+    """Validates the batch on the host (a host batch's ``action[:, -1]`` must be rows of the
+    table: ValueError naming one that is not), then runs the jitted TD update (``state``
+    donated), which indexes the actions on the device."""
     batch = train_state.validate_batch(state, batch)
-    last_action = jax.device_get(_last_action(batch["action"]))   # (B, A), one explicit copy
-    action_index = action_to_index(last_action, state.config.action_tolerance)  # (B,)
-    return _update(state, batch, jax.device_put(action_index), key)
+    if isinstance(batch["action"], np.ndarray):
+        action_to_index(batch["action"][:, -1], state.config.action_tolerance)
+    return _train_step_jit(state, batch, key)
 
 
-@partial(jax.jit, donate_argnums=0)
-def _update(state: AgentState, batch: Mapping[str, jax.Array], action_index: jax.Array,
-            key: jax.Array) -> tuple[AgentState, dict[str, jax.Array]]:
+def _train_step(state: AgentState, batch: Mapping[str, jax.Array], key: jax.Array
+                ) -> tuple[AgentState, dict[str, jax.Array]]:
     del key  # the update is deterministic
     config, targets = state.config, state.target["critic"]
     last = recurrent.last_transition(batch, config.gamma)
+    action_index, off_table = table_index(last.action, config.action_tolerance)  # (B,), ()
     next_features = recurrent.features_at(targets["encoder"], config, batch, 0)  # (B, H)
     next_q = jnp.max(Q_HEAD.apply(targets["q"], next_features), axis=-1)  # (B,)
     target = config.reward_scale * last.reward + last.discount * next_q  # (B,)
@@ -136,21 +143,23 @@ def _update(state: AgentState, batch: Mapping[str, jax.Array], action_index: jax
     new_state = state.replace(critic=critic, target={"critic": polyak_update(targets, critic.params, config.tau)},
                               step=state.step + 1)
     metrics = {"critic/loss": loss, "critic/q": weighted_mean(q, last.weight),
-               "critic/target_q": weighted_mean(target, last.weight)}
-    return new_state, {**metrics, "loss/finite": finite_flag(metrics, ("critic/loss",))}
+               "critic/target_q": weighted_mean(target, last.weight), "batch/off_table_actions": off_table}
+    return new_state, step_metrics(metrics, ("critic/loss",))
 
 
-@partial(jax.jit, static_argnames="deterministic")
-def act(state: AgentState, filter_state: FilterState, observation: Mapping[str, jax.Array], prev_action: jax.Array,
-        is_first: jax.Array, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
-    """ε-greedy (greedy when ``deterministic``) index -> its continuous action (..., 2) in [−1, 1]."""
+_train_step_jit = jax.jit(_train_step, donate_argnums=0)
+
+
+def _act_head(state, filter_state, features, carry, is_first, key, deterministic):
+    """ε-greedy (greedy when ``deterministic``) index -> its continuous action (..., 2) in [−1, 1]
+    (inputs checked on the host, then one jitted core: ``recurrent.make_act``)."""
     config = state.config
-    params = state.critic.params
-    features, carry = recurrent.filter_step(params["encoder"], config, filter_state.carry, observation,
-                                            prev_action, is_first)
-    index = jnp.argmax(Q_HEAD.apply(params["q"], features), axis=-1)  # (...)
+    index = jnp.argmax(Q_HEAD.apply(state.critic.params["q"], features), axis=-1)  # (...)
     if not deterministic:
         explore_key, index_key = jax.random.split(key)
         random_index = jax.random.randint(index_key, index.shape, 0, NUM_ACTIONS)
         index = jnp.where(jax.random.uniform(explore_key, index.shape) < config.epsilon, random_index, index)
     return index_to_action(index), filter_state.replace(carry=carry)
+
+
+act = recurrent.make_act(_act_head)

@@ -18,7 +18,8 @@ steps 0..T−1 (for h[T−1]), the target encoder over 0..T (for h̄[T]).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import functools
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 import flax.linen as nn
@@ -32,7 +33,7 @@ from jax_interp_drive.config import merge_config
 from jax_interp_drive.networks import (ENCODER_CHANNELS, Encoder64, MeasurementEncoder, check_channels,
                                        check_conv_backend, compute_dtype)
 from jax_interp_drive.sac import weighted_mean
-from jax_interp_drive.train_state import AgentState
+from jax_interp_drive.train_state import AgentState, validate_act_inputs
 
 CAPABILITIES: frozenset[str] = frozenset()  # acting and training only: no decoder, no model
 TD_LOSSES = ("huber", "squared")
@@ -149,7 +150,9 @@ class RecurrentEncoder(nn.Module):
         return carry, nn.relu(nn.Dense(self.output_dim, name="output")(hidden))
 
 
+@functools.cache
 def make_encoder(config: ml_collections.FrozenConfigDict) -> RecurrentEncoder:
+    """The recurrent encoder of a config, built once per (frozen) config."""
     return RecurrentEncoder(tuple(config.inputs), config.image_size, config.feature_dim, config.lstm_size,
                             config.output_dim, compute_dtype(config.compute_dtype), config.conv_backend,
                             tuple(config.encoder_channels), measurements=tuple(config.measurements),
@@ -181,6 +184,35 @@ def initial_filter_state(state: AgentState, batch_shape: tuple[int, ...] = ()) -
     ``is_first``)."""
     batch_shape = tuple(batch_shape)
     return FilterState(zero_carry(state.config, batch_shape), jnp.zeros(batch_shape + (state.action_dim,), jnp.float32))
+
+
+def check_act_inputs(state: AgentState, filter_state: FilterState, observation: Mapping[str, Any],
+                     prev_action: Any) -> tuple[dict[str, Any], jax.Array]:
+    """The host-side check of a baseline's ``act`` inputs (``train_state.validate_act_inputs``
+    over every observation the encoder reads, the leading shape of the LSTM carry)."""
+    lead = tuple(filter_state.carry[0].shape[:-1])
+    return validate_act_inputs(state, observation, prev_action, lead, tuple(state.observations))
+
+
+def make_act(head: Callable[..., tuple[jax.Array, FilterState]]) -> Callable[..., tuple[jax.Array, FilterState]]:
+    """A baseline's ``act(state, filter_state, observation, prev_action, is_first, key,
+    deterministic=False)``: the inputs checked on the host (:func:`check_act_inputs`), then one
+    jitted core: the encoder's :func:`filter_step` and ``head(state, filter_state, features,
+    carry, is_first, key, deterministic) -> (action (..., A), filter state)``."""
+
+    @functools.partial(jax.jit, static_argnames="deterministic")
+    def core(state, filter_state, observation, prev_action, is_first, key, deterministic):
+        features, carry = filter_step(state.critic.params["encoder"], state.config, filter_state.carry,
+                                      observation, prev_action, is_first)
+        return head(state, filter_state, features, carry, is_first, key, deterministic)
+
+    def act(state: AgentState, filter_state: FilterState, observation: Mapping[str, Any], prev_action: Any,
+            is_first: Any, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
+        observation, prev_action = check_act_inputs(state, filter_state, observation, prev_action)
+        return core(state, filter_state, observation, prev_action, is_first, key, deterministic=bool(deterministic))
+
+    act.__doc__ = head.__doc__
+    return act
 
 
 class Transition(NamedTuple):

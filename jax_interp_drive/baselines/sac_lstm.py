@@ -1,4 +1,4 @@
-"""Recurrent SAC: the SAC losses of ``sac.py`` on the features of the shared recurrent encoder.
+"""SAC-LSTM (registered as ``sac``): the SAC losses of ``sac.py`` on the shared recurrent encoder.
 
 The encoder is trained by the critic's squared TD loss; the tanh-Gaussian actor (``networks.Actor``)
 and the temperature read its features with the gradient stopped. The target of the last
@@ -9,8 +9,8 @@ next action a' ~ π(·|h̄_T); α is learned from log α = 0 towards entropy −
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
-from functools import partial
 from typing import Any
 
 import jax
@@ -19,7 +19,7 @@ import ml_collections
 
 from jax_interp_drive import sac, train_state
 from jax_interp_drive.baselines import recurrent
-from jax_interp_drive.baselines.recurrent import CAPABILITIES, FilterState, initial_filter_state
+from jax_interp_drive.baselines.recurrent import CAPABILITIES, initial_filter_state
 from jax_interp_drive.networks import Actor, TwinCritic, tanh_gaussian
 from jax_interp_drive.train_state import AgentState, TrainState
 
@@ -33,7 +33,9 @@ def default_config() -> ml_collections.ConfigDict:
     return config
 
 
-def _networks(config: ml_collections.FrozenConfigDict, action_dim: int) -> sac.Networks:
+@functools.cache
+def networks(config: ml_collections.FrozenConfigDict, action_dim: int) -> sac.Networks:
+    """The actor and twin critic heads of a config, built once per (config, action_dim)."""
     return sac.Networks(actor=Actor(action_dim, config.hidden_dim), critic=TwinCritic(config.hidden_dim))
 
 
@@ -48,14 +50,14 @@ def init(key: jax.Array, config: Any, observation_spec: Mapping[str, tuple[int, 
     :func:`default_config`), the target critic equal to the critic."""
     config = recurrent.make_config(default_config(), config)
     observations = recurrent.input_spec(config, observation_spec)
-    networks = _networks(config, action_dim)
+    heads = networks(config, action_dim)
     encoder_key, critic_key, actor_key = jax.random.split(key, 3)
     features = jnp.zeros((1, config.output_dim))
     critic_params = {"encoder": recurrent.init_encoder(encoder_key, config, observations, action_dim),
-                     "critic": networks.critic.init(critic_key, features, jnp.zeros((1, action_dim)))}
+                     "critic": heads.critic.init(critic_key, features, jnp.zeros((1, action_dim)))}
     return AgentState.create(
         config, observations, action_dim, critic=TrainState.create(critic_params, config.critic_lr),
-        actor=TrainState.create(networks.actor.init(actor_key, features), config.actor_lr),
+        actor=TrainState.create(heads.actor.init(actor_key, features), config.actor_lr),
         alpha=TrainState.create(jnp.asarray(config.init_log_alpha, jnp.float32), config.alpha_lr))
 
 
@@ -69,7 +71,7 @@ def train_step(state: AgentState, batch: Mapping[str, Any], key: jax.Array
 def _train_step(state: AgentState, batch: Mapping[str, jax.Array], key: jax.Array
                 ) -> tuple[AgentState, dict[str, jax.Array]]:
     config, targets, log_alpha = state.config, state.target["critic"], state.alpha.params
-    networks = _networks(config, state.action_dim)
+    heads = networks(config, state.action_dim)
     last = recurrent.last_transition(batch, config.gamma)
     critic_key, actor_key = jax.random.split(key)
     next_features = jax.lax.stop_gradient(
@@ -79,7 +81,7 @@ def _train_step(state: AgentState, batch: Mapping[str, jax.Array], key: jax.Arra
         features = recurrent.features_at(trained["encoder"], config, batch, 1)  # (B, H)
         transition = sac.Transition(features, last.action, last.reward, next_features, last.discount, last.weight)
         loss, metrics = sac.critic_loss(trained["critic"], targets["critic"], state.actor.params,
-                                        log_alpha, networks, transition, critic_key)
+                                        log_alpha, heads, transition, critic_key)
         return loss, (metrics, features)
 
     (_, (critic_metrics, features)), grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic.params)
@@ -87,7 +89,7 @@ def _train_step(state: AgentState, batch: Mapping[str, jax.Array], key: jax.Arra
     features = jax.lax.stop_gradient(features)
 
     (_, (actor_metrics, log_prob)), actor_grads = jax.value_and_grad(sac.actor_loss, has_aux=True)(
-        state.actor.params, critic.params["critic"], log_alpha, networks, features, last.weight, actor_key)
+        state.actor.params, critic.params["critic"], log_alpha, heads, features, last.weight, actor_key)
     (_, alpha_metrics), alpha_grad = jax.value_and_grad(sac.alpha_loss, has_aux=True)(
         log_alpha, log_prob, -float(state.action_dim), last.weight)
 
@@ -95,20 +97,18 @@ def _train_step(state: AgentState, batch: Mapping[str, jax.Array], key: jax.Arra
                               alpha=state.alpha.apply_gradients(alpha_grad),
                               target={"critic": sac.polyak_update(targets, critic.params, config.tau)},
                               step=state.step + 1)
-    metrics = {**critic_metrics, **actor_metrics, **alpha_metrics}
-    return new_state, {**metrics, "loss/finite": sac.finite_flag(metrics, sac.SAC_LOSSES)}
+    return new_state, sac.step_metrics({**critic_metrics, **actor_metrics, **alpha_metrics}, sac.SAC_LOSSES)
 
 
 _train_step_jit = jax.jit(_train_step, donate_argnums=0)
 
 
-@partial(jax.jit, static_argnames="deterministic")
-def act(state: AgentState, filter_state: FilterState, observation: Mapping[str, jax.Array], prev_action: jax.Array,
-        is_first: jax.Array, key: jax.Array, deterministic: bool = False) -> tuple[jax.Array, FilterState]:
-    """a ~ π(·|h_t) (tanh of the mean when ``deterministic``) -> action (..., A) in (−1, 1)."""
-    config = state.config
-    features, carry = recurrent.filter_step(state.critic.params["encoder"], config, filter_state.carry,
-                                            observation, prev_action, is_first)
-    mean, log_std = _networks(config, state.action_dim).actor.apply(state.actor.params, features)
+def _act_head(state, filter_state, features, carry, is_first, key, deterministic):
+    """a ~ π(·|h_t) (tanh of the mean when ``deterministic``) -> action (..., A) in (−1, 1)
+    (inputs checked on the host, then one jitted core: ``recurrent.make_act``)."""
+    mean, log_std = networks(state.config, state.action_dim).actor.apply(state.actor.params, features)
     action = jnp.tanh(mean) if deterministic else tanh_gaussian(mean, log_std).sample(seed=key)
     return action, filter_state.replace(carry=carry)
+
+
+act = recurrent.make_act(_act_head)

@@ -5,9 +5,13 @@
 windows; the posterior of all windows (stop-gradient) for SAC on each window's last transition
 ``(z[T-1], action[T], reward[T], z[T])`` with discount ``γ·(1 − is_terminal[T])`` (bootstrapping
 through time-limit truncation) and weight 0 where ``is_first[T]``; critic, actor and α steps;
-Polyak update of the target critic. Each network (model, critic, actor, α) is a
-``train_state.TrainState`` whose update is one ``apply_gradients`` call. The public functions
-validate their inputs on the host and call jitted cores that compile once per shape.
+Polyak update of the target critic (the SAC pieces are ``sac.py``'s, shared with the state
+oracle). Each network (model, critic, actor, α) is a ``train_state.TrainState`` whose update is
+one ``apply_gradients`` call; the SAC modules are built once per config (``sac.networks``) and
+the optimizers once per learning rate (``train_state.adam``); the latent model's Linen modules
+(``latent.modules``) are plain dataclasses built while a jitted function traces, never per step.
+The public functions validate their inputs on the host and call jitted cores that compile once
+per shape.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from jax_interp_drive import latent as latent_model
 from jax_interp_drive import sac, train_state
 from jax_interp_drive.config import merge_config
 from jax_interp_drive.train_state import AgentState, TrainState
-from jax_interp_drive.networks import Actor, TwinCritic, compute_dtype, num_stride_layers
+from jax_interp_drive.networks import num_stride_layers
 
 # The optional functions of the agent protocol (jax_interp_drive.algorithms) this agent has.
 CAPABILITIES = frozenset({"decode", "predict", "model_train_step", "q_value"})
@@ -58,24 +62,6 @@ class FilterState(flax.struct.PyTreeNode):
     latent: jax.Array
 
 
-def _sac_networks(config, action_dim: int) -> sac.Networks:
-    dtype = compute_dtype(config.compute_dtype)
-    return sac.Networks(
-        actor=Actor(action_dim, config.hidden_dim, config.log_std_min, config.log_std_max, dtype),
-        critic=TwinCritic(config.hidden_dim, 2, dtype))
-
-
-def _target_entropy(config, action_dim: int) -> float:
-    return -float(action_dim) if config.target_entropy is None else float(config.target_entropy)
-
-
-def _spec_dict(observation_spec) -> dict[str, tuple[int, ...]]:
-    spaces = getattr(observation_spec, "spaces", observation_spec)  # gymnasium Dict space or mapping
-    if not isinstance(spaces, Mapping):
-        raise ValueError(f"observation_spec must map names to (H, W, C); got {type(observation_spec).__name__}")
-    return {name: tuple(getattr(value, "shape", value)) for name, value in spaces.items()}
-
-
 def check_config(config: ml_collections.ConfigDict) -> None:
     """The rules of a merged config alone (no observation spec): ValueError whose message begins
     with the field it names (``training.validate_config`` prefixes the group)."""
@@ -86,15 +72,7 @@ def check_config(config: ml_collections.ConfigDict) -> None:
                          f"{config.batch_size}")
     if config.seq_len < 2:
         raise ValueError(f"seq_len must be >= 2 (a window needs one transition), got {config.seq_len}")
-    check_sac_window(config)
-
-
-def check_sac_window(config: ml_collections.ConfigDict) -> None:
-    """The SAC transitions of a window fit in it: ``sac_transitions + n_step <= seq_len``."""
-    if config.sac_transitions < 1 or config.n_step < 1 or (
-            config.sac_transitions + config.n_step > config.seq_len):
-        raise ValueError(f"sac_transitions + n_step <= seq_len is required (each >= 1); got "
-                         f"{config.sac_transitions} + {config.n_step} and seq_len {config.seq_len}")
+    sac.check_window(config)
 
 
 def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
@@ -104,7 +82,7 @@ def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
     check_config(config)
     if int(action_dim) < 1:
         raise ValueError(f"action_dim must be >= 1, got {action_dim}")
-    spec = _spec_dict(observation_spec)
+    spec = train_state.observation_shapes(observation_spec)
     size = config.image_size
     for name in sorted(set(config.inputs) | set(config.reconstruct)):
         if name not in spec:
@@ -123,61 +101,7 @@ def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,
     model = TrainState.create(latent_model.init_params(key_model, config, spec, action_dim), config.model_lr)
     observations = {name: (shape, jnp.float32 if name in config.measurements else jnp.uint8)
                     for name, shape in spec.items()}   # images uint8, measurement vectors float32
-    return new_sac_state(key_sac, config, observations, action_dim, latent_model.latent_dim(config), model)
-
-
-def new_sac_state(key: jax.Array, config: ml_collections.ConfigDict,
-                  observations: Mapping[str, tuple[tuple[int, ...], Any]], action_dim: int,
-                  input_dim: int, model: TrainState | None) -> AgentState:
-    """Fresh actor, twin critic (and its target copy) and α train states for SAC on
-    ``input_dim``-vectors, beside ``model`` (None for an agent without a latent model)."""
-    key_actor, key_critic = jax.random.split(key)
-    networks = _sac_networks(config, action_dim)
-    inputs = jnp.zeros((1, input_dim))
-    actor = TrainState.create(networks.actor.init(key_actor, inputs), config.actor_lr)
-    critic = TrainState.create(networks.critic.init(key_critic, inputs, jnp.zeros((1, action_dim))),
-                               config.critic_lr)
-    alpha = TrainState.create(jnp.asarray(config.init_log_alpha, jnp.float32), config.alpha_lr)
-    return AgentState.create(config, observations, action_dim, critic=critic, actor=actor, alpha=alpha,
-                             model=model)
-
-
-def sac_transition(latents: jax.Array, batch: Mapping[str, jax.Array], gamma: float,
-                   num_transitions: int = 1, n_step: int = 1) -> sac.Transition:
-    """SAC transitions from posterior latents (B, L, z) of windows of L steps, stop-gradient.
-
-    Transition j (the last ``num_transitions`` starts that leave room for ``n_step`` steps,
-    j = L − n_step − num_transitions + 1 … L − n_step) is ``(z[j−1], action[j], R_j, z[j+m−1])``
-    with the m-step return ``R_j = Σ_{i<m} γ^i reward[j+i]`` and discount
-    ``γ^m·(1 − is_terminal[j+m−1])``, where m ≤ n_step stops early at an episode end (a terminal
-    step, or the next step being ``is_first``: a time-limit truncation, bootstrapped). Weight 0
-    where ``is_first[j]`` (no transition into step j). With 1 and 1 this is the paper's
-    ``(z[T−1], action[T], reward[T], z[T])``. Fields are flattened to (B·num_transitions, ...).
-    """
-    latents = jax.lax.stop_gradient(latents)
-    steps = latents.shape[1]
-    starts = jnp.arange(steps - n_step - num_transitions + 1, steps - n_step + 1)  # (K,)
-    reward = batch["reward"]  # (B, L)
-    is_first = batch["is_first"].astype(jnp.float32)
-    is_terminal = batch["is_terminal"].astype(jnp.float32)
-    alive = jnp.ones((latents.shape[0], num_transitions), jnp.float32)  # (B, K) step j+i included
-    ret = jnp.zeros_like(alive)
-    last = jnp.broadcast_to(starts, alive.shape)  # (B, K) index of the bootstrap latent
-    horizon = jnp.zeros_like(alive)  # (B, K) steps included, m
-    for i in range(n_step):
-        index = starts + i
-        if i > 0:
-            alive = alive * (1.0 - is_first[:, index]) * (1.0 - is_terminal[:, index - 1])
-        ret = ret + alive * gamma**i * reward[:, index]
-        last = jnp.where(alive > 0, index, last)
-        horizon = horizon + alive
-    take = lambda x, index: jnp.take_along_axis(x, index.reshape(index.shape + (1,) * (x.ndim - 2)), axis=1)
-    flat = lambda x: x.reshape((-1,) + x.shape[2:])  # (B, K, ...) -> (B·K, ...)
-    return sac.Transition(
-        latent=flat(latents[:, starts - 1]), action=flat(batch["action"][:, starts]),
-        reward=flat(ret), next_latent=flat(take(latents, last)),
-        discount=flat(gamma**horizon * (1.0 - take(is_terminal, last))),
-        weight=flat(1.0 - is_first[:, starts]))
+    return sac.new_state(key_sac, config, observations, action_dim, latent_model.latent_dim(config), model)
 
 
 def _model_update(state: AgentState, batch: dict[str, jax.Array], key: jax.Array):
@@ -199,38 +123,7 @@ def _model_update(state: AgentState, batch: dict[str, jax.Array], key: jax.Array
 def _model_train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) -> tuple[AgentState, dict]:
     """The latent model's part of the train step alone (model pre-training before SAC starts)."""
     model, metrics, _ = _model_update(state, batch, key)
-    metrics["loss/finite"] = sac.finite_flag(metrics, ("model/loss",))
-    new_state = state.replace(model=model)
-    return new_state, {name: value.astype(jnp.float32) for name, value in metrics.items()}
-
-
-def sac_update(state: AgentState, transition: sac.Transition, key: jax.Array) -> tuple[AgentState, dict]:
-    """Critic, actor and α Adam steps on ``transition`` and the Polyak update of the target
-    critic; ``state.step`` + 1. Shared by latent SAC and the state-based oracle (``sac_state``)."""
-    config = state.config
-    networks = _sac_networks(config, state.action_dim)
-    key_critic, key_actor = jax.random.split(key)
-    log_alpha = state.alpha.params
-    (_, critic_metrics), critic_grads = jax.value_and_grad(sac.critic_loss, has_aux=True)(
-        state.critic.params, state.target["critic"], state.actor.params, log_alpha, networks,
-        transition, key_critic)
-    critic = state.critic.apply_gradients(critic_grads)
-
-    (_, (actor_metrics, log_prob)), actor_grads = jax.value_and_grad(sac.actor_loss, has_aux=True)(
-        state.actor.params, critic.params, log_alpha, networks, transition.latent, transition.weight,
-        key_actor)
-    actor = state.actor.apply_gradients(actor_grads)
-
-    (_, alpha_metrics), alpha_grad = jax.value_and_grad(sac.alpha_loss, has_aux=True)(
-        log_alpha, log_prob, _target_entropy(config, state.action_dim), transition.weight)
-    metrics = {**critic_metrics, **actor_metrics, **alpha_metrics}
-    metrics["batch/reward"] = sac.weighted_mean(transition.reward, transition.weight)
-    metrics["batch/valid_fraction"] = jnp.mean(transition.weight)
-    new_state = state.replace(
-        critic=critic, actor=actor, alpha=state.alpha.apply_gradients(alpha_grad),
-        target={"critic": sac.polyak_update(state.target["critic"], critic.params, config.tau)},
-        step=state.step + 1)
-    return new_state, metrics
+    return state.replace(model=model), sac.step_metrics(metrics, ("model/loss",))
 
 
 def _train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) -> tuple[AgentState, dict]:
@@ -244,11 +137,10 @@ def _train_step(state: AgentState, batch: dict[str, jax.Array], key: jax.Array) 
             state.model.params, config, features, rest["action"], rest["is_first"], key_rest)
         latents = jnp.concatenate([latents, rest_latents], axis=0)  # (B, T+1, z)
 
-    transition = sac_transition(latents, batch, config.gamma, config.sac_transitions, config.n_step)
-    new_state, sac_metrics = sac_update(state, transition, key_sac)
-    metrics = {**metrics, **sac_metrics}
-    metrics["loss/finite"] = sac.finite_flag(metrics, ("model/loss", *sac.SAC_LOSSES))
-    return new_state.replace(model=model), {name: value.astype(jnp.float32) for name, value in metrics.items()}
+    transition = sac.window_transitions(latents, batch, config.gamma, config.sac_transitions, config.n_step)
+    new_state, sac_metrics = sac.update(state, transition, key_sac)
+    metrics = sac.step_metrics({**metrics, **sac_metrics}, ("model/loss", *sac.SAC_LOSSES))
+    return new_state.replace(model=model), metrics
 
 
 _train_step_jit = jax.jit(_train_step, donate_argnums=0)
@@ -282,13 +174,7 @@ def _act(state, filter_state, observation, prev_action, is_first, key, determini
     feature = latent_model.encode(state.model.params, state.config, observation)  # (..., F)
     latent, _ = latent_model.filter_step(state.model.params, state.config, filter_state.latent,
                                          prev_action, feature, is_first, key_filter)
-    networks = _sac_networks(state.config, state.action_dim)
-    if deterministic:
-        mean, _ = networks.actor.apply(state.actor.params, latent)
-        action = jnp.tanh(mean)
-    else:
-        action, _ = sac.sample_action(networks, state.actor.params, latent, key_action)
-    return action, FilterState(latent=latent)
+    return sac.policy_action(state, latent, key_action, deterministic), FilterState(latent=latent)
 
 
 _act_jit = jax.jit(_act, static_argnames="deterministic")
@@ -305,21 +191,10 @@ def act(state: AgentState, filter_state: FilterState, observation: Mapping[str, 
     Returns action (..., A) in (−1, 1) (tanh of the mean if deterministic) and the new filter state.
     """
     lead = filter_state.latent.shape[:-1]
-    names = tuple(state.config.inputs) + tuple(state.config.measurements)
-    for name in names:
-        if name not in observation:
-            raise ValueError(f"observation is missing '{name}'")
-        expected = lead + state.observations[name][0]
-        dtype = state.observations[name][1]
-        if tuple(observation[name].shape) != expected or observation[name].dtype != dtype:
-            raise ValueError(f"observation['{name}'] must be {jnp.dtype(dtype)} {expected}, got "
-                             f"{observation[name].dtype} {tuple(observation[name].shape)}")
-    if tuple(jnp.shape(prev_action)) != lead + (state.action_dim,):
-        raise ValueError(f"prev_action must have shape {lead + (state.action_dim,)}, got {jnp.shape(prev_action)}")
-    inputs = {name: observation[name] for name in names}
+    inputs, prev_action = train_state.validate_act_inputs(
+        state, observation, prev_action, lead, (*state.config.inputs, *state.config.measurements))
     is_first = jnp.broadcast_to(jnp.asarray(is_first, bool), lead)
-    return _act_jit(state, filter_state, inputs, jnp.asarray(prev_action, jnp.float32), is_first, key,
-                    deterministic=bool(deterministic))
+    return _act_jit(state, filter_state, inputs, prev_action, is_first, key, deterministic=bool(deterministic))
 
 
 @jax.jit
@@ -338,5 +213,4 @@ def predict(state: AgentState, latent: jax.Array, actions: jax.Array, key: jax.A
 @jax.jit
 def q_value(state: AgentState, filter_state: FilterState, action: jax.Array) -> jax.Array:
     """min_i Q_i(z, a) at the filter state's latent z (the one the last ``act`` acted on): (…,)."""
-    networks = _sac_networks(state.config, state.action_dim)
-    return jnp.min(networks.critic.apply(state.critic.params, filter_state.latent, action), axis=0)
+    return sac.min_q(state, filter_state.latent, action)
