@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> dict:
         cfg.deterministic = args.deterministic
     key_eval, key_figures = jax.random.split(jax.random.key(config.seed + 17))
     summary, episodes = evaluation.evaluate(
-        policy.algorithm, policy.agent_state, policy.make_env(), key_eval,         episodes=scenarios.SIZES[args.split] if args.episodes is None else args.episodes, split=args.split,
+        policy.algo, policy.agent_state, policy.make_env(), key_eval,         episodes=scenarios.SIZES[args.split] if args.episodes is None else args.episodes, split=args.split,
         deterministic=cfg.deterministic, gamma=config[config.agent].gamma,
         record_episodes=cfg.record_episodes if args.out else 0, keep_last=cfg.failure_frames,
         min_mask_frames=args.frames)
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(json.dumps({k: v for k, v in summary.items() if k != "rows"}, indent=2))
     if args.out:
         out = Path(args.out)
-        evaluation.write_figures(out, policy.algorithm, policy.agent_state, episodes, cfg, key_figures,
+        evaluation.write_figures(out, policy.algo, policy.agent_state, episodes, cfg, key_figures,
                                  step=policy.step, dt=config.env.dt)
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         print(f"step {policy.step}, repeat {cfg.action_repeat}, "

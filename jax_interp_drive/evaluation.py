@@ -96,7 +96,7 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
     """Runs one episode of `algo` (a module with the agent protocol) with online filtering,
     stepped by the episode stepper (``acting.EpisodeStepper``) from a reset with `seed`.
 
-    Every frame is decoded when the algorithm can (its capability "decode"), and the critic's Q
+    Every frame is decoded when the agent can (its capability "decode"), and the critic's Q
     recorded when it has "q_value". With `record` every frame (true and decoded), latent and
     action is kept for figures and videos; otherwise only the last `keep_last` frames are, so a
     collision can still be shown.

@@ -48,20 +48,20 @@ class Policy:
     """An agent state restored from a checkpoint, acting on raw observations.
 
     Attributes: ``config`` (the run's experiment config), ``agent`` (its name), ``step`` (the
-    checkpoint's environment step), ``agent_state``, ``algorithm`` (the agent's module) and
+    checkpoint's environment step), ``agent_state``, ``algo`` (the agent's module) and
     ``inputs`` (the observations it reads).
     """
 
     def __init__(self, config: ml_collections.ConfigDict, step: int, agent_state: Any):
         self.config, self.step, self.agent_state = config, step, agent_state
         self.agent = config.agent
-        self.algorithm = algorithms.get(config.agent)
+        self.algo = algorithms.get(config.agent)
         self.inputs = acting.policy_inputs(config[config.agent])
         self.action_dim = int(agent_state.action_dim)
 
     def initial_state(self, seed: int = 0) -> PolicyState:
         """The state before an episode's first observation; ``seed`` seeds its stochastic actions."""
-        return PolicyState(self.algorithm.initial_filter_state(self.agent_state),
+        return PolicyState(self.algo.initial_filter_state(self.agent_state),
                            np.zeros(self.action_dim, np.float32), jax.random.key(seed))
 
     def predict(self, observation: Mapping[str, np.ndarray], state: PolicyState | None = None,
@@ -78,7 +78,7 @@ class Policy:
             state = self.initial_state()
         prev_action = np.zeros(self.action_dim, np.float32) if is_first else state.prev_action
         key, act_key = acting.split_key(state.key)
-        action, filter_state = acting.policy_action(self.algorithm, self.agent_state, state.filter, observation,
+        action, filter_state = acting.policy_action(self.algo, self.agent_state, state.filter, observation,
                                                     prev_action, is_first, act_key, deterministic=deterministic)
         return action, PolicyState(filter_state, action, key)
 
@@ -86,7 +86,7 @@ class Policy:
         """What the latent model reconstructs from the state's latent: name -> float32 (S, S, 3)
         image in [0, 1] (e.g. the bird-eye mask it "sees")."""
         self._require("decode")
-        images = self.algorithm.decode(self.agent_state, state.filter.latent)
+        images = self.algo.decode(self.agent_state, state.filter.latent)
         return {name: np.asarray(image) for name, image in jax.device_get(images).items()}
 
     def predict_future(self, state: PolicyState, actions: np.ndarray, key: jax.Array | None = None
@@ -95,9 +95,9 @@ class Policy:
         name -> float32 (H, S, S, 3) in [0, 1]. ``key`` defaults to one folded from the state's."""
         self._require("predict")
         key = jax.random.fold_in(state.key, 1) if key is None else key
-        latents = self.algorithm.predict(self.agent_state, state.filter.latent,
+        latents = self.algo.predict(self.agent_state, state.filter.latent,
                                          np.asarray(actions, np.float32), key)
-        images = self.algorithm.decode(self.agent_state, latents)
+        images = self.algo.decode(self.agent_state, latents)
         return {name: np.asarray(image) for name, image in jax.device_get(images).items()}
 
     def make_env(self, action_repeat: int | None = None) -> gym.Env:
@@ -109,7 +109,7 @@ class Policy:
     @property
     def capabilities(self) -> frozenset[str]:
         """The agent's optional functions (``algorithms.OPTIONAL``), e.g. "decode", "predict"."""
-        return self.algorithm.CAPABILITIES
+        return self.algo.CAPABILITIES
 
     def _require(self, capability: str) -> None:
         if capability not in self.capabilities:
@@ -134,7 +134,7 @@ def load_policy(run_dir: str | Path, step: int | None = None) -> Policy:
         training.validate_config(config)
     except ValueError as error:
         raise ValueError(f"{run_dir / CONFIG_FILE}: {error}") from None
-    algorithm = algorithms.get(config.agent)
+    algo = algorithms.get(config.agent)
     agent_config = config[config.agent]
 
     def template(info: Mapping[str, Any]) -> Any:
@@ -142,7 +142,7 @@ def load_policy(run_dir: str | Path, step: int | None = None) -> Policy:
             raise CheckpointError(f"the checkpoint in {run_dir} holds agent {info.get('agent')!r}, "
                                   f"its config.json says '{config.agent}'")
         spec = {name: tuple(shape) for name, (shape, _) in info["observation_spec"].items()}
-        return jax.eval_shape(lambda: algorithm.init(jax.random.key(0), agent_config, spec,
+        return jax.eval_shape(lambda: algo.init(jax.random.key(0), agent_config, spec,
                                                      info["action_dim"]))
 
     with Checkpointer(run_dir / "checkpoints", read_only=True) as checkpointer:

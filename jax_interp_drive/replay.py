@@ -32,8 +32,8 @@ from typing import Any
 import ml_collections
 import numpy as np
 
-FLAG_KEYS = ("is_first", "is_terminal", "is_truncated")
-RESERVED_KEYS = ("action", "reward", *FLAG_KEYS)
+STEP_FLAGS = ("is_first", "is_terminal", "is_truncated")   # the bool flags of every stored step
+RESERVED_KEYS = ("action", "reward", *STEP_FLAGS)
 # Per-step side fields of the replay (bookkeeping, not training inputs): the policy version (train
 # steps done when the acting parameters were copied) and, in an actor run, the actor of the step.
 SIDE_FIELDS = {"policy_version": np.int32, "actor": np.int16}
@@ -106,7 +106,7 @@ class SequenceReplay:
         }
         self._fields["action"] = ((self.action_dim,), np.dtype(np.float32))
         self._fields["reward"] = ((), np.dtype(np.float32))
-        for flag in FLAG_KEYS:
+        for flag in STEP_FLAGS:
             self._fields[flag] = ((), np.dtype(np.bool_))
         self.side_fields = {}
         for name, dtype in (side_fields or {}).items():
@@ -291,7 +291,7 @@ class SequenceReplay:
         if (key == "reward" or key in self.side_fields) and isinstance(value, float | int) \
                 and not isinstance(value, bool):
             return np.asarray(value, dtype)
-        if key in FLAG_KEYS and isinstance(value, bool):
+        if key in STEP_FLAGS and isinstance(value, bool):
             return np.asarray(value)
         if not isinstance(value, np.ndarray | np.generic):
             raise ValueError(f"replay step '{key}' must be a numpy {dtype} array, got {type(value).__name__}")
