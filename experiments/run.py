@@ -2,7 +2,7 @@
 
 `--resume RUN_DIR` continues a stopped run from its newest valid checkpoint, with the run's saved
 config (or `--config` if given); `--config.<field>=value` overrides apply to either, and fields that
-cannot change on resume are refused by name (`training.RESUMABLE`). A run stopped before its first
+cannot change on resume are refused by name (`resume.RESUMABLE`). A run stopped before its first
 checkpoint restarts from step 0; a finished one says so. SIGINT / SIGTERM in the training loop
 checkpoint and exit with 128 + the signal, a second one exits at once, and one during start-up or
 restore exits at once (`training.StopSignals`); every bad input or fault stops with one line naming it.

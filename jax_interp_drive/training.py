@@ -21,8 +21,8 @@ loop iterations, never while a donated train step is in flight): it checkpoints,
 command and raises `Interrupted` (exit code 128 + signal). A second signal exits at once.
 Every train step's metrics and the new state are checked for non-finite values before that state
 acts, is pushed to actors, evaluated or checkpointed; a diverged state is never saved.
-Resuming honours the config fields in `RESUMABLE` (e.g. a larger `train.total_steps` extends a
-run) and refuses any other change by name.
+Resuming honours the config fields in `resume.RESUMABLE` (e.g. a larger `train.total_steps`
+extends a run) and refuses any other change by name.
 """
 
 from __future__ import annotations
@@ -44,23 +44,13 @@ import numpy as np
 
 from jax_interp_drive import acting, actors, algorithms, envs, evaluation, sharding
 from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
-from jax_interp_drive.config import (CONFIG_FILE, flatten_named, load_config, lists_to_tuples, merge_config,
-                                     save_config, write_atomic)
+from jax_interp_drive.config import CONFIG_FILE, load_config, merge_config, save_config, write_atomic
 from jax_interp_drive.logger import MetricsLogger, Progress, make_run_dir
 from jax_interp_drive.replay import SIDE_FIELDS, ActorReplay, SequenceReplay
+from jax_interp_drive.resume import check_changes, has_checkpoint
 
 WAIT_S = 0.2                  # actor mode: longest wait for a message between fault checks
 TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_explicit")
-# Config fields (and groups) a resumed run may change; any other change is refused by name: the
-# environment (restored mid-episode), agent, replay, seed and action repeat shape the saved state.
-RESUMABLE = ("train.total_steps", "train.log_every", "train.checkpoint_every", "train.log_dir",
-             "train.name", "train.transfer_guard", "train.random_steps", "train.learning_starts",
-             "train.train_every", "train.updates_per_step", "train.actors", "train.sharding", "eval",
-             # the convolution backend: same parameters and function on either
-             *(f"{name}.conv_backend" for name, algo in algorithms.ALGORITHMS.items()
-               if "conv_backend" in algo.default_config()))
-NOT_RESUMABLE = ("train.actors.num_actors", "train.sharding.num_processes",
-                 "train.sharding.process_id")          # one replay shard per actor / per host
 POSITIVE_INTS = ("train.total_steps", "train.action_repeat", "train.train_every", "train.updates_per_step",
                  "train.log_every", "train.checkpoint_every", "eval.every", "eval.episodes", "eval.action_repeat")
 
@@ -180,26 +170,6 @@ def curriculum_vehicles(config: ml_collections.ConfigDict, step: int) -> int:
         return start
     steps = config.train.get("curriculum_steps", 0)
     return final if step >= steps else int(round(start + (final - start) * step / steps))
-
-
-def has_checkpoint(run_dir: str | Path) -> bool:
-    """Whether `run_dir/checkpoints` holds a complete checkpoint (without opening it)."""
-    directory = Path(run_dir) / "checkpoints"
-    return directory.is_dir() and any(p.name.isdigit() and p.is_dir() for p in directory.iterdir())
-
-
-def config_changes(saved: ml_collections.ConfigDict, config: ml_collections.ConfigDict
-                   ) -> dict[str, tuple]:
-    """`{dotted field: (saved value, new value)}` for every leaf both have that differs (a field
-    added to the code since the run was saved keeps its default's behaviour)."""
-    old, new = (flatten_named(json.loads(c.to_json_best_effort(sort_keys=True)), ".") for c in (saved, config))
-    return {k: (old[k], new[k]) for k in sorted(old.keys() & new.keys()) if old[k] != new[k]}
-
-
-def _resumable(field: str) -> bool:
-    def under(names):
-        return any(field == name or field.startswith(name + ".") for name in names)
-    return under(RESUMABLE) and not under(NOT_RESUMABLE)
 
 
 @jax.jit
@@ -322,16 +292,7 @@ class Trainer:
 
     def _restore(self) -> None:
         step, agent_state, host = self.checkpointer.restore(self.state)
-        saved = ml_collections.ConfigDict(lists_to_tuples(json.loads(str(host["config"]))))
-        changes = config_changes(saved, self.config)
-        refused = [field for field in changes if not _resumable(field)]
-        if refused:
-            old, new = changes[refused[0]]
-            raise ValueError(
-                f"cannot resume {self.run_dir} with {refused[0]} changed ({old!r} in its checkpoint, "
-                f"{new!r} now)" + (f" nor {', '.join(refused[1:])}" if refused[1:] else "") +
-                f": the checkpoint was written for another config; only {', '.join(RESUMABLE)} "
-                f"may change on resume (not {', '.join(NOT_RESUMABLE)})")
+        changes = check_changes(str(host["config"]), self.config, self.run_dir)
         if self.config.train.total_steps < step:
             raise ValueError(f"train.total_steps={self.config.train.total_steps} is below the "
                              f"checkpoint's step {step} in {self.run_dir}")
