@@ -31,7 +31,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from jax_interp_drive import acting, algorithms, envs
+from jax_interp_drive import acting, algorithms, envs, experiment
 from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
 from jax_interp_drive.config import CONFIG_FILE, load_config
 
@@ -126,12 +126,11 @@ def load_policy(run_dir: str | Path, step: int | None = None) -> Policy:
       CheckpointError: no (valid) checkpoint, another checkpoint format, a checkpoint that does
         not match the run's config, or a non-finite parameter (named by its leaf path).
     """
-    from jax_interp_drive import training     # the one validator of an experiment config
 
     run_dir = Path(run_dir)
     config = load_config(run_dir)
     try:
-        training.validate_config(config)
+        experiment.validate_config(config)
     except ValueError as error:
         raise ValueError(f"{run_dir / CONFIG_FILE}: {error}") from None
     algo = algorithms.get(config.agent)

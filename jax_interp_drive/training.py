@@ -45,14 +45,12 @@ import numpy as np
 from jax_interp_drive import acting, actors, algorithms, envs, evaluation, sharding
 from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
 from jax_interp_drive.config import CONFIG_FILE, load_config, merge_config, save_config, write_atomic
+from jax_interp_drive.experiment import validate_config
 from jax_interp_drive.logger import MetricsLogger, Progress, make_run_dir
 from jax_interp_drive.replay import SIDE_FIELDS, ActorReplay, SequenceReplay
 from jax_interp_drive.resume import check_changes, has_checkpoint
 
 WAIT_S = 0.2                  # actor mode: longest wait for a message between fault checks
-TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_explicit")
-POSITIVE_INTS = ("train.total_steps", "train.action_repeat", "train.train_every", "train.updates_per_step",
-                 "train.log_every", "train.checkpoint_every", "eval.every", "eval.episodes", "eval.action_repeat")
 
 
 class Interrupted(KeyboardInterrupt):
@@ -119,46 +117,6 @@ class StopSignals:
                         line = f"\n{name} {self.stage}: exiting at once with {code}\n"
                         os.write(sys.stderr.fileno(), line.encode())    # takes no lock
                         os._exit(code)
-
-
-def validate_config(config: ml_collections.ConfigDict) -> None:
-    """Cheap checks of a whole experiment config, before anything is built or written; raises
-    ValueError naming the field by its full path (the agent's `check_config` and the
-    environment's own checks included)."""
-    algo = algorithms.get(config.agent)
-    if config.agent not in config:
-        raise ValueError(f"config has no group '{config.agent}' for agent '{config.agent}'")
-    group = merge_config(algo.default_config(), config[config.agent], config.agent)
-    try:
-        algo.check_config(group)        # the agent's own rules, cross-field ones included
-    except ValueError as error:         # named relative to the group: give the full path
-        raise ValueError(f"{config.agent}.{str(error).removeprefix('config.')}") from None
-    for field in POSITIVE_INTS:
-        group, name = field.split(".")
-        value = config[group].get(name)
-        if value is None:
-            raise ValueError(f"{field} is missing: the config predates the field (a run saved by an "
-                             f"older version cannot be resumed or loaded)")
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{field} must be a positive int, got {value!r}")
-    actors.validate_config(merge_config(actors.default_config(), config.train.get("actors"),
-                                        "train.actors"))
-    level = config.train.get("transfer_guard", "disallow")
-    if level not in TRANSFER_GUARD_LEVELS:
-        raise ValueError(f"train.transfer_guard must be one of {TRANSFER_GUARD_LEVELS}, got '{level}'")
-    split = config.eval.get("split")       # None in runs saved before the splits: not resumable
-    if split != "validation":
-        raise ValueError(f"eval.split must be 'validation' while training (test is read only by the "
-                         f"final evaluation, experiments.evaluate --split test), got {split!r}")
-    envs.validate_config(config.env)
-    final, steps = config.train.get("curriculum_vehicles", 0), config.train.get("curriculum_steps", 0)
-    if final:
-        envs.validate_config(merge_config(config.env, {"num_vehicles": final}, "env"))  # fits the town
-        if config.train.get("actors", {}).get("backend", "inline") != "inline":
-            raise ValueError("train.curriculum_vehicles needs train.actors.backend='inline' (actors own "
-                             "their environments)")
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
-        raise ValueError(f"train.curriculum_steps must be an int >= 0, got {steps!r}")
 
 
 def curriculum_vehicles(config: ml_collections.ConfigDict, step: int) -> int:

@@ -26,7 +26,7 @@ from highway_env.road.road import LaneIndex, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 
 from jax_interp_drive.config import merge_config
-from jax_interp_drive.envs import scenarios, sensors
+from jax_interp_drive.envs import route_types, sensors
 from jax_interp_drive.envs import town as town_lib
 from jax_interp_drive.envs import traffic as traffic_lib
 from jax_interp_drive.envs.road_network import FastRoadNetwork
@@ -237,7 +237,7 @@ class UrbanEnv(gym.Env):
         road.vehicles.append(self.ego)
         self.traffic.ego = self.ego
         self.route = Route(self._plan_route(lane_index, s), self.town)
-        self.route_type = scenarios.route_type(self.route.lanes, self.town)   # in every info
+        self.route_type = route_types.route_type(self.route.lanes, self.town)   # in every info
         self.traffic.populate(tries=100)
         self.rig.reset()
         self._segment, self._arc, lateral, heading = self.route.project(self.ego.position, 0, 0, len(self.route.seg_len))
