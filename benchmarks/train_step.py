@@ -1,7 +1,9 @@
 """Seconds per latent_sac.train_step for each conv backend × compute dtype, utilisation, bf16 speed-up.
 
-Configs: "paper" (batch 256/32 windows of 11 steps, 2 encoders, 3 decoders, 64×64) and "cpu" (the
-``latent_sac`` group of ``experiments/urban_cpu.py``: 32×32, batch 32/8, 8 steps). Each config runs
+Configs: "paper" (batch 256/32 windows of 11 steps, 2 encoders, 3 decoders, 64×64), "cpu" (the
+``latent_sac`` group of ``experiments/urban_cpu.py``: 32×32, batch 32/8, 8 steps, its narrow widths
+and 4 of 8 frames reconstructed) and "cpu_paper_widths" (the same with the paper's widths and every
+frame reconstructed, i.e. the preset before its networks were sized for 32×32). Each config runs
 with ``conv_backend`` "xla" and "onednn" (the latter only where the oneDNN extension loads) and
 ``compute_dtype`` float32 and bfloat16, all in one process. FLOPs per step are XLA's cost analysis of
 the XLA-backend fp32 step (XLA does not count the FLOPs inside oneDNN's custom calls, and every run
@@ -34,15 +36,23 @@ from jax_interp_drive.ops import onednn
 DTYPES = ("float32", "bfloat16")
 
 
+PRESET_FIELDS = ("image_size", "batch_size", "model_batch", "seq_len", "sac_transitions", "n_step", "measurements",
+                 "measurement_std", "encoder_channels", "decoder_channels", "decode_frames")
+
+
 def cpu_preset() -> dict:
-    """The CPU preset's latent-SAC batch shape, read from experiments/urban_cpu.py."""
-    try:
-        from experiments import urban_cpu
-    except ImportError:  # run outside the repository root
-        return dict(image_size=32, batch_size=32, model_batch=8, seq_len=8)
-    group = urban_cpu.get_config().latent_sac
-    return dict(image_size=int(group.image_size), batch_size=int(group.batch_size),
-                model_batch=int(group.model_batch), seq_len=int(group.seq_len))
+    """The CPU preset's latent-SAC shape (batches, widths, reconstructed frames), read from
+    experiments/urban_cpu.py."""
+    from experiments import urban_cpu   # benchmarks run from the repository root
+    group = urban_cpu.get_config().latent_sac.copy_and_resolve_references()
+    return {name: group[name] for name in PRESET_FIELDS}
+
+
+def cpu_preset_paper_widths() -> dict:
+    """The CPU preset with the paper's conv widths and every frame reconstructed (the preset
+    before its networks were sized for 32×32 pixels)."""
+    return dict(cpu_preset(), encoder_channels=networks.ENCODER_CHANNELS,
+                decoder_channels=networks.DECODER_CHANNELS, decode_frames=0)
 
 
 def random_batch(config, spec, action_dim: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -83,6 +93,7 @@ def bench_step(overrides: dict, backend: str, dtype: str, steps: int) -> dict:
     config.update(overrides, compute_dtype=dtype, conv_backend=backend)
     size = config.image_size
     spec = {image: (size, size, 3) for image in SENSOR_NAMES}
+    spec.update({name: (1,) for name in config.measurements})   # the speedometer
     state = latent_sac.init(jax.random.PRNGKey(0), config, spec, 2)
     batch = jax.device_put(train_state.validate_batch(state, random_batch(state.config, spec, 2)))
     key = jax.random.PRNGKey(1)
@@ -123,14 +134,15 @@ def bench_config(overrides: dict, backends: list[str], steps: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help="cpu config only, 3 timed steps (~1 min)")
-    parser.add_argument("--configs", default="paper,cpu", help="comma-separated subset of paper,cpu")
+    parser.add_argument("--quick", action="store_true", help="the cpu configs only, 3 timed steps (~1 min)")
+    parser.add_argument("--configs", default="paper,cpu,cpu_paper_widths",
+                        help="comma-separated subset of paper,cpu,cpu_paper_widths")
     parser.add_argument("--backends", default="xla,onednn", help="comma-separated subset of xla,onednn")
     parser.add_argument("--steps", type=int, default=None, help="timed steps per run (default 3 paper, 10 cpu)")
     parser.add_argument("--json", default=None, help="write the results to this path")
     args = parser.parse_args()
-    configs = {"paper": {}, "cpu": cpu_preset()}
-    names = ["cpu"] if args.quick else [name.strip() for name in args.configs.split(",")]
+    configs = {"paper": {}, "cpu": cpu_preset(), "cpu_paper_widths": cpu_preset_paper_widths()}
+    names = ["cpu", "cpu_paper_widths"] if args.quick else [name.strip() for name in args.configs.split(",")]
     backends = [name.strip() for name in args.backends.split(",")]
     unknown = [name for name in names if name not in configs] + [b for b in backends if b not in CONV_BACKENDS]
     if unknown:
@@ -141,7 +153,7 @@ def main() -> None:
     bf16_peak = matmul_gflops(jnp.bfloat16)
     print(f"device: {jax.devices()[0].device_kind}, jax {jax.__version__}; {onednn.status()}")
     print(f"bf16→f32 matmul 4096²: {bf16_peak:.1f} GFLOP/s")
-    header = (f"{'config':<6} {'backend':<7} {'dtype':<9} {'s/step':>8} {'compile s':>9} {'GFLOP':>7} {'GFLOP/s':>8} "
+    header = (f"{'config':<16} {'backend':<7} {'dtype':<9} {'s/step':>8} {'compile s':>9} {'GFLOP':>7} {'GFLOP/s':>8} "
               f"{'fp32 mm GFLOP/s':>15} {'util':>5} {'bf16 x':>6} {'vs xla fp32':>11}")
     results = {}
     for name in names:
@@ -151,7 +163,7 @@ def main() -> None:
         for run in result["runs"].values():
             bf16 = run["compute_dtype"] == "bfloat16"
             shown = run["conv_backend"] if run["runs_on"] == run["conv_backend"] else f"{run['conv_backend']}>{run['runs_on']}"
-            print(f"{name:<6} {shown:<7} {run['compute_dtype']:<9} {run['seconds_per_step']:8.3f} "
+            print(f"{name:<16} {shown:<7} {run['compute_dtype']:<9} {run['seconds_per_step']:8.3f} "
                   f"{run['compile_seconds']:9.1f} {result['flops'] / 1e9:7.1f} {run['gflops_per_second']:8.1f} "
                   f"{result['matmul_gflops_per_second']:15.1f} {run['utilisation']:5.2f} "
                   f"{run['bf16_speedup'] if bf16 else float('nan'):6.2f} {run['onednn_speedup']:11.2f}", flush=True)
