@@ -79,7 +79,7 @@ def test_ray_cluster_places_actors_on_the_resource_node_and_replay_matches_them(
             if node.process is not None:
                 node.stop()
     assert not any(p.is_running() for node in nodes for p in node.processes())
-    shutil.rmtree(root, ignore_errors=True)                         # the nodes' sessions and logs
+    shutil.rmtree(root, ignore_errors=True)                         # the nodes' temp dirs and logs
 
 
 def test_bad_cpu_collectives_is_refused_by_name():
