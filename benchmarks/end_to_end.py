@@ -134,7 +134,7 @@ def main() -> None:
                 trainer.run()
                 row = {"backend": backend, "actors": num_actors, "conv_backend": conv_backend,
                        "compute_dtype": compute_dtype, **window.result(args.chunk),
-                       "restarts": len(trainer.actor_events)}
+                       "restarts": len(trainer.collector.events)}
                 row["env_steps_per_s"] = env_rate(config, 60)
                 row["learner_env_steps_per_s"] = (learner_rate(trainer, 10)
                                                   * config.train.train_every)

@@ -5,7 +5,7 @@ config (or `--config` if given); `--config.<field>=value` overrides apply to eit
 cannot change on resume are refused by name (`resume.RESUMABLE`). A run stopped before its first
 checkpoint restarts from step 0; a finished one says so. SIGINT / SIGTERM in the training loop
 checkpoint and exit with 128 + the signal, a second one exits at once, and one during start-up or
-restore exits at once (`training.StopSignals`); every bad input or fault stops with one line naming it.
+restore exits at once (`signals.StopSignals`); every bad input or fault stops with one line naming it.
 """
 
 from __future__ import annotations
@@ -52,9 +52,9 @@ def main(argv: list[str]) -> None:
         logging.set_verbosity(logging.WARNING)   # Orbax logs every checkpoint step at INFO
     if _CONFIG.value is None:
         raise app.UsageError("--config is required (e.g. --config urban.py)")
-    from jax_interp_drive import training
+    from jax_interp_drive import signals, training
 
-    with training.StopSignals(stage="during start-up or restore, before the first step"):
+    with signals.StopSignals(stage="during start-up or restore, before the first step"):
         _train(training)
 
 

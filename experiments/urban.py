@@ -9,7 +9,7 @@ benchmarks/README.md); see `urban_cpu.py` for a preset that makes progress on 2 
 
 import ml_collections
 
-from jax_interp_drive import actors, algorithms, envs, replay, sharding
+from jax_interp_drive import algorithms, collector, envs, replay, sharding
 
 
 def get_config() -> ml_collections.ConfigDict:
@@ -41,8 +41,8 @@ def get_config() -> ml_collections.ConfigDict:
     # jax.transfer_guard level while acting and training: "disallow" makes any host<->device copy
     # other than the batch, the policy's inputs and its action an error ("log" lists them).
     config.train.transfer_guard = "disallow"
-    # Collection backend (inline | thread | process | ray), actors, policy pushes: actors.py.
-    config.train.actors = actors.default_config()
+    # Collection backend (inline | thread | process | ray), actors, policy pushes: collector.py.
+    config.train.actors = collector.default_config()
     # Data-parallel learner over a device mesh, multi-host via jax.distributed: sharding.py.
     config.train.sharding = sharding.default_config()
     # Denser traffic while training: each training episode starts with env.num_vehicles rising

@@ -1,7 +1,7 @@
 """The one episode stepper: reset, random phase, the policy's action under the transfer guard, the
 replay records of the step convention, and each episode's summary.
 
-The inline training loop (``training.py``), every environment actor (``actors.py``) and the
+The inline collector (``collector.py``), every environment actor (``actors.py``) and the
 evaluation episodes (``evaluation.py``) step their environments with :class:`EpisodeStepper`;
 ``load_policy`` acts with :func:`policy_action`, the same function. The caller owns the PRNG key
 stream (it splits off the key of each step) and decides the random phase; the stepper owns the

@@ -11,13 +11,15 @@ with both masks scaled to [0, 1].
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from collections.abc import Mapping
 
 import jax
 import numpy as np
 
-from jax_interp_drive import acting, mask_metrics, viz
+from jax_interp_drive import acting, envs, mask_metrics, viz
+from jax_interp_drive.config import write_atomic
 from jax_interp_drive.envs import scenarios
 from jax_interp_drive.envs.sensors import SENSOR_NAMES
 from jax_interp_drive.envs.urban import REWARD_TERMS
@@ -249,6 +251,39 @@ def evaluate(algo, state, env, key: jax.Array, *, episodes: int,
                                    keep_last=keep_last))
         index += 1
     return summarize(results, gamma), results
+
+
+class Evaluator:
+    """A run's evaluations: episodes on an environment of its own (``eval.action_repeat``) with
+    keys of their own (evaluating or not never changes the training stream); the figures,
+    ``summary.json`` and ``episodes.json`` under ``eval/<step>/``."""
+
+    def __init__(self, algo, config, run_dir: Path):
+        self.algo, self.config, self.run_dir = algo, config, Path(run_dir)
+        self.env = envs.make_env(config.env, action_repeat=config.eval.action_repeat)
+
+    def __call__(self, state, step: int) -> dict[str, float]:
+        """Evaluates ``state`` at environment step ``step``; returns the summary."""
+        cfg = self.config.eval
+        eval_key, figure_key = jax.random.split(
+            jax.random.fold_in(jax.random.key(self.config.seed + 1), step))
+        summary, episodes = evaluate(
+            self.algo, state, self.env, eval_key, episodes=cfg.episodes, split=cfg.split,
+            deterministic=cfg.deterministic, gamma=self.config[self.config.agent].gamma,
+            record_episodes=cfg.record_episodes, keep_last=cfg.failure_frames)
+        out = self.out_dir(step)
+        write_figures(out, self.algo, state, episodes, cfg, figure_key, step=step, dt=self.config.env.dt)
+        write_atomic(out / "summary.json", json.dumps(summary, indent=2))
+        write_atomic(out / "episodes.json", json.dumps(episode_rows(episodes), indent=2))
+        return summary
+
+    def out_dir(self, step: int) -> Path:
+        return self.run_dir / "eval" / f"{step:08d}"
+
+    def written(self, step: int) -> dict[str, float]:
+        """The summary of the evaluation at ``step`` written before (a resumed run's), else {}."""
+        done = self.out_dir(step) / "summary.json"
+        return json.loads(done.read_text()) if step and done.exists() else {}
 
 
 def open_loop_prediction(algo, state, episode: Episode, start: int, horizon: int,

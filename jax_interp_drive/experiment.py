@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import ml_collections
 
-from jax_interp_drive import actors, algorithms, envs
+from jax_interp_drive import algorithms, collector, envs
 from jax_interp_drive.config import merge_config
 
 TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_explicit")
@@ -33,8 +33,8 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
                              f"older version cannot be resumed or loaded)")
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{field} must be a positive int, got {value!r}")
-    actors.validate_config(merge_config(actors.default_config(), config.train.get("actors"),
-                                        "train.actors"))
+    collector.validate_config(merge_config(collector.default_config(), config.train.get("actors"),
+                                           "train.actors"))
     level = config.train.get("transfer_guard", "disallow")
     if level not in TRANSFER_GUARD_LEVELS:
         raise ValueError(f"train.transfer_guard must be one of {TRANSFER_GUARD_LEVELS}, got '{level}'")

@@ -14,12 +14,14 @@ line are dropped from ``metrics.jsonl``, and TensorBoard is told to purge its ev
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import math
 import os
 import sys
 import time
+from collections import defaultdict
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TextIO
@@ -134,6 +136,21 @@ def _truncate_after(path: Path, step: int) -> None:
     partial = path.with_name(path.name + ".tmp")
     partial.write_text("".join(kept))
     partial.replace(path)
+
+
+class Timings(defaultdict):
+    """Wall seconds per loop phase; ``with timings("train"):`` adds the block's."""
+
+    def __init__(self):
+        super().__init__(float)
+
+    @contextlib.contextmanager
+    def __call__(self, phase: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self[phase] += time.perf_counter() - start
 
 
 class Progress:

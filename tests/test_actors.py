@@ -10,7 +10,7 @@ import numpy as np
 import psutil
 import pytest
 
-from jax_interp_drive import actors, latent_sac, training
+from jax_interp_drive import actors, collector, latent_sac, training
 from tiny import tiny_config
 
 def actor_config(log_dir, backend, total_steps=40, **actor_fields):
@@ -55,16 +55,16 @@ def actor_processes():
 
 
 def test_config_errors_name_the_field():
-    config = actors.default_config()
+    config = collector.default_config()
     config.backend = "mpi"
     with pytest.raises(ValueError, match="train.actors.backend"):
-        actors.validate_config(config)
-    config = actors.default_config()
+        collector.validate_config(config)
+    config = collector.default_config()
     config.num_actors = 0
     with pytest.raises(ValueError, match="num_actors"):
-        actors.validate_config(config)
+        collector.validate_config(config)
     with pytest.raises(ValueError, match="inline"):
-        actors.make_pool(None, actors.default_config(), None, 0, 0)
+        collector.make_pool(None, collector.default_config(), None, 0, 0)
 
 
 def test_policy_snapshot_is_a_host_copy_without_optimizer_state():
@@ -85,7 +85,7 @@ def test_thread_backend_collects_exactly_and_trains(tmp_path):
     trainer.run()
     check_run(trainer, 40)
     assert trainer.timings["train"] > 0 and trainer.timings["actor_env"] > 0
-    assert not trainer.actor_events
+    assert not trainer.collector.events
 
 
 def test_actor_run_resumes_from_its_checkpoint(tmp_path):
@@ -111,11 +111,11 @@ def _kill_and_stop(trainer, events):
         while trainer.step < step:
             time.sleep(0.02)
     wait_for(12)
-    events["received_before_kill"] = trainer.pool.received[0]
-    os.kill(trainer.pool.processes[0].pid, signal.SIGKILL)
+    events["received_before_kill"] = trainer.collector.pool.received[0]
+    os.kill(trainer.collector.pool.processes[0].pid, signal.SIGKILL)
     wait_for(30)
-    os.kill(trainer.pool.processes[1].pid, signal.SIGSTOP)
-    events["pool"] = trainer.pool
+    os.kill(trainer.collector.pool.processes[1].pid, signal.SIGSTOP)
+    events["pool"] = trainer.collector.pool
 
 
 def test_process_backend_restarts_dead_and_hung_actors_without_losing_steps(tmp_path):
@@ -134,7 +134,7 @@ def test_process_backend_restarts_dead_and_hung_actors_without_losing_steps(tmp_
     trainer.run()
     faults.join(timeout=5)
     check_run(trainer, total)
-    joined = "\n".join(trainer.actor_events)
+    joined = "\n".join(trainer.collector.events)
     assert "process actor 0 (incarnation 0) exited" in joined
     assert "process actor 1 (incarnation 0) sent nothing" in joined
     versions0, first0, _ = stored_records(trainer)[0]
@@ -156,14 +156,14 @@ def test_ctrl_c_or_sigterm_checkpoints_and_stops_every_actor_process(tmp_path, s
     def press_ctrl_c():
         while trainer.step < 3:
             time.sleep(0.02)
-        seen["pids"] = list(trainer.pool.pids)
+        seen["pids"] = list(trainer.collector.pool.pids)
         os.kill(os.getpid(), signum)            # what Ctrl-C in the terminal / a scheduler delivers
 
     threading.Thread(target=press_ctrl_c, daemon=True).start()
     with pytest.raises(training.Interrupted) as stop:
         trainer.run()
     assert stop.value.exit_code == 128 + signum
-    assert len(seen["pids"]) == 2 and trainer.pool is None
+    assert len(seen["pids"]) == 2 and trainer.collector.pool is None
     assert trainer.checkpointer.latest_step() == trainer.step >= 3
     assert not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
                    for pid in seen["pids"])
@@ -178,7 +178,7 @@ def test_ray_backend_collects_exactly_and_restarts_a_killed_actor(tmp_path):
     def kill_first_actor():
         while trainer.step < 12:
             time.sleep(0.02)
-        ray.kill(trainer.pool.handles[0], no_restart=True)
+        ray.kill(trainer.collector.pool.handles[0], no_restart=True)
 
     killer = threading.Thread(target=kill_first_actor, daemon=True)
     killer.start()
@@ -187,5 +187,5 @@ def test_ray_backend_collects_exactly_and_restarts_a_killed_actor(tmp_path):
     # Under load a Ray actor's start-up (process, imports, compiling act) can outlast this tiny
     # run, so only the steps' bookkeeping is required of every actor that delivered.
     check_run(trainer, total, every_actor_delivers=False)
-    assert any("ray actor 0 (incarnation 0) failed" in event for event in trainer.actor_events)
+    assert any("ray actor 0 (incarnation 0) failed" in event for event in trainer.collector.events)
     assert not ray.is_initialized()                 # the local instance it started is shut down

@@ -2,7 +2,7 @@
 
 import pytest
 
-from jax_interp_drive import training
+from jax_interp_drive import collector, training
 from tiny import tiny_config
 
 
@@ -14,11 +14,11 @@ def curriculum_config(tmp_path, vehicles=20, steps=10):
 
 def test_density_rises_linearly_to_its_final_count(tmp_path):
     config = curriculum_config(tmp_path)                     # env.num_vehicles = 8 -> 20 over 10 steps
-    assert [training.curriculum_vehicles(config, s) for s in (0, 1, 5, 9, 10, 500)] == [8, 9, 14, 19, 20, 20]
+    assert [collector.curriculum_vehicles(config, s) for s in (0, 1, 5, 9, 10, 500)] == [8, 9, 14, 19, 20, 20]
     config.train.curriculum_vehicles = 0                     # off: env.num_vehicles throughout
-    assert training.curriculum_vehicles(config, 5) == 8
+    assert collector.curriculum_vehicles(config, 5) == 8
     config.train.update(dict(curriculum_vehicles=3, curriculum_steps=0))   # no ramp, also downwards
-    assert training.curriculum_vehicles(config, 0) == 3
+    assert collector.curriculum_vehicles(config, 0) == 3
 
 
 def test_each_training_episode_starts_at_the_current_density(tmp_path):
@@ -26,15 +26,15 @@ def test_each_training_episode_starts_at_the_current_density(tmp_path):
     try:
         starts = []
         while trainer.step < 24:
-            begins = trainer.stepper.obs is None
+            begins = trainer.collector.stepper.obs is None
             step = trainer.step
             trainer.collect_step()
-            traffic = trainer.stepper.env.unwrapped.traffic
+            traffic = trainer.collector.stepper.env.unwrapped.traffic
             if begins:
                 starts.append((step, traffic.num_vehicles))
-                assert traffic.num_vehicles == training.curriculum_vehicles(trainer.config, step)
+                assert traffic.num_vehicles == collector.curriculum_vehicles(trainer.config, step)
         assert len(starts) >= 2 and starts[0] == (0, 8) and starts[-1][1] > 8
-        assert trainer.eval_env.unwrapped.traffic.num_vehicles == 8      # evaluation keeps env's
+        assert trainer.evaluator.env.unwrapped.traffic.num_vehicles == 8      # evaluation keeps env's
     finally:
         trainer.close()
 

@@ -20,7 +20,7 @@ from test_checkpoint import make_agent, make_host_state
 from tiny import tiny_config
 
 import jax_interp_drive as jid
-from jax_interp_drive import training
+from jax_interp_drive import signals, training
 from jax_interp_drive.checkpoint import Checkpointer, CheckpointError, CheckpointWriteError
 
 
@@ -47,9 +47,9 @@ def _send_later(*delays_and_signals):
 
 def test_two_signals_during_one_native_call_exit_at_once(monkeypatch):
     exits, requests = [], []
-    monkeypatch.setattr(training.os, "_exit", exits.append)     # the process stays for the test
+    monkeypatch.setattr(signals.os, "_exit", exits.append)     # the process stays for the test
     compile_ = _slow_compilation()
-    with training.StopSignals(requests.append, stage="again"):
+    with signals.StopSignals(requests.append, stage="again"):
         sender = _send_later((0.1, signal.SIGINT), (0.1, signal.SIGINT))
         compile_()
         sender.join()
@@ -61,9 +61,9 @@ def test_two_signals_during_one_native_call_exit_at_once(monkeypatch):
 
 def test_one_signal_outside_the_loop_exits_at_once_and_handlers_come_back(monkeypatch):
     exits = []
-    monkeypatch.setattr(training.os, "_exit", exits.append)
+    monkeypatch.setattr(signals.os, "_exit", exits.append)
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    with training.StopSignals():
+    with signals.StopSignals():
         _send_later((0.0, signal.SIGTERM)).join()
         deadline = time.monotonic() + 5
         while not exits and time.monotonic() < deadline:

@@ -248,12 +248,12 @@ def test_training_on_onednn_resumes_bit_exactly_and_resumes_across_backends(tmp_
 def test_process_actors_act_on_xla_whatever_the_agents_backend(monkeypatch):
     """$JID_CONV_BACKEND, which process and Ray actors get from train.actors.actor_conv_backend,
     replaces every conv_backend in that process without a warning; a bad value is refused by name."""
-    from jax_interp_drive import actors
-    config = actors.default_config()
-    assert actors._actor_environment(config)[networks.FORCE_CONV_BACKEND_ENV] == "xla"
+    from jax_interp_drive import actor_processes, collector
+    config = collector.default_config()
+    assert actor_processes._actor_environment(config)[networks.FORCE_CONV_BACKEND_ENV] == "xla"
     config.actor_conv_backend = "cuda"
     with pytest.raises(ValueError, match="train.actors.actor_conv_backend must be"):
-        actors.validate_config(config)
+        collector.validate_config(config)
     try:
         monkeypatch.setenv(networks.FORCE_CONV_BACKEND_ENV, "xla")
         networks.resolve_conv_backend.cache_clear()

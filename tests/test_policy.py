@@ -45,7 +45,7 @@ def _resumed(finished_run, tmp_path):
 
 def test_predict_equals_the_trainers_collection_step(finished_run, tmp_path):
     trainer, policy = _resumed(finished_run, tmp_path)
-    stepper = trainer.stepper
+    stepper = trainer.collector.stepper
     stepper.filter_state = trainer.algo.initial_filter_state(trainer.state)
     trainer.replay.add({**stepper.reset(), "policy_version": trainer.updates})   # as collect_step starts one
     state, actions = policy.initial_state()._replace(key=trainer.key), 0
@@ -63,7 +63,7 @@ def test_predict_equals_the_trainers_collection_step(finished_run, tmp_path):
 def test_deterministic_predict_equals_the_trainers_evaluation_episode(finished_run, tmp_path):
     trainer, policy = _resumed(finished_run, tmp_path)
     key = jax.random.key(7)
-    episode = evaluation.run_episode(trainer.algo, trainer.state, trainer.eval_env, key, seed=3,
+    episode = evaluation.run_episode(trainer.algo, trainer.state, trainer.evaluator.env, key, seed=3,
                                      deterministic=True, record=True)
     trainer.close()
     env, state, actions = policy.make_env(), policy.initial_state()._replace(key=key), []

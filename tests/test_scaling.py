@@ -63,7 +63,7 @@ def test_ray_cluster_places_actors_on_the_resource_node_and_replay_matches_them(
         config.train.actors.num_actors = 1                          # one actor start-up, not two
         trainer = training.Trainer(config)
         trainer.run()
-        stats = trainer.actor_stats
+        stats = trainer.collector.stats
         assert set(stats["steps_by_node"]) == {worker}              # every step from the worker
         assert sum(stats["steps_by_node"].values()) >= total
         delivered = [row for row in stats["replay"] if row["stored"]]
@@ -95,7 +95,7 @@ def test_pool_drops_duplicates_counts_gaps_and_replay_verifies_against_actor_che
     import ml_collections
     import numpy as np
 
-    from jax_interp_drive import actors
+    from jax_interp_drive import actors, collector
     from jax_interp_drive.replay import ActorReplay
 
     rng = np.random.default_rng(0)
@@ -108,7 +108,7 @@ def test_pool_drops_duplicates_counts_gaps_and_replay_verifies_against_actor_che
                 "policy_version": np.int32(0), "actor": np.int16(0)}
 
     config = ml_collections.ConfigDict({"train": {"random_steps": 0}})
-    pool = actors.ActorPool(config, actors.default_config(), None, 0, 0)
+    pool = actors.ActorPool(config, collector.default_config(), None, 0, 0)
     records = [record(t) for t in range(6)]
     # incarnation 0 sends 0, 1, 1 (a duplicate), 3 (record 2 never arrived); incarnation 1 starts at 0
     sent = [(0, 0, records[0]), (0, 1, records[1]), (0, 1, records[1]), (0, 3, records[2]),

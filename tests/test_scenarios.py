@@ -45,7 +45,7 @@ def test_the_trainers_and_actors_resets_draw_train_seeds(tmp_path):
     begun = []
     while len(begun) < 2:                                   # two episodes begin
         trainer.collect_step()
-        seed = trainer.stepper.env.state_dict()["seed"]
+        seed = trainer.collector.stepper.env.state_dict()["seed"]
         if not begun or begun[-1] != seed:
             begun.append(seed)
     assert begun == [scenarios.train_seed((1,), k) for k in range(2)]

@@ -331,7 +331,7 @@ def test_acting_and_training_make_no_implicit_device_transfers(tmp_path, agent):
     assert all(np.isfinite(v) for v in metrics.values())
     # The guard is live: an act handed host values (here the observation) is refused.
     act = trainer.algo.act
-    trainer.stepper.algo = type("Leaky", (), {"CAPABILITIES": trainer.algo.CAPABILITIES, "act": staticmethod(
+    trainer.collector.stepper.algo = type("Leaky", (), {"CAPABILITIES": trainer.algo.CAPABILITIES, "act": staticmethod(
         lambda state, fs, obs, prev, first, key, deterministic: act(state, fs, jax.device_get(obs), prev,
                                                                      first, key, deterministic))})
     with pytest.raises(Exception, match="Disallowed host-to-device transfer"):
@@ -402,7 +402,7 @@ def test_speedometer_measurement_trains_through_the_same_loop(tmp_path):
     assert training.load_config(trainer.run_dir).env.measurements == ("speed",)     # saved as run
     sample = trainer.replay.sample(2)["speed"]
     assert sample.dtype == np.float32 and sample.shape == (2, 4, 1) and sample.max() > 0
-    assert "speed" in trainer.eval_env.observation_space.spaces and int(trainer.state.step) > 0
+    assert "speed" in trainer.evaluator.env.observation_space.spaces and int(trainer.state.step) > 0
     assert np.isfinite(summary["route_progress"])
 
 
