@@ -54,13 +54,23 @@ def unit_mask(mask: np.ndarray) -> np.ndarray:
 
 def pixel_classes(mask01, history_frames: int = 4, xp=np):
     """Nearest-colour class labels: mask (..., H, W, 3) in [0, 1] -> (..., H, W) int32 indices of
-    ``CLASSES``. ``xp`` is ``numpy`` or ``jax.numpy`` (the same rule inside a jitted loss)."""
+    ``CLASSES``. ``xp`` is ``numpy`` or ``jax.numpy`` (the same rule inside a jitted loss).
+
+    A pixel is a vehicle only where it is green: its green channel exceeds red and blue by at least
+    half the darkest trail green. Without that rule the grey of a road edge blended with the black
+    off-road ((55, 55, 55) where the two meet), or a blurred grey of a decoded mask, lies nearest
+    the darkest trail green (0, 64, 0) and counts as a vehicle."""
     if mask01.shape[-1] != 3:
         raise ValueError(f"a bird-eye mask has 3 channels, got shape {tuple(mask01.shape)}")
     colours, labels = palette(history_frames)
     # |m - p|² = |m|² - 2 m·p + |p|², without a (..., P, 3) intermediate
     distance = (xp.sum(mask01 * mask01, -1, keepdims=True) - 2.0 * (mask01 @ colours.T)
                 + xp.sum(colours * colours, -1))  # (..., H, W, P)
+    is_vehicle_colour = labels == VEHICLE  # (P,)
+    min_green = 0.5 * float(colours[is_vehicle_colour, 1].min())
+    green = mask01[..., 1] - xp.maximum(mask01[..., 0], mask01[..., 2])  # (..., H, W)
+    refused = (green < min_green)[..., None] & xp.asarray(is_vehicle_colour)  # (..., H, W, P)
+    distance = xp.where(refused, xp.inf, distance)
     return xp.asarray(labels)[xp.argmin(distance, -1)]
 
 

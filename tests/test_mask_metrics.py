@@ -37,6 +37,19 @@ def test_a_mixed_pixel_takes_the_nearer_colour():
         mm.pixel_classes(np.zeros((4, 4, 1)))
 
 
+@pytest.mark.parametrize("xp", [np, jnp])
+def test_a_grey_edge_or_blur_is_never_a_vehicle(xp):
+    # the road (110) blended with the off-road (0) at a road edge, as the sensors draw it, lies
+    # nearer the darkest trail green (0, 64, 0) than any grey; decoded masks blur to such greys
+    edge = np.array([[[55, 55, 55], [28, 28, 28], [83, 83, 83], [0, 64, 64]]], np.uint8)
+    blur = np.array([[[0.2, 0.22, 0.2], [0.1, 0.12, 0.11]]], np.float32)
+    for image in (mm.unit_mask(edge), blur):
+        labels = np.asarray(mm.pixel_classes(xp.asarray(image), xp=xp))
+        assert not np.any(labels == mm.VEHICLE), [mm.CLASSES[k] for k in labels[0]]
+    trails = np.array([[[0, 64, 0], [0, 128, 0], [0, 191, 0], [0, 255, 0], [20, 96, 20]]], np.uint8)
+    assert np.all(np.asarray(mm.pixel_classes(xp.asarray(mm.unit_mask(trails)), xp=xp)) == mm.VEHICLE)
+
+
 def test_ahead_region_follows_the_view_geometry():
     # 1 m/px, ego centre 2 m above the bottom: row i's centre is 5.5 - i m ahead, column j's
     # centre j - 3.5 m to the right.
