@@ -1,5 +1,5 @@
 """The docs match the code: CONTRIBUTING.md's layout is the tree, and every config field, file
-path, module and config file that README.md and CONTRIBUTING.md name exists."""
+path, module and config file that README.md, CONTRIBUTING.md and docs/training.md name exists."""
 
 import re
 from pathlib import Path
@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 LISTED = ("jax_interp_drive", "experiments", "benchmarks")   # every .py below these is listed
 ENTRY = re.compile(r"(?P<indent> *)(?P<name>[\w.-]+/?)(?: {2,}\S.*)?")
-DOCS = ("README.md", "CONTRIBUTING.md")
+DOCS = ("README.md", "CONTRIBUTING.md", "docs/training.md")
 ROOTS = ("jax_interp_drive", "experiments", "benchmarks", "tests", "docs")   # repository paths start here
 SOURCE = (".py", ".sh", ".cc")                  # a bare file name with these suffixes names a file of the tree
 OUTPUTS = (".json", ".jsonl", ".png", ".svg", ".mp4", ".csv", ".md")   # suffixes of what runs write
