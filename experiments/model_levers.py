@@ -39,6 +39,8 @@ from jax_interp_drive.replay import SIDE_FIELDS
 LEVERS: dict[str, dict] = {
     "preset": {},
     "vehicle_weight10": {"mask_class_weights": {"vehicle": 10.0}},
+    "vehicle_weight100": {"mask_class_weights": {"vehicle": 100.0}},
+    "model_lr3e-4": {"model_lr": 3e-4},
     "kl_balance": {"kl_balance": 0.8, "free_nats": 1.0},
     "free_nats3": {"free_nats": 3.0},
     "z1_64": {"z1_dim": 64},
