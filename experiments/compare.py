@@ -66,6 +66,7 @@ METHODS = {
     # Levers for the other vehicles in the latent: vehicle pixels weighted 10x in the mask
     # likelihood; DreamerV3's KL balance and free nats; a view reaching 20 m ahead (24 m at 0.75 m/px).
     "latent_sac_vehicle_weight10": ("latent_sac", ["latent_sac.mask_class_weights.vehicle=10.0"]),
+    "latent_sac_vehicle_weight30": ("latent_sac", ["latent_sac.mask_class_weights.vehicle=30.0"]),
     "latent_sac_kl_balance": ("latent_sac", ["latent_sac.kl_balance=0.8", "latent_sac.free_nats=1.0"]),
     "latent_sac_view20m": ("latent_sac", ["env.sensors.view_m=24.0", "env.sensors.ego_offset_m=4.0"]),
     "latent_sac_no_levers": ("latent_sac", ["latent_sac.sac_transitions=1", "latent_sac.n_step=1",

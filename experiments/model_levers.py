@@ -11,7 +11,8 @@ run's ``latent_sac`` group) and seed, a fresh latent model takes ``--steps`` ELB
 training part. Then the held-out steps, cut into consecutive windows, are filtered (encoder +
 posterior, as the policy filters), every frame's latent is decoded, and the decoded bird-eye masks are scored against the
 true ones with ``mask_metrics`` (IoU and recall per class, pooled over the frames that show it,
-and the vehicles within 10 m ahead), beside the ELBO's terms on the held-out windows.
+and the vehicles within 10 m ahead), the decoded masks' mean squared error (``mask_mse``) and the
+ELBO's terms on the held-out windows.
 
 No policy acts: this separates what the model can represent from what SAC does with it, at a
 small fraction of a training run's cost. Prints one row per lever (mean over seeds, and each
@@ -39,6 +40,7 @@ from jax_interp_drive.replay import SIDE_FIELDS
 LEVERS: dict[str, dict] = {
     "preset": {},
     "vehicle_weight10": {"mask_class_weights": {"vehicle": 10.0}},
+    "vehicle_weight30": {"mask_class_weights": {"vehicle": 30.0}},
     "vehicle_weight100": {"mask_class_weights": {"vehicle": 100.0}},
     "model_lr3e-4": {"model_lr": 3e-4},
     "kl_balance": {"kl_balance": 0.8, "free_nats": 1.0},
@@ -49,7 +51,7 @@ LEVERS: dict[str, dict] = {
     "kl_balance_vehicle_weight10": {"kl_balance": 0.8, "free_nats": 1.0, "mask_class_weights": {"vehicle": 10.0}},
 }
 REPORTED = ("mask_iou/vehicle", "mask_recall/vehicle", "mask_iou/vehicle_ahead", "mask_recall/vehicle_ahead",
-            "mask_iou/route", "mask_iou/road", "mask_error_e", "heldout/elbo", "heldout/kl1")
+            "mask_iou/route", "mask_iou/road", "mask_mse", "heldout/elbo", "heldout/kl1")
 
 
 def restore_replay(run_dir: Path) -> tuple[dict, int]:
@@ -115,7 +117,7 @@ def heldout_scores(state, data: dict, starts: np.ndarray, sensors, chunk: int = 
         elbos.append(float(metrics["model/elbo"]))
         kls.append(float(metrics["model/kl1"]))
     result = mask_metrics.class_metrics(np.concatenate(counts))
-    result.update({"mask_error_e": float(np.mean(squared)), "heldout/elbo": float(np.mean(elbos)),
+    result.update({"mask_mse": float(np.mean(squared)), "heldout/elbo": float(np.mean(elbos)),
                    "heldout/kl1": float(np.mean(kls)), "heldout/windows": float(len(starts))})
     return result
 

@@ -29,7 +29,7 @@ def test_the_screen_of_the_tiny_run_scores_each_lever_on_held_out_windows(finish
     preset, balanced = (result["levers"][name]["mean"] for name in ("preset", "kl_balance"))
     for scores in (preset, balanced):
         assert scores["heldout/windows"] == result["heldout_windows"]
-        assert np.isfinite(scores["heldout/elbo"]) and 0.0 <= scores["mask_error_e"] <= 1.0
+        assert np.isfinite(scores["heldout/elbo"]) and 0.0 <= scores["mask_mse"] <= 1.0
         assert scores["mask_frames/road"] > 0 and 0.0 <= scores["mask_iou/road"] <= 1.0
     assert preset["heldout/elbo"] != balanced["heldout/elbo"]      # the lever changed the model
     again = ml.screen(finished_run.run_dir, ["preset"], [0], 3)    # same seed: the same model
