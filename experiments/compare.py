@@ -63,10 +63,11 @@ METHODS = {
                                                "latent_sac.decoder_channels=(256,128,64,32)",
                                                "latent_sac.decode_frames=0"]),
     "latent_sac_updates2": ("latent_sac", ["train.updates_per_step=2"]),   # 2 train iterations per env step
-    # Levers for the other vehicles in the latent: vehicle pixels weighted 10x in the mask
-    # likelihood; DreamerV3's KL balance and free nats; a view reaching 20 m ahead (24 m at 0.75 m/px).
+    # Levers for the other vehicles in the latent: vehicle pixels weighted 1x (every pixel alike, as
+    # in the paper) and 10x in the mask likelihood instead of the preset's 30x; DreamerV3's KL
+    # balance and free nats; a view reaching 20 m ahead (24 m at 0.75 m/px).
+    "latent_sac_vehicle_weight1": ("latent_sac", ["latent_sac.mask_class_weights.vehicle=1.0"]),
     "latent_sac_vehicle_weight10": ("latent_sac", ["latent_sac.mask_class_weights.vehicle=10.0"]),
-    "latent_sac_vehicle_weight30": ("latent_sac", ["latent_sac.mask_class_weights.vehicle=30.0"]),
     "latent_sac_kl_balance": ("latent_sac", ["latent_sac.kl_balance=0.8", "latent_sac.free_nats=1.0"]),
     "latent_sac_view20m": ("latent_sac", ["env.sensors.view_m=24.0", "env.sensors.ego_offset_m=4.0"]),
     "latent_sac_no_levers": ("latent_sac", ["latent_sac.sac_transitions=1", "latent_sac.n_step=1",

@@ -39,6 +39,7 @@ from jax_interp_drive.replay import SIDE_FIELDS
 # name -> overrides of the latent_sac group (the run's group, e.g. the CPU preset, underneath)
 LEVERS: dict[str, dict] = {
     "preset": {},
+    "vehicle_weight1": {"mask_class_weights": {"vehicle": 1.0}},
     "vehicle_weight10": {"mask_class_weights": {"vehicle": 10.0}},
     "vehicle_weight30": {"mask_class_weights": {"vehicle": 30.0}},
     "vehicle_weight100": {"mask_class_weights": {"vehicle": 100.0}},

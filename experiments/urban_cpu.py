@@ -50,6 +50,11 @@ def get_config() -> ml_collections.ConfigDict:
     config.latent_sac.model_pretrain_steps = 500
     config.latent_sac.measurements = ("speed",)
     config.latent_sac.measurement_std = 0.02
+    # Vehicle pixels weighted 30x in the mask likelihood (docs/vehicles.md): with every pixel weighted
+    # alike the decoded masks held no vehicle (IoU 0.000); in the model-only screen weight 30 drew
+    # them (held-out IoU 0.19; 10: 0.002, 100: 0.12 and the road lost), and a training run of seed 0
+    # reached validation progress 0.86, collisions 0 % (uniform weights: 0.73, 10 %).
+    config.latent_sac.mask_class_weights.vehicle = 30.0
     # XLA's convolutions: at 32x32 the oneDNN kernels gain nothing end to end (benchmarks/README.md:
     # 4.53 env steps/s on xla/fp32 vs 4.05 on onednn/fp32 in one quiet window), and the learning
     # runs of CHANGELOG.md ran on XLA. urban.py keeps "auto" (oneDNN where it loads).

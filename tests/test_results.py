@@ -12,7 +12,7 @@ from experiments import results
 from jax_interp_drive.logger import MetricsLogger
 
 TYPES = results.ROUTE_TYPES
-SCENARIOS = [2_000_000 + i for i in range(10)]        # two of each route type, in turn
+SCENARIOS = [2_500_000 + i for i in range(10)]        # two of each route type, in turn
 
 
 def _episodes(completed, e=None):

@@ -22,6 +22,8 @@ def test_split_ranges_are_disjoint_and_name_their_seeds():
         assert scenarios.split_of(start) == scenarios.split_of(stop - 1) == name
     with pytest.raises(ValueError, match="lies in no split's range"):
         scenarios.split_of(0)
+    with pytest.raises(ValueError, match="lies in no split's range"):
+        scenarios.split_of(2_000_000)                      # the retired first test draw
     assert scenarios.RANGES["train"][1] <= 2**31           # a checkpoint stores seeds as int32
 
 
@@ -117,7 +119,7 @@ def test_test_and_validation_splits_are_stratified_by_route_type():
 
 def _episode(kind, completed, collision, progress):
     return evaluation.Episode(0.0, 0.0, 1, collision, completed, progress, [], {}, {}, [], [],
-                              seed=2_000_000, route_type=kind)
+                              seed=2_500_000, route_type=kind)
 
 
 def test_summaries_report_each_route_type_beside_the_overall_figures():
