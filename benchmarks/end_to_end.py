@@ -100,10 +100,10 @@ def env_rate(config, steps: int) -> float:
 
 
 def learner_rate(trainer: training.Trainer, iterations: int) -> float:
-    jax.block_until_ready(trainer.train_iteration())
+    jax.block_until_ready(trainer.updater.train_iteration(trainer.replay))
     start = time.perf_counter()
     for _ in range(iterations):
-        metrics = trainer.train_iteration()
+        metrics = trainer.updater.train_iteration(trainer.replay)
     jax.block_until_ready(metrics)
     return iterations / (time.perf_counter() - start)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import ml_collections
 
-from jax_interp_drive import algorithms, collector, envs
+from jax_interp_drive import acting, algorithms, collector, envs
 from jax_interp_drive.config import merge_config
 
 TRANSFER_GUARD_LEVELS = ("allow", "log", "disallow", "log_explicit", "disallow_explicit")
@@ -51,3 +51,15 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
                              "their environments)")
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise ValueError(f"train.curriculum_steps must be an int >= 0, got {steps!r}")
+
+
+def add_policy_observations(config: ml_collections.ConfigDict) -> None:
+    """Turns on the environment observations the agent's policy reads beyond images, in place: an
+    oracle's privileged state vector (``env.observe_state``) and measurements such as the
+    speedometer (``env.measurements``)."""
+    inputs = acting.policy_inputs(config[config.agent])
+    if "state" in inputs:
+        config.env.observe_state = True
+    measurements = tuple(name for name in inputs if name in envs.urban.MEASUREMENTS)
+    if measurements:
+        config.env.measurements = tuple(dict.fromkeys(tuple(config.env.measurements) + measurements))

@@ -64,7 +64,7 @@ class FilterState(flax.struct.PyTreeNode):
 
 def check_config(config: ml_collections.ConfigDict) -> None:
     """The rules of a merged config alone (no observation spec): ValueError whose message begins
-    with the field it names (``training.validate_config`` prefixes the group)."""
+    with the field it names (``experiment.validate_config`` prefixes the group)."""
     latent_model.check_config(config)
     num_stride_layers(config.image_size)
     if not 1 <= config.model_batch <= config.batch_size:

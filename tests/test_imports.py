@@ -41,7 +41,7 @@ def _graph() -> dict[str, set[str]]:
 
 def test_the_import_graph_has_no_cycle():
     graph, state, stack = _graph(), {}, []
-    assert len(graph) > 20 and f"{PACKAGE}.acting" in graph[f"{PACKAGE}.training"]
+    assert len(graph) > 20 and f"{PACKAGE}.updater" in graph[f"{PACKAGE}.training"]
 
     def visit(module):
         state[module] = "open"

@@ -48,7 +48,7 @@ def test_predict_equals_the_trainers_collection_step(finished_run, tmp_path):
     stepper = trainer.collector.stepper
     stepper.filter_state = trainer.algo.initial_filter_state(trainer.state)
     trainer.replay.add({**stepper.reset(), "policy_version": trainer.updates})   # as collect_step starts one
-    state, actions = policy.initial_state()._replace(key=trainer.key), 0
+    state, actions = policy.initial_state()._replace(key=trainer.updater.key), 0
     while stepper.obs is not None and actions < 6:         # step 40 > random_steps: the policy acts
         obs, is_first = dict(stepper.obs), stepper.is_first
         trainer.collect_step()

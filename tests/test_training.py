@@ -131,7 +131,7 @@ def _assert_same_as_uninterrupted(run_dir, finished):
 def _signal_after(trainer, calls: int, *signums):
     """Sends `signums` to this process right after the `calls`-th donated train step returns,
     before its result is stored: the instant a Ctrl-C used to lose the state."""
-    train_step, count = trainer.learner.train_step, [0]
+    train_step, count = trainer.updater.learner.train_step, [0]
 
     def wrapped(*args):
         out = train_step(*args)
@@ -141,7 +141,7 @@ def _signal_after(trainer, calls: int, *signums):
                 os.kill(os.getpid(), signum)
         return out
 
-    trainer.learner.train_step = wrapped
+    trainer.updater.learner.train_step = wrapped
 
 
 def test_signals_at_several_instants_then_resume_exactly(finished_run, tmp_path, capsys):
@@ -327,7 +327,7 @@ def test_acting_and_training_make_no_implicit_device_transfers(tmp_path, agent):
     for _ in range(12):
         trainer.collect_step()
     for _ in range(2):
-        metrics = jax.device_get(trainer.train_iteration())
+        metrics = jax.device_get(trainer.updater.train_iteration(trainer.replay))
     assert all(np.isfinite(v) for v in metrics.values())
     # The guard is live: an act handed host values (here the observation) is refused.
     act = trainer.algo.act
@@ -373,7 +373,7 @@ def test_model_pretraining_runs_once_before_sac_and_is_logged(finished_run):
     pretrain = [r for r in records if "pretrain/model/elbo" in r]
     assert [(r["step"], r["pretrain/updates"]) for r in pretrain] == [(10, 3)]   # at learning_starts
     trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
-    assert trainer.pretrain_updates == 3
+    assert trainer.updater.pretrain_updates == 3
     config = tiny_config(run_dir.parent / "dqn")
     config.agent = "dqn"
     config.dqn.update(dict(batch_size=4, seq_len=4, model_pretrain_steps=3))
