@@ -1,7 +1,7 @@
 """The comparison experiment: a grid of methods x seeds, resumable, then its test evaluations.
 
     python -m experiments.compare --out runs/grid --preset grid --parallel 2     # the whole grid
-    python -m experiments.compare --out runs/dqn_sweep --preset dqn_sweep        # a validation sweep
+    python -m experiments.compare --out runs/sweep --preset baseline_sweep --parallel 2   # validation sweeps
     python -m experiments.compare --out runs/compare --methods latent_sac,dqn,ddpg,td3,sac \
         --seeds 0,1,2 --config urban_cpu.py --parallel 1 [--set train.total_steps=20000 ...] \
         [--densities 30,100]
@@ -76,16 +76,29 @@ METHODS = {
     # its TD errors beyond Huber's δ = 1, and its greedy action is one action in every state.
     "dqn_reward_scale0.1": ("dqn", ["dqn.reward_scale=0.1"]),
     "dqn_reward_scale0.01": ("dqn", ["dqn.reward_scale=0.01"]),
+    # The other baselines' validation sweeps: the acting noise of DDPG (OU, default σ 0.2) and TD3
+    # (white, default σ 0.1), which sets what their replay holds; the learning rates of SAC-LSTM
+    # (actor, critic and α alike, default 3e-4).
+    "ddpg_noise0.1": ("ddpg", ["ddpg.exploration_noise=0.1"]),
+    "ddpg_noise0.4": ("ddpg", ["ddpg.exploration_noise=0.4"]),
+    "td3_noise0.05": ("td3", ["td3.exploration_noise=0.05"]),
+    "td3_noise0.2": ("td3", ["td3.exploration_noise=0.2"]),
+    "sac_lr1e-4": ("sac", ["sac.actor_lr=1e-4", "sac.critic_lr=1e-4", "sac.alpha_lr=1e-4"]),
+    "sac_lr1e-3": ("sac", ["sac.actor_lr=1e-3", "sac.critic_lr=1e-3", "sac.alpha_lr=1e-3"]),
 }
+BASELINE_SWEEP = {"dqn": ("dqn", "dqn_reward_scale0.1", "dqn_reward_scale0.01"),
+                  "ddpg": ("ddpg_noise0.1", "ddpg", "ddpg_noise0.4"),
+                  "td3": ("td3_noise0.05", "td3", "td3_noise0.2"),
+                  "sac": ("sac_lr1e-4", "sac", "sac_lr1e-3")}
 
 # The grids that `--preset` names: method -> seeds, the overrides of every cell, the test densities.
 PRESETS = {
-    # The comparison: latent SAC on 5 seeds, every baseline and the oracle on 3, the same budget.
+    # The comparison: latent SAC on 5 seeds, every baseline and the oracle on 3, the preset's budget.
     "grid": {"cells": {"latent_sac": range(5), **{m: range(3) for m in ("dqn", "ddpg", "td3", "sac", "sac_state")}},
-             "sets": ["train.total_steps=6000"], "densities": (30, 100)},
-    # DQN's tuning sweep on validation (no test evaluation): reward scale 1, 0.1, 0.01, 2 seeds each.
-    "dqn_sweep": {"cells": {m: range(2) for m in ("dqn", "dqn_reward_scale0.1", "dqn_reward_scale0.01")},
-                  "sets": ["train.total_steps=6000"], "densities": ()},
+             "sets": [], "densities": (30, 100)},
+    # The baselines' tuning sweeps on validation (no test evaluation): 3 settings each, seed 0.
+    "baseline_sweep": {"cells": {m: range(1) for settings in BASELINE_SWEEP.values() for m in settings},
+                       "sets": [], "densities": ()},
 }
 TEST_SPLIT = "test"
 REFERENCE = "reference"          # OUT/reference/<policy>/seed0: the reference policies

@@ -134,10 +134,11 @@ def test_compare_grid_preset_cells_overrides_and_densities():
     for method, seed in args.cells:
         seeds.setdefault(method, []).append(seed)
     assert seeds == {"latent_sac": [0, 1, 2, 3, 4], **{m: [0, 1, 2] for m in ("dqn", "ddpg", "td3", "sac", "sac_state")}}
-    assert args.set == ["train.total_steps=6000"] and args.densities == [30, 100]
+    assert args.set == [] and args.densities == [30, 100]
     assert compare.parse_args(["--preset", "grid", "--densities", "100"]).densities == [100]
-    sweep = compare.parse_args(["--preset", "dqn_sweep"])
-    assert sweep.densities == [] and len(sweep.cells) == 6
+    sweep = compare.parse_args(["--preset", "baseline_sweep", "--set", "train.total_steps=6000"])
+    agents = sorted(compare.METHODS[method][0] for method, _ in sweep.cells)
+    assert sweep.densities == [] and agents == sorted(["dqn", "ddpg", "td3", "sac"] * 3)
     assert compare.cell_command("dqn_reward_scale0.01", 1, Path("r"), "urban_cpu.py", sweep.set)[-3:] == [
         "--config.train.name=dqn_reward_scale0.01", "--config.dqn.reward_scale=0.01", "--config.train.total_steps=6000"]
     plain = compare.parse_args(["--methods", "dqn", "--seeds", "3,4"])
