@@ -123,6 +123,29 @@ class MetricsLogger:
         self.close()
 
 
+class RunLog:
+    """A run's metric lines, opened by the first line written (a run that never logs leaves no
+    file): a resumed or restarted run first drops the lines written after ``resume_step``
+    (:class:`MetricsLogger`). Closing it and writing again appends."""
+
+    def __init__(self, run_dir: str | Path, resume_step: int | None = None):
+        self.run_dir, self.resume_step = Path(run_dir), resume_step
+        self._logger: MetricsLogger | None = None
+
+    def write(self, step: int, metrics: Mapping[str, Any], prefix: str = "") -> None:
+        """:meth:`MetricsLogger.write`, opening the files first if needed."""
+        if self._logger is None:
+            self._logger = MetricsLogger(self.run_dir, resume_step=self.resume_step)
+            self.resume_step = None
+        self._logger.write(step, metrics, prefix=prefix)
+
+    def close(self) -> None:
+        """Flushes and closes the files (idempotent)."""
+        if self._logger is not None:
+            self._logger.close()
+            self._logger = None
+
+
 def _truncate_after(path: Path, step: int) -> None:
     """Keeps the lines of ``path`` with a step <= ``step`` (and drops unparsable ones), atomically."""
     kept = []

@@ -72,6 +72,31 @@ class StopSignals:
                         os._exit(code)
 
 
+class StopRequested(Exception):
+    """Raised by :meth:`StopRequest.check` at a safe point once a stop signal arrived."""
+
+
+class StopRequest:
+    """The loop's side of a stop signal: :meth:`request` (the ``on_request`` of
+    :func:`stop_requests`) records the signal and says on stderr what happens next;
+    :meth:`check`, called at each safe point, then raises :class:`StopRequested`.
+    ``saved_step()`` names the latest checkpoint, what a second signal would fall back to."""
+
+    def __init__(self, saved_step):
+        self.saved_step = saved_step
+        self.signum: int | None = None
+
+    def request(self, signum: int) -> None:
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: stopping at the next safe point to write a "
+              f"checkpoint (send it again to exit at once, losing the steps since step "
+              f"{self.saved_step() or 0})", file=sys.stderr, flush=True)
+
+    def check(self) -> None:
+        if self.signum is not None:
+            raise StopRequested
+
+
 @contextlib.contextmanager
 def stop_requests(on_request):
     """While a loop runs and writes its last checkpoint, SIGINT and SIGTERM call

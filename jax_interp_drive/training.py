@@ -21,9 +21,9 @@ extends a run) and refuses any other change by name.
 
 from __future__ import annotations
 
+import functools
 import json
 import signal
-import sys
 import time
 from pathlib import Path
 
@@ -36,17 +36,13 @@ from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
 from jax_interp_drive.collector import make_collector
 from jax_interp_drive.config import CONFIG_FILE, load_config, save_config, write_atomic  # noqa: F401 (re-exported)
 from jax_interp_drive.experiment import add_policy_observations, validate_config
-from jax_interp_drive.logger import MetricsLogger, Progress, Timings, make_run_dir
+from jax_interp_drive.logger import Progress, RunLog, Timings, make_run_dir
 from jax_interp_drive.resume import check_changes, has_checkpoint
 from jax_interp_drive.schedule import Schedule
-from jax_interp_drive.signals import Interrupted, stop_requests
+from jax_interp_drive.signals import Interrupted, StopRequest, StopRequested, stop_requests
 from jax_interp_drive.updater import Updater
 
 WAIT_S = 0.2                  # longest wait for a collector's records between stop checks
-
-
-class _StopRequested(Exception):
-    """Raised at a safe point of the loop once a stop signal arrived."""
 
 
 class Trainer:
@@ -70,7 +66,7 @@ class Trainer:
         if not resume:
             save_config(config, self.run_dir)
         # The step whose later metric lines a resumed (or restarted) run drops: see logger.py.
-        self.resumed_step = 0 if (self.run_dir / "metrics.jsonl").exists() else None
+        resumed_step = 0 if (self.run_dir / "metrics.jsonl").exists() else None
         self.evaluator = evaluation.Evaluator(self.algo, config, self.run_dir)
         spaces = self.evaluator.env.observation_space.spaces
         spec = {name: space.shape for name, space in spaces.items()}
@@ -94,18 +90,18 @@ class Trainer:
         self.collector = make_collector(config, self, spec, dtypes, action_dim, self.run_dir,
                                         self.timings)
         self.replay = self.collector.replay
-        self.stop_signal: int | None = None                     # set by SIGINT / SIGTERM in run()
         self.config_changes: dict[str, tuple] = {}              # resumed with these (honoured)
         self._rate_start = (time.perf_counter(), 0)            # (time, step) steps/s counts from
         self.checkpointer = Checkpointer(self.run_dir / "checkpoints")
+        self.stop = StopRequest(self.checkpointer.latest_step)  # set by SIGINT / SIGTERM in run()
         if resume:
             try:
                 self._restore()
             except BaseException:
                 self.close()         # Orbax's threads would print pages at interpreter exit
                 raise
-            self.resumed_step = self.step
-        self.logger: MetricsLogger | None = None                # opened by the first line logged
+            resumed_step = self.step
+        self.log = RunLog(self.run_dir, resume_step=resumed_step)
 
     @property
     def state(self):
@@ -163,7 +159,7 @@ class Trainer:
         """Stores the collector's records until one environment step arrived; returns episode
         stats when that step ended an episode."""
         while True:
-            self._check_stop()                   # a safe point: nothing in flight while waiting
+            self.stop.check()                    # a safe point: nothing in flight while waiting
             for record, episode in self.collector.steps(timeout=WAIT_S):
                 if not record["is_first"]:
                     self.step += 1
@@ -195,12 +191,12 @@ class Trainer:
                 metrics["updates"] = float(self.updates)                            # gradient steps
                 metrics["pretrain_updates"] = float(self.updater.pretrain_updates)  # model-only ones
                 metrics.update(self.collector.metrics())                             # e.g. actor restarts
-                self._log(step, metrics, prefix="train/")
+                self.log.write(step, metrics, prefix="train/")
 
     def evaluate(self) -> dict[str, float]:
         """Evaluation episodes (no action repeat) with the figures written under eval/<step>/."""
         summary = self.evaluator(self.state, self.step)
-        self._log(self.step, summary, prefix="eval/")
+        self.log.write(self.step, summary, prefix="eval/")
         self.latest["eval_return"] = summary["return"]
         return summary
 
@@ -226,20 +222,21 @@ class Trainer:
                                              for k, (a, b) in self.config_changes.items()), flush=True)
             self.config_changes = {}
         progress = Progress(schedule.total_steps, initial=self.step)
+        pretrain_log = functools.partial(self.log.write, prefix="pretrain/")
         self._rate_start = (time.perf_counter(), self.step)
         summary = self.evaluator.written(self.step)                # before a resume
-        with stop_requests(self._request_stop):
+        with stop_requests(self.stop.request):
             try:
                 self.collector.start()
                 while self.step < schedule.total_steps:
-                    self._check_stop()
+                    self.stop.check()
                     episode = self.collect_step()
                     with self.timings("log"):
                         if episode is not None:
-                            self._log(self.step, episode, prefix="train_episode/")
+                            self.log.write(self.step, episode, prefix="train_episode/")
                             self.latest["train_return"] = round(episode["return"], 2)
                     if schedule.trains(self.step) and self.replay.can_sample():
-                        self.updater.pretrain_model(self.replay, self.step, self._log_pretrain)
+                        self.updater.pretrain_model(self.replay, self.step, pretrain_log)
                         for _ in range(schedule.updates_per_step):
                             self._train()
                     if schedule.evaluates(self.step):
@@ -256,46 +253,21 @@ class Trainer:
                     with self.timings("evaluate"):
                         summary = self.evaluate()
                 self.save()
-            except _StopRequested:
+            except StopRequested:
                 self.collector.close()
                 self._check_pending()
                 self.save()
-                name = signal.Signals(self.stop_signal).name
+                name = signal.Signals(self.stop.signum).name
                 message = (f"{name} at step {self.step}: checkpoint written; continue with "
                            f"python -m experiments.run --resume {self.run_dir}")
                 print("\n" + message, flush=True)
-                raise Interrupted(self.stop_signal, message) from None
+                raise Interrupted(self.stop.signum, message) from None
             finally:
                 self.collector.close()
                 progress.close()
-                self._close_logger()
+                self.log.close()
         write_atomic(final, json.dumps(summary, indent=2))
         return summary
-
-    def _check_stop(self) -> None:
-        if self.stop_signal is not None:
-            raise _StopRequested
-
-    def _request_stop(self, signum: int) -> None:
-        """A stop signal while the loop runs: honoured by `_check_stop` at the next safe point."""
-        self.stop_signal = signum
-        print(f"\n{signal.Signals(signum).name}: stopping at the next safe point to write a "
-              f"checkpoint (send it again to exit at once, losing the steps since step "
-              f"{self.checkpointer.latest_step() or 0})", file=sys.stderr, flush=True)
-
-    def _log(self, step: int, metrics: dict, prefix: str) -> None:
-        if self.logger is None:       # a resumed run first drops lines written after its checkpoint
-            self.logger = MetricsLogger(self.run_dir, resume_step=self.resumed_step)
-            self.resumed_step = None
-        self.logger.write(step, metrics, prefix=prefix)
-
-    def _log_pretrain(self, step: int, metrics: dict) -> None:
-        self._log(step, metrics, prefix="pretrain/")
-
-    def _close_logger(self) -> None:
-        if self.logger is not None:
-            self.logger.close()
-            self.logger = None
 
     def close(self) -> None:
         """Releases the checkpoint manager (and its threads); the trainer saves no more."""

@@ -295,13 +295,13 @@ def test_corrupt_latest_checkpoint_falls_back_and_resumes_exactly(finished_run, 
 def test_restart_of_a_run_stopped_before_its_first_checkpoint(tmp_path):
     config = tiny_config(tmp_path)
     trainer = training.Trainer(config)
-    trainer._log(3, {"return": 1.0}, prefix="train_episode/")   # written before any checkpoint
-    trainer._close_logger()
+    trainer.log.write(3, {"return": 1.0}, prefix="train_episode/")   # written before any checkpoint
+    trainer.log.close()
     trainer.close()
     assert not training.has_checkpoint(trainer.run_dir)
     restarted = training.Trainer(config, run_dir=trainer.run_dir)   # what --resume does then
-    restarted._log(2, {"return": 2.0}, prefix="train_episode/")
-    restarted._close_logger()
+    restarted.log.write(2, {"return": 2.0}, prefix="train_episode/")
+    restarted.log.close()
     assert [r["step"] for r in read_metrics(trainer.run_dir)] == [2]
     restarted.close()
 
