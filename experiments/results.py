@@ -11,9 +11,9 @@ under GRID/reference/ with seed 0. Writes
 
   PREFIX.csv           one row per (method, seed, split, num_vehicles, env_steps) evaluation (COLUMNS)
   PREFIX_episodes.csv  one row per episode of those evaluations (EPISODE_COLUMNS)
-  PREFIX.md            per density: method x completion / collisions / route progress (mean with a
-                       95 % stratified bootstrap CI over seeds and scenarios; progress also as IQM),
-                       completion per route type, and the figures' commands
+  PREFIX.md            per split (test, then validation) and density: method x completion /
+                       collisions / route progress (mean with a 95 % stratified bootstrap CI over
+                       seeds and scenarios; progress also as IQM), completion per route type
   PREFIX_curves.png    validation learning curves, mean over seeds with its 95 % CI band
   PREFIX_profile.png   performance profiles of route progress on test, one panel per density
 """
@@ -143,7 +143,7 @@ def score_matrix(episodes: list[dict], metric: str) -> np.ndarray:
     return np.array([[by_seed[seed][s] for s in shared] for seed in sorted(by_seed)])
 
 
-def final_test_episodes(episodes: list[dict], split: str = "test") -> dict[int, dict[str, list[dict]]]:
+def final_episodes(episodes: list[dict], split: str = "test") -> dict[int, dict[str, list[dict]]]:
     """num_vehicles -> method -> the episode rows of its seeds' latest ``split`` evaluation."""
     latest: dict[tuple, int] = {}
     for ep in episodes:
@@ -245,13 +245,16 @@ def plot_profiles(test: dict[int, dict[str, list[dict]]], path: Path, reps: int 
 
 
 def write_markdown(rows: list[dict], episodes: list[dict], prefix: Path, command: str, reps: int = 2000) -> Path:
-    test = final_test_episodes(episodes)
+    test, validation = final_episodes(episodes), final_episodes(episodes, "validation")
     lines = ["# Results", "", f"Drawn by `{command}` from `{prefix.name}.csv` (one row per evaluation) and "
              f"`{prefix.name}_episodes.csv` (one row per episode). Intervals: 95 % stratified bootstrap "
-             "over seeds and test scenarios (`jax_interp_drive/stats.py`, rliable); IQM: the interquartile "
-             "mean of route progress over all episodes. Each method's latest test evaluation.", ""]
+             "over seeds and scenarios (`jax_interp_drive/stats.py`, rliable); IQM: the interquartile "
+             "mean of route progress over all episodes. Each method's latest test evaluation, and its "
+             "latest validation evaluation (the last one during training: what tuning reads).", ""]
     for vehicles in sorted(test):
         lines += [f"## Test, {vehicles} vehicles", ""] + density_tables(test[vehicles], reps) + [""]
+    for vehicles in sorted(validation):
+        lines += [f"## Validation, {vehicles} vehicles", ""] + density_tables(validation[vehicles], reps) + [""]
     curves = learning_curves(rows)
     if curves:
         plot_curves(curves, prefix.with_name(prefix.name + "_curves.png"), reps)

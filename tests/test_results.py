@@ -101,6 +101,11 @@ def test_grid_to_csv_tables_and_figures_and_redraw_from_csv(grid, tmp_path):
     assert names == ["results.csv", "results.md", "results_curves.png", "results_episodes.csv", "results_profile.png"]
     text = (tmp_path / "a" / "results.md").read_text()
     assert "## Test, 30 vehicles" in text and "## Test, 100 vehicles" in text
+    # validation at the last step (2000): latent_sac seed 0 completes 4 of 10, seeds 1, 2 all: 24/30
+    validation = text.split("## Validation, 30 vehicles")[1].split("##")[0].splitlines()
+    assert any(l.startswith("| latent_sac | 3 | 10 | 0.80 [") for l in validation)
+    assert any(l.startswith("| dqn | 1 | 10 | 0.00 [0.00, 0.00] |") for l in validation)
+    assert not any(l.startswith("| straight |") for l in validation)       # reference: test only
     # latent_sac at 30 vehicles: seeds 0, 1 complete all 10 scenarios, seed 2 four: mean 24/30
     line = next(l for l in text.splitlines() if l.startswith("| latent_sac | 3 | 10 | 0.80 ["))
     assert " | 0.050 |" not in line and line.endswith("| – |")              # no e on test episodes
