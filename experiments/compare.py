@@ -70,6 +70,8 @@ METHODS = {
     "latent_sac_vehicle_weight10": ("latent_sac", ["latent_sac.mask_class_weights.vehicle=10.0"]),
     "latent_sac_kl_balance": ("latent_sac", ["latent_sac.kl_balance=0.8", "latent_sac.free_nats=1.0"]),
     "latent_sac_view20m": ("latent_sac", ["env.sensors.view_m=24.0", "env.sensors.ego_offset_m=4.0"]),
+    # Denser training traffic: 30 vehicles rising to the paper's 100 over the first 3000 steps.
+    "latent_sac_curriculum100": ("latent_sac", ["train.curriculum_vehicles=100", "train.curriculum_steps=3000"]),
     "latent_sac_no_levers": ("latent_sac", ["latent_sac.sac_transitions=1", "latent_sac.n_step=1",
                                             "latent_sac.model_pretrain_steps=0", "train.train_every=2"]),
     # DQN's reward scale (its validation sweep with `dqn` at 1): rewards of ~10 per step put half of
@@ -96,6 +98,10 @@ PRESETS = {
     # The comparison: latent SAC on 5 seeds, every baseline and the oracle on 3, the preset's budget.
     "grid": {"cells": {"latent_sac": range(5), **{m: range(3) for m in ("dqn", "ddpg", "td3", "sac", "sac_state")}},
              "sets": [], "densities": (30, 100)},
+    # The levers for the other vehicles in the latent, on validation (no test evaluation): 2 seeds each.
+    "vehicle_levers": {"cells": {m: range(2) for m in ("latent_sac_view20m", "latent_sac_curriculum100",
+                                                       "latent_sac_kl_balance", "latent_sac_updates2")},
+                       "sets": [], "densities": ()},
     # The baselines' tuning sweeps on validation (no test evaluation): 3 settings each, seed 0.
     "baseline_sweep": {"cells": {m: range(1) for settings in BASELINE_SWEEP.values() for m in settings},
                        "sets": [], "densities": ()},
