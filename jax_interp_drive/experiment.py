@@ -1,9 +1,14 @@
 """The whole experiment config's checks: :func:`validate_config`, run before a trainer, a run
-directory or a loaded policy is built from it, every message naming the field by its full path."""
+directory or a loaded policy is built from it, every message naming the field by its full path;
+what the environment gives the agent (:func:`add_policy_observations`, :class:`EnvSpec`)."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import gymnasium as gym
 import ml_collections
+import numpy as np
 
 from jax_interp_drive import acting, algorithms, collector, envs
 from jax_interp_drive.config import merge_config
@@ -63,3 +68,27 @@ def add_policy_observations(config: ml_collections.ConfigDict) -> None:
     measurements = tuple(name for name in inputs if name in envs.urban.MEASUREMENTS)
     if measurements:
         config.env.measurements = tuple(dict.fromkeys(tuple(config.env.measurements) + measurements))
+
+
+class EnvSpec(NamedTuple):
+    """What an environment gives its agent: observation shapes and dtypes, and the action size."""
+    shapes: dict[str, tuple[int, ...]]        # observation name -> shape, e.g. camera (H, W, 3)
+    dtypes: dict[str, np.dtype]               # observation name -> dtype (uint8 for images)
+    action_dim: int
+
+    @classmethod
+    def of(cls, env: gym.Env) -> "EnvSpec":
+        spaces = env.observation_space.spaces
+        return cls({name: space.shape for name, space in spaces.items()},
+                   {name: space.dtype for name, space in spaces.items()}, int(env.action_space.shape[0]))
+
+    @property
+    def float_dtypes(self) -> dict[str, np.dtype]:
+        """The observations that are not uint8 images (measurements, privileged state)."""
+        return {name: dtype for name, dtype in self.dtypes.items() if dtype != np.uint8}
+
+    def checkpoint_info(self, agent: str) -> dict:
+        """What every checkpoint records of the agent's inputs: a policy loads without an environment."""
+        return {"agent": agent, "action_dim": self.action_dim,
+                "observation_spec": {name: [list(shape), self.dtypes[name].name]
+                                     for name, shape in self.shapes.items()}}

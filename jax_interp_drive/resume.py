@@ -1,4 +1,8 @@
-"""What a resumed run may change: the config diff against its checkpoint, checked by name.
+"""Resuming a run: its checkpoints, and what a resumed run may change (the config diff, by name).
+
+:class:`RunCheckpoints` saves and restores everything a training loop owns: the agent state, the
+updater's key and counters, the replay, the collector's state, the loop's counters and the
+resolved config.
 
 A checkpoint stores the resolved config it was written with. Resuming compares it field by
 field with the config given now: the fields under :data:`RESUMABLE` (the step budget, logging,
@@ -16,6 +20,7 @@ from pathlib import Path
 import ml_collections
 
 from jax_interp_drive import algorithms
+from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
 from jax_interp_drive.config import flatten_named, lists_to_tuples
 
 RESUMABLE = ("train.total_steps", "train.log_every", "train.checkpoint_every", "train.log_dir",
@@ -63,3 +68,72 @@ def check_changes(saved_json: str, config: ml_collections.ConfigDict, run_dir: P
             f": the checkpoint was written for another config; only {', '.join(RESUMABLE)} "
             f"may change on resume (not {', '.join(NOT_RESUMABLE)})")
     return changes
+
+
+class RunCheckpoints:
+    """A training run's checkpoints, `run_dir/checkpoints`: the `updater`'s agent state and the
+    host state of the loop's parts, at most one per step.
+
+    Args:
+      run_dir: the run's directory.
+      config: the run's resolved config (saved in each checkpoint, compared on restore).
+      info: what the agent observes (``agent``, ``action_dim``, ``observation_spec``): a policy
+        loads without an environment.
+      updater: the loop's :class:`updater.Updater` (agent state, key stream, update counters).
+      collector: the loop's :class:`collector.Collector` (its replay and its own state).
+    """
+
+    def __init__(self, run_dir: Path, config: ml_collections.ConfigDict, info: dict, updater, collector):
+        self.run_dir, self.config, self.info = Path(run_dir), config, info
+        self.updater, self.collector = updater, collector
+        self.checkpointer = Checkpointer(self.run_dir / "checkpoints")
+
+    def latest_step(self) -> int | None:
+        return self.checkpointer.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return self.checkpointer.all_steps()
+
+    def host_state(self, step: int, episodes: int, latest: dict) -> dict:
+        """What is saved beside the agent state, with the loop's counters (`latest`: the latest
+        returns shown by the progress bar)."""
+        updater = self.updater.state_dict()
+        counters = {"step": step, "updates": updater["updates"], "episodes": episodes,
+                    "pretrain_updates": updater["pretrain_updates"], "latest": latest,
+                    "backend": self.collector.name}
+        return {"replay": self.collector.replay.state_dict(), "key": updater["key"],
+                "counters": json.dumps(counters),
+                "config": self.config.to_json_best_effort(sort_keys=True),
+                **self.collector.state_dict()}
+
+    def save(self, step: int, episodes: int, latest: dict) -> None:
+        """Checkpoints the run at `step`, unless a checkpoint of that step exists."""
+        if self.checkpointer.latest_step() != step:
+            self.checkpointer.save(step, self.updater.state, self.host_state(step, episodes, latest),
+                                   self.info)
+
+    def restore(self, total_steps: int) -> tuple[dict, dict[str, tuple]]:
+        """Restores the latest checkpoint into the updater, the replay and the collector; returns
+        the loop's counters (``step``, ``episodes``, ``latest``) and the config changes the resumed
+        run honours. ValueError names a refused config change or a budget below the checkpoint."""
+        step, agent_state, host = self.checkpointer.restore(self.updater.state)
+        changes = check_changes(str(host["config"]), self.config, self.run_dir)
+        if total_steps < step:
+            raise ValueError(f"train.total_steps={total_steps} is below the checkpoint's step {step} "
+                             f"in {self.run_dir}")
+        counters = json.loads(str(host["counters"]))
+        self.collector.check_resumable(counters["backend"])
+        self.updater.restore(agent_state, host["key"], counters["updates"], counters["pretrain_updates"])
+        self.collector.replay.load_state_dict(host["replay"])
+        try:
+            self.collector.restore(host)
+            if counters["step"] != step:
+                raise ValueError(f"its counters hold step {counters['step']}")
+        except ValueError as error:
+            raise CheckpointError(f"checkpoint step {step} in {self.checkpointer.directory}: "
+                                  f"{error}") from None
+        return counters, changes
+
+    def close(self) -> None:
+        """Releases the checkpoint manager and its threads."""
+        self.checkpointer.close()

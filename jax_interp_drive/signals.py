@@ -17,6 +17,14 @@ class Interrupted(KeyboardInterrupt):
         super().__init__(message)
         self.signum, self.exit_code = signum, 128 + signum
 
+    @classmethod
+    def at_checkpoint(cls, signum: int, step: int, run_dir) -> "Interrupted":
+        """The stop of the run in `run_dir` at `step`, checkpointed: prints how to continue it."""
+        message = (f"{signal.Signals(signum).name} at step {step}: checkpoint written; continue "
+                   f"with python -m experiments.run --resume {run_dir}")
+        print("\n" + message, flush=True)
+        return cls(signum, message)
+
 
 class StopSignals:
     """SIGINT and SIGTERM of a training process, from start-up to exit (main thread only).

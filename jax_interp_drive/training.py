@@ -7,7 +7,7 @@ theirs concurrently with training); episodes are stepped by `acting.EpisodeStepp
 episode loop of training, actors and evaluation. `schedule.Schedule` says when the loop trains,
 evaluates and checkpoints. Every piece of state the loop owns (agent state, keys, replay,
 counters, and the collector's own: the environment's episode as plain data where the loop steps
-it) goes into each checkpoint, so a run resumed with `resume=True` continues where it stopped
+it) goes into each checkpoint (`resume.RunCheckpoints`), so a run resumed with `resume=True` continues where it stopped
 (exactly where the loop steps its own environment). Nothing read back is unpickled.
 
 Stopping: SIGINT and SIGTERM request a stop that `run` honours at its next safe point (between
@@ -23,21 +23,18 @@ from __future__ import annotations
 
 import functools
 import json
-import signal
 import time
 from pathlib import Path
 
 import jax
 import ml_collections
-import numpy as np
 
 from jax_interp_drive import algorithms, evaluation, sharding
-from jax_interp_drive.checkpoint import CheckpointError, Checkpointer
 from jax_interp_drive.collector import make_collector
 from jax_interp_drive.config import CONFIG_FILE, load_config, save_config, write_atomic  # noqa: F401 (re-exported)
-from jax_interp_drive.experiment import add_policy_observations, validate_config
+from jax_interp_drive.experiment import EnvSpec, add_policy_observations, validate_config
 from jax_interp_drive.logger import Progress, RunLog, Timings, make_run_dir
-from jax_interp_drive.resume import check_changes, has_checkpoint
+from jax_interp_drive.resume import RunCheckpoints, has_checkpoint
 from jax_interp_drive.schedule import Schedule
 from jax_interp_drive.signals import Interrupted, StopRequest, StopRequested, stop_requests
 from jax_interp_drive.updater import Updater
@@ -68,18 +65,11 @@ class Trainer:
         # The step whose later metric lines a resumed (or restarted) run drops: see logger.py.
         resumed_step = 0 if (self.run_dir / "metrics.jsonl").exists() else None
         self.evaluator = evaluation.Evaluator(self.algo, config, self.run_dir)
-        spaces = self.evaluator.env.observation_space.spaces
-        spec = {name: space.shape for name, space in spaces.items()}
-        dtypes = {name: space.dtype for name, space in spaces.items() if space.dtype != np.uint8}
-        action_dim = int(self.evaluator.env.action_space.shape[0])
-        # What the agent observes, in every checkpoint: a policy loads without an environment.
-        self.checkpoint_info = {"agent": config.agent, "action_dim": action_dim,
-                                "observation_spec": {name: [list(space.shape), space.dtype.name]
-                                                     for name, space in spaces.items()}}
+        env = EnvSpec.of(self.evaluator.env)
         init_key, key = jax.random.split(jax.random.key(config.seed))
         # One jitted program instead of ~180 small eager ones: 17.6 -> 10.1 s at the CPU preset,
         # bit-identical parameters.
-        init = jax.jit(lambda k: self.algo.init(k, config[config.agent], spec, action_dim))
+        init = jax.jit(lambda k: self.algo.init(k, config[config.agent], env.shapes, env.action_dim))
         self.timings = Timings()                                # seconds per loop phase
         self.updater = Updater(self.algo, config, self.schedule, learner,
                                learner.place_state(init(init_key)), key, self.timings,
@@ -87,19 +77,21 @@ class Trainer:
         self.step = 0                                           # environment steps stored
         self.episodes = 0
         self.latest = {}                                        # latest returns for the progress bar
-        self.collector = make_collector(config, self, spec, dtypes, action_dim, self.run_dir,
-                                        self.timings)
+        self.collector = make_collector(config, self, env.shapes, env.float_dtypes, env.action_dim,
+                                        self.run_dir, self.timings)
         self.replay = self.collector.replay
         self.config_changes: dict[str, tuple] = {}              # resumed with these (honoured)
         self._rate_start = (time.perf_counter(), 0)            # (time, step) steps/s counts from
-        self.checkpointer = Checkpointer(self.run_dir / "checkpoints")
+        self.checkpointer = RunCheckpoints(self.run_dir, config, env.checkpoint_info(config.agent),
+                                           self.updater, self.collector)
         self.stop = StopRequest(self.checkpointer.latest_step)  # set by SIGINT / SIGTERM in run()
         if resume:
             try:
-                self._restore()
+                counters, self.config_changes = self.checkpointer.restore(self.schedule.total_steps)
             except BaseException:
                 self.close()         # Orbax's threads would print pages at interpreter exit
                 raise
+            self.step, self.episodes, self.latest = counters["step"], counters["episodes"], counters["latest"]
             resumed_step = self.step
         self.log = RunLog(self.run_dir, resume_step=resumed_step)
 
@@ -117,44 +109,11 @@ class Trainer:
         """The key to use now, split off the run's key stream (on the device)."""
         return self.updater.next_key()
 
-    def _host_state(self) -> dict:
-        updater = self.updater.state_dict()
-        counters = {"step": self.step, "updates": updater["updates"], "episodes": self.episodes,
-                    "pretrain_updates": updater["pretrain_updates"],
-                    "latest": self.latest, "backend": self.collector.name}
-        return {"replay": self.replay.state_dict(), "key": updater["key"],
-                "counters": json.dumps(counters),
-                "config": self.config.to_json_best_effort(sort_keys=True),
-                **self.collector.state_dict()}
-
     def save(self) -> None:
         """Checkpoints everything the loop owns at the current step (once per step)."""
-        if self.checkpointer.latest_step() == self.step:
-            return
         with self.timings("checkpoint"):
-            self.checkpointer.save(self.step, self.state, self._host_state(), self.checkpoint_info)
+            self.checkpointer.save(self.step, self.episodes, self.latest)
 
-    def _restore(self) -> None:
-        step, agent_state, host = self.checkpointer.restore(self.state)
-        changes = check_changes(str(host["config"]), self.config, self.run_dir)
-        if self.schedule.total_steps < step:
-            raise ValueError(f"train.total_steps={self.schedule.total_steps} is below the "
-                             f"checkpoint's step {step} in {self.run_dir}")
-        self.config_changes = changes                # written to config.json once run() resumes
-        counters = json.loads(str(host["counters"]))
-        self.collector.check_resumable(counters["backend"])
-        self.updater.restore(agent_state, host["key"], counters["updates"], counters["pretrain_updates"])
-        self.replay.load_state_dict(host["replay"])
-        self.step, self.episodes = counters["step"], counters["episodes"]
-        self.latest = counters["latest"]
-        try:
-            self.collector.restore(host)
-        except ValueError as error:
-            raise CheckpointError(f"checkpoint step {step} in {self.checkpointer.directory}: "
-                                  f"{error}") from None
-        assert step == self.step, (step, self.step)
-
-    # ------------------------------------------------------------------------------ collection
     def collect_step(self) -> dict[str, float] | None:
         """Stores the collector's records until one environment step arrived; returns episode
         stats when that step ended an episode."""
@@ -167,7 +126,6 @@ class Trainer:
                         self.episodes += 1
                     return episode
 
-    # ------------------------------------------------------------------------------- training
     def _train(self) -> None:
         """A train step (:class:`updater.Updater`) whose metrics and state are checked before the
         state is used: before the collector acts with it (every `sync_every` train steps), before
@@ -186,8 +144,7 @@ class Trainer:
             with self.timings("log"):
                 step, metrics = checked
                 start_time, start_step = self._rate_start
-                elapsed = time.perf_counter() - start_time
-                metrics["steps_per_second"] = (step - start_step) / max(elapsed, 1e-9)
+                metrics["steps_per_second"] = (step - start_step) / max(time.perf_counter() - start_time, 1e-9)
                 metrics["updates"] = float(self.updates)                            # gradient steps
                 metrics["pretrain_updates"] = float(self.updater.pretrain_updates)  # model-only ones
                 metrics.update(self.collector.metrics())                             # e.g. actor restarts
@@ -195,9 +152,31 @@ class Trainer:
 
     def evaluate(self) -> dict[str, float]:
         """Evaluation episodes (no action repeat) with the figures written under eval/<step>/."""
-        summary = self.evaluator(self.state, self.step)
+        self._check_pending()
+        with self.timings("evaluate"):
+            summary = self.evaluator(self.state, self.step)
         self.log.write(self.step, summary, prefix="eval/")
         self.latest["eval_return"] = summary["return"]
+        return summary
+
+    def _iteration(self) -> dict[str, float] | None:
+        """One environment step stored, and what the schedule runs after it; returns the
+        evaluation's summary where one ran."""
+        episode, schedule, summary = self.collect_step(), self.schedule, None
+        if episode is not None:
+            with self.timings("log"):
+                self.log.write(self.step, episode, prefix="train_episode/")
+            self.latest["train_return"] = round(episode["return"], 2)
+        if schedule.trains(self.step) and self.replay.can_sample():
+            self.updater.pretrain_model(self.replay, self.step,
+                                        functools.partial(self.log.write, prefix="pretrain/"))
+            for _ in range(schedule.updates_per_step):
+                self._train()
+        if schedule.evaluates(self.step):
+            summary = self.evaluate()
+        if schedule.checkpoints(self.step):
+            self._check_pending()
+            self.save()
         return summary
 
     def run(self) -> dict[str, float]:
@@ -210,58 +189,36 @@ class Trainer:
         The collector starts here and is closed (every thread, process or Ray actor stopped)
         before it returns or raises; steps actors sent beyond `total_steps` are not stored.
         """
-        schedule = self.schedule
-        final = self.run_dir / "final_eval.json"
-        if self.step >= schedule.total_steps and final.exists():
-            print(f"{self.run_dir} already finished at step {self.step} (train.total_steps="
-                  f"{schedule.total_steps}); extend it with --config.train.total_steps=N", flush=True)
+        total, final = self.schedule.total_steps, self.run_dir / "final_eval.json"
+        if self.step >= total and final.exists():
+            print(f"{self.run_dir} already finished at step {self.step} (train.total_steps={total}); "
+                  f"extend it with --config.train.total_steps=N", flush=True)
             return json.loads(final.read_text())
         if self.config_changes:
             save_config(self.config, self.run_dir)
             print("resume with " + ", ".join(f"{k}: {a!r} -> {b!r}"
                                              for k, (a, b) in self.config_changes.items()), flush=True)
             self.config_changes = {}
-        progress = Progress(schedule.total_steps, initial=self.step)
-        pretrain_log = functools.partial(self.log.write, prefix="pretrain/")
+        progress = Progress(total, initial=self.step)
         self._rate_start = (time.perf_counter(), self.step)
         summary = self.evaluator.written(self.step)                # before a resume
         with stop_requests(self.stop.request):
             try:
                 self.collector.start()
-                while self.step < schedule.total_steps:
+                while self.step < total:
                     self.stop.check()
-                    episode = self.collect_step()
-                    with self.timings("log"):
-                        if episode is not None:
-                            self.log.write(self.step, episode, prefix="train_episode/")
-                            self.latest["train_return"] = round(episode["return"], 2)
-                    if schedule.trains(self.step) and self.replay.can_sample():
-                        self.updater.pretrain_model(self.replay, self.step, pretrain_log)
-                        for _ in range(schedule.updates_per_step):
-                            self._train()
-                    if schedule.evaluates(self.step):
-                        self._check_pending()
-                        with self.timings("evaluate"):
-                            summary = self.evaluate()
-                    if schedule.checkpoints(self.step):
-                        self._check_pending()
-                        self.save()
+                    summary = self._iteration() or summary
                     with self.timings("log"):
                         progress.update(1, **self.latest)
                 self._check_pending()
-                if not summary or not schedule.evaluates(self.step):
-                    with self.timings("evaluate"):
-                        summary = self.evaluate()
+                if not summary or not self.schedule.evaluates(self.step):
+                    summary = self.evaluate()
                 self.save()
             except StopRequested:
                 self.collector.close()
                 self._check_pending()
                 self.save()
-                name = signal.Signals(self.stop.signum).name
-                message = (f"{name} at step {self.step}: checkpoint written; continue with "
-                           f"python -m experiments.run --resume {self.run_dir}")
-                print("\n" + message, flush=True)
-                raise Interrupted(self.stop.signum, message) from None
+                raise Interrupted.at_checkpoint(self.stop.signum, self.step, self.run_dir) from None
             finally:
                 self.collector.close()
                 progress.close()

@@ -43,7 +43,7 @@ def check_run(trainer, total_steps, every_actor_delivers=True):
         assert (actor == index).all()
         assert first[0]
         assert (np.diff(versions) >= 0).all(), versions      # one policy stream per shard
-    assert max(int(v.max()) for v, _, _ in records) > 0     # steps acted by pushed policies
+    assert max(int(v.max()) for v, _, _ in records if len(v)) > 0     # steps acted by pushed policies
     assert trainer.updates > 0 and int(trainer.state.step) == trainer.updates
 
 

@@ -468,13 +468,13 @@ def _poisoned_copy(finished_run, tmp_path, format_version, monkeypatch):
     run_dir = tmp_path / f"poisoned{format_version}"
     shutil.copytree(finished_run.run_dir, run_dir)
     trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
-    host = {**trainer._host_state(), "env": payload}
+    host = {**trainer.checkpointer.host_state(trainer.step, trainer.episodes, trainer.latest), "env": payload}
     host["stepper"]["env"] = payload
     trainer.close()
     shutil.rmtree(run_dir / "checkpoints")
     monkeypatch.setattr(checkpoint, "FORMAT_VERSION", format_version)
     with checkpoint.Checkpointer(run_dir / "checkpoints") as writer:
-        writer.save(40, trainer.state, host, trainer.checkpoint_info)
+        writer.save(40, trainer.state, host, trainer.checkpointer.info)
     monkeypatch.undo()
     return run_dir, marker
 
@@ -496,3 +496,19 @@ def test_a_poisoned_checkpoint_is_refused_without_running_it(finished_run, tmp_p
         training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
     assert evaluate.main(["--run", str(run_dir), "--episodes", "1"])["episodes"] == 1  # reads the agent alone
     assert not marker.exists()
+
+
+def test_a_checkpoint_whose_counters_disagree_with_its_step_is_refused(finished_run, tmp_path):
+    from jax_interp_drive import checkpoint
+
+    run_dir = tmp_path / "mismatched"
+    shutil.copytree(finished_run.run_dir, run_dir)
+    trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
+    host = trainer.checkpointer.host_state(trainer.step - 1, trainer.episodes, trainer.latest)
+    state, info = trainer.state, trainer.checkpointer.info
+    trainer.close()
+    shutil.rmtree(run_dir / "checkpoints")
+    with checkpoint.Checkpointer(run_dir / "checkpoints") as writer:
+        writer.save(40, state, host, info)                    # step 40, counters of step 39
+    with pytest.raises(checkpoint.CheckpointError, match="checkpoint step 40 in .*: its counters hold step 39"):
+        training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
