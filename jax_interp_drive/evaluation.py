@@ -77,9 +77,9 @@ class Episode:
     out_of_lane: bool = False
     ticks: int = 0
     # Per-class mask metrics (mask_metrics.py): [I, T, D] counts (K, 3) per frame; and for a
-    # collision, per kept frame, whether a true vehicle was in view and whether it was decoded.
+    # collision, per kept frame, whether a true vehicle was in view, decoded and drawn.
     mask_counts: list[np.ndarray] = dataclasses.field(default_factory=list)
-    collision_marks: tuple[np.ndarray, np.ndarray] | None = None
+    collision_marks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     seed: int = -1                                 # the reset seed (the scenario)
     route_type: str = ""                           # scenarios.route_type of its planned route
 

@@ -30,6 +30,8 @@ CLASSES = ("offroad", "road", "marking", "route", "vehicle", "ego", "stop_line")
 REPORTED = CLASSES[1:] + ("vehicle_ahead",)  # the classes with metrics (off-road is background)
 VEHICLE, EGO = CLASSES.index("vehicle"), CLASSES.index("ego")
 COLLISION_FRAMES = 4  # frames before impact in which the colliding vehicle may have been decoded
+DRAWN_IOU = 0.25      # the colliding vehicle counts as drawn where its local IoU reaches this ...
+DRAWN_MARGIN = 3      # ... within its bounding box grown by this many pixels on every side
 
 
 def palette(history_frames: int = 4) -> tuple[np.ndarray, np.ndarray]:
@@ -137,24 +139,33 @@ def ego_pixel(sensors_config) -> tuple[float, float]:
 
 
 def collision_frames(true_classes: np.ndarray, decoded_classes: np.ndarray,
-                     sensors_config) -> tuple[np.ndarray, np.ndarray]:
-    """Per frame (N, H, W) labels: whether a true vehicle is in view, and whether the decoded mask
-    shows the one nearest the ego (any of its pixels decoded as vehicle). Both (N,) bool."""
-    in_view, decoded = np.zeros(len(true_classes), bool), np.zeros(len(true_classes), bool)
+                     sensors_config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per frame (N, H, W) labels, each (N,) bool, of the true vehicle nearest the ego: whether
+    one is in view; whether the decoded mask shows it (any of its pixels decoded as vehicle); and
+    whether it is drawn there, not only hazed over: the IoU of its pixels with the decoded vehicle
+    pixels inside its bounding box grown by ``DRAWN_MARGIN`` pixels is at least ``DRAWN_IOU``."""
+    in_view, decoded, drawn = (np.zeros(len(true_classes), bool) for _ in range(3))
     for i, (true, guess) in enumerate(zip(true_classes, decoded_classes)):
         blob = nearest_vehicle(true, ego_pixel(sensors_config))
         if blob is not None:
+            rows, cols = np.nonzero(blob)
+            window = (slice(max(rows.min() - DRAWN_MARGIN, 0), rows.max() + DRAWN_MARGIN + 1),
+                      slice(max(cols.min() - DRAWN_MARGIN, 0), cols.max() + DRAWN_MARGIN + 1))
+            near = guess[window] == VEHICLE
+            overlap = np.sum(blob[window] & near)
             in_view[i], decoded[i] = True, bool(np.any(blob & (guess == VEHICLE)))
-    return in_view, decoded
+            drawn[i] = overlap >= DRAWN_IOU * np.sum(blob[window] | near)
+    return in_view, decoded, drawn
 
 
-def collision_metrics(marks: Sequence[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
-    """Over collisions (one :func:`collision_frames` pair each, frames up to the impact): the
-    share whose true mask showed a vehicle in any of the last ``COLLISION_FRAMES`` frames, and
-    the share whose decoded mask showed that (nearest) vehicle in any of them."""
+def collision_metrics(marks: Sequence[tuple[np.ndarray, ...]]) -> dict[str, float]:
+    """Over collisions (one :func:`collision_frames` triple each, frames up to the impact): the
+    share whose true mask showed a vehicle in any of the last ``COLLISION_FRAMES`` frames, the
+    share whose decoded mask showed that (nearest) vehicle in any of them, and the share where it
+    was drawn (its local IoU at least ``DRAWN_IOU``) in any of them."""
     if not len(marks):
         return {}
-    in_view = [bool(np.any(v[-COLLISION_FRAMES:])) for v, _ in marks]
-    seen = [bool(np.any(d[-COLLISION_FRAMES:])) for _, d in marks]
-    return {"collision_vehicle_in_view_rate": float(np.mean(in_view)),
-            "collision_vehicle_decoded_rate": float(np.mean(seen)), "collisions": float(len(marks))}
+    rates = [np.mean([bool(np.any(mark[k][-COLLISION_FRAMES:])) for mark in marks]) for k in range(3)]
+    return {"collision_vehicle_in_view_rate": float(rates[0]),
+            "collision_vehicle_decoded_rate": float(rates[1]),
+            "collision_vehicle_drawn_rate": float(rates[2]), "collisions": float(len(marks))}

@@ -167,10 +167,12 @@ def failure_strip(
     )
 
 
-def vehicle_marks(in_view: Sequence[bool], decoded: Sequence[bool]) -> list[str]:
-    """Per frame: "no car" (no true vehicle in view), "car seen" (the one nearest the ego
-    decoded) or "car MISSED" (``mask_metrics.collision_frames``' flags)."""
-    return ["car seen" if d else "car MISSED" if v else "no car" for v, d in zip(in_view, decoded, strict=True)]
+def vehicle_marks(in_view: Sequence[bool], decoded: Sequence[bool], drawn: Sequence[bool]) -> list[str]:
+    """Per frame, of the true vehicle nearest the ego (``mask_metrics.collision_frames``' flags):
+    "no car" (none in view), "car drawn" (decoded at its place), "car hazed" (some of its pixels
+    decoded as vehicle, not drawn) or "car MISSED"."""
+    return ["car drawn" if w else "car hazed" if d else "car MISSED" if v else "no car"
+            for v, d, w in zip(in_view, decoded, drawn, strict=True)]
 
 
 def save_png(path: str | Path, image: np.ndarray) -> Path:

@@ -99,15 +99,21 @@ def test_collision_frames_take_the_vehicle_nearest_the_ego():
     decoded[0] = ROAD
     decoded[0, 0, 7] = VEHICLE                    # only the far one decoded
     t, d = (mm.pixel_classes(mm.unit_mask(x)) for x in (true, decoded))
-    in_view, seen = mm.collision_frames(t, d, geometry())
-    assert in_view.tolist() == [True, False] and seen.tolist() == [False, False]
-    _, seen = mm.collision_frames(t, mm.pixel_classes(mm.unit_mask(hand_made_frames()[1])), geometry())
-    assert seen.tolist() == [True, False]
-    # collisions: seen 5 frames before impact only (too early), seen at impact, never in view
-    marks = [(np.ones(5, bool), np.array([1, 0, 0, 0, 0], bool)), (np.ones(2, bool), np.array([0, 1], bool)),
-             (np.zeros(6, bool), np.zeros(6, bool))]
+    in_view, seen, drawn = mm.collision_frames(t, d, geometry())
+    assert in_view.tolist() == [True, False] and seen.tolist() == drawn.tolist() == [False, False]
+    _, seen, drawn = mm.collision_frames(t, mm.pixel_classes(mm.unit_mask(hand_made_frames()[1])), geometry())
+    assert seen.tolist() == [True, False] and drawn.tolist() == [True, False]     # local IoU 2 / 6
+    haze = hand_made_frames()[1]
+    haze[0] = VEHICLE                             # vehicle everywhere: its 4 pixels among 64
+    _, seen, drawn = mm.collision_frames(t, mm.pixel_classes(mm.unit_mask(haze)), geometry())
+    assert seen.tolist() == [True, False] and drawn.tolist() == [False, False]
+    # collisions: seen 5 frames before impact only (too early), seen and drawn at impact, never in view
+    marks = [(np.ones(5, bool), np.array([1, 0, 0, 0, 0], bool), np.array([1, 0, 0, 0, 0], bool)),
+             (np.ones(2, bool), np.array([0, 1], bool), np.array([0, 1], bool)),
+             (np.zeros(6, bool), np.zeros(6, bool), np.zeros(6, bool))]
     assert mm.collision_metrics(marks) == {"collision_vehicle_in_view_rate": 2 / 3,
-                                           "collision_vehicle_decoded_rate": 1 / 3, "collisions": 3.0}
+                                           "collision_vehicle_decoded_rate": 1 / 3,
+                                           "collision_vehicle_drawn_rate": 1 / 3, "collisions": 3.0}
     assert mm.collision_metrics([]) == {}
 
 
@@ -123,17 +129,19 @@ def test_evaluation_summary_keeps_the_class_metrics_and_collision_share():
     episodes[0].collision_marks = mm.collision_frames(t, d, geometry())
     summary = evaluation.summarize(episodes)
     assert summary["mask_iou/vehicle"] == pytest.approx(2 / 6) and summary["mask_recall/vehicle_ahead"] == 0.5
-    assert summary["collision_vehicle_decoded_rate"] == 1.0 and summary["collisions"] == 1.0
+    assert summary["collision_vehicle_decoded_rate"] == summary["collision_vehicle_drawn_rate"] == 1.0
+    assert summary["collisions"] == 1.0
     assert mm.collision_frames(t, d, geometry())[1].tolist() == [True, False]
 
 
 def test_collision_strip_labels_each_frame_with_its_mark():
     from jax_interp_drive import viz
 
-    assert viz.vehicle_marks([True, True, False], [True, False, False]) == ["car seen", "car MISSED", "no car"]
+    assert viz.vehicle_marks([True, True, True, False], [True, True, False, False], [True, False, False, False]) == [
+        "car drawn", "car hazed", "car MISSED", "no car"]
     frames = {"birdeye": np.zeros((3, 8, 8, 3), np.uint8)}
     marked = viz.failure_strip(frames, frames, 2, ["birdeye"], title="t", times=["a", "b", "c"],
-                               marks=viz.vehicle_marks([True] * 3, [False] * 3))
+                               marks=viz.vehicle_marks([True] * 3, [False] * 3, [False] * 3))
     plain = viz.failure_strip(frames, frames, 2, ["birdeye"], title="t", times=["a", "b", "c"])
     assert marked.shape == plain.shape and not np.array_equal(marked, plain)
     with pytest.raises(ValueError, match="marks need one time label each"):
