@@ -102,28 +102,28 @@ std::unique_ptr<Plan> make_plan_of(const Problem& p, dnnl::algorithm direct) {
                         plain(p.src, p.in_type, false), any_weights(p.weights, p.in_type),
                         plain(p.dst, forward ? p.out_type : p.in_type, false), p.strides, dilation, p.pad_l,
                         p.pad_r);
+  // Weights are reordered into the primitive's blocked layout; backward-weights' result out of it.
+  bool weights_out = false;
   if (forward) {
     plan->blocked_md = fwd_pd.weights_desc();
     plan->conv = Fwd(fwd_pd);
-    plan->reorder = dnnl::reorder(dnnl::reorder::primitive_desc(rt.engine, plan->weights_md, rt.engine,
-                                                                 plan->blocked_md));
   } else if (p.pass == Pass::kBackwardData) {
     auto pd = DNNL_PD_HINT(BwdData, rt.engine, fwd_pd, direct, plan->src_md,
                            any_weights(p.weights, p.in_type), plan->dst_md, p.strides, dilation, p.pad_l,
                            p.pad_r);
     plan->blocked_md = pd.weights_desc();
     plan->conv = BwdData(pd);
-    plan->reorder = dnnl::reorder(dnnl::reorder::primitive_desc(rt.engine, plan->weights_md, rt.engine,
-                                                                 plan->blocked_md));
   } else {
     auto pd = DNNL_PD_HINT(BwdWeights, rt.engine, fwd_pd, direct, plan->src_md,
                            any_weights(p.weights, p.out_type), plan->dst_md, p.strides, dilation, p.pad_l,
                            p.pad_r);
     plan->blocked_md = pd.diff_weights_desc();
     plan->conv = BwdWeights(pd);
-    plan->reorder = dnnl::reorder(dnnl::reorder::primitive_desc(rt.engine, plan->blocked_md, rt.engine,
-                                                                 plan->weights_md));
+    weights_out = true;
   }
+  const auto& from = weights_out ? plan->blocked_md : plan->weights_md;
+  const auto& to = weights_out ? plan->weights_md : plan->blocked_md;
+  plan->reorder = dnnl::reorder(dnnl::reorder::primitive_desc(rt.engine, from, rt.engine, to));
   plan->blocked = memory(plan->blocked_md, rt.engine);
   return plan;
 }
