@@ -29,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))   # run from anywhere
 
-from benchmarks.train_step import flops_of, matmul_gflops  # noqa: E402
+from benchmarks.train_step import flops_of, matmul_gflops, random_batch  # noqa: E402
 from jax_interp_drive import algorithms, envs, train_state  # noqa: E402
 from jax_interp_drive.baselines import dqn  # noqa: E402
 from jax_interp_drive.experiment import EnvSpec, add_policy_observations  # noqa: E402
@@ -44,18 +44,13 @@ def experiment_config(name: str):
     return module.get_config()
 
 
-def agent_batch(env: EnvSpec, batch_size: int, seq_len: int, agent: str, seed: int = 0) -> dict:
-    """A random (B, T) replay batch of the environment's observations, in the step convention."""
-    rng = np.random.default_rng(seed)
-    lead = (batch_size, seq_len)
-    batch = {name: (rng.integers(0, 256, lead + shape, dtype=np.uint8) if env.dtypes[name] == np.uint8
-                    else rng.uniform(0, 1, lead + shape).astype(env.dtypes[name]))
-             for name, shape in env.shapes.items()}
-    action = (dqn.ACTIONS[rng.integers(0, dqn.NUM_ACTIONS, lead)] if agent == "dqn"     # its action set
-              else rng.uniform(-1, 1, lead + (env.action_dim,)).astype(np.float32))
-    batch.update(action=np.asarray(action, np.float32), reward=rng.normal(size=lead).astype(np.float32),
-                 is_first=rng.random(lead) < 0.05, is_terminal=rng.random(lead) < 0.01,
-                 is_truncated=np.zeros(lead, bool))
+def agent_batch(env: EnvSpec, group, agent: str, seed: int = 0) -> dict:
+    """`train_step.random_batch` for the agent's group, with DQN's actions from its action set."""
+    batch = random_batch(group, env.shapes, env.action_dim, seed)
+    if agent == "dqn":
+        rng = np.random.default_rng(seed)
+        batch["action"] = np.asarray(dqn.ACTIONS[rng.integers(0, dqn.NUM_ACTIONS, batch["reward"].shape)], np.float32)
+    batch["is_truncated"] = np.zeros_like(batch["is_first"])
     batch["is_first"][:, 0] = True
     return batch
 
@@ -71,7 +66,7 @@ def bench_agent(config, agent: str, steps: int) -> dict:
     group = config[agent]
     module = algorithms.get(agent)
     state = module.init(jax.random.key(0), group, spec.shapes, spec.action_dim)
-    batch = agent_batch(spec, group.batch_size, group.seq_len, agent)
+    batch = agent_batch(spec, group, agent)
     try:        # XLA's FLOP count of the step as one jitted function, where it is one
         flops = flops_of(jax.jit(module.train_step).lower(state, train_state.validate_batch(state, batch),
                                                           jax.random.key(1)).compile())
