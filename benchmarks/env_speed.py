@@ -4,7 +4,9 @@ Run on one core:  python benchmarks/env_speed.py [--quick] [--json PATH]
 
 Rows: stock highway-env ``intersection-v1`` with continuous actions at 10 Hz (policy and
 simulation), the town built from stock highway-env classes (``fast=False``), and ours
-(``fast=True``), at 20, 50 and 100 NPCs, with and without the three images. Each row runs in a
+(``fast=True``), at 20, 50 and 100 NPCs, with and without the three images; then ours as the
+CPU preset trains it (``experiments/urban_cpu.py``: 32x32 images, action repeat 4, so the
+images are drawn on every fourth tick) at 30 and 100 NPCs. Each row runs in a
 fresh process pinned to one core with ``OMP_NUM_THREADS=1`` (and the other BLAS thread limits);
 the figure is the median over runs of ticks per second of CPU time (``time.thread_time``), with
 the wall-clock figure beside it (on a shared machine the wall time also counts waits for a core).
@@ -34,7 +36,7 @@ def _actions(n):
 
 
 def _time_env(env, ticks, runs, seed):
-    """Median ticks/s (CPU, wall) over ``runs`` runs of ``ticks`` ticks."""
+    """Median ticks/s (CPU, wall) over ``runs`` runs of ``ticks`` steps."""
     import numpy as np
 
     actions = _actions(ticks)
@@ -42,15 +44,17 @@ def _time_env(env, ticks, runs, seed):
     for run in range(runs):
         env.reset(seed=seed + run)
         cpu = wall = 0.0
+        run_ticks = 0
         for action in actions:
             c0, w0 = time.thread_time(), time.perf_counter()
-            _, _, terminated, truncated, _ = env.step(action)
+            _, _, terminated, truncated, info = env.step(action)
             cpu += time.thread_time() - c0
             wall += time.perf_counter() - w0
+            run_ticks += info.get("ticks", 1)    # an action repeat steps several ticks
             if terminated or truncated:
                 env.reset()
-        cpu_rates.append(ticks / cpu)
-        wall_rates.append(ticks / wall)
+        cpu_rates.append(run_ticks / cpu)
+        wall_rates.append(run_ticks / wall)
     return float(np.median(cpu_rates)), float(np.median(wall_rates))
 
 
@@ -92,6 +96,14 @@ def _worker(spec):
         return {"npc_crashes": crashes, "stuck_removed": stuck, "mean_speed": speeds}
     from jax_interp_drive import envs
 
+    if kind == "preset":
+        from experiments import urban_cpu
+
+        preset = urban_cpu.get_config()
+        env = envs.make_env({**preset.env.to_dict(), "num_vehicles": spec["vehicles"]},
+                            action_repeat=preset.train.action_repeat)
+        cpu, wall = _time_env(env, spec["ticks"], spec["runs"], 0)
+        return {"ticks_per_s": cpu, "wall_ticks_per_s": wall, "action_repeat": env.repeat}
     env = envs.UrbanEnv({"num_vehicles": spec["vehicles"], "images": spec["images"], "fast": kind == "ours",
                          "traffic_lights": kind == "ours"})
     cpu, wall = _time_env(env, spec["ticks"], spec["runs"], 0)
@@ -126,6 +138,9 @@ def main():
                 else:
                     ticks = 20 if args.quick else 300
                 rows.append((label, {"kind": kind, "vehicles": vehicles, "images": images, "ticks": ticks, "runs": runs}))
+    for vehicles in (30, 100):
+        rows.append(("town, ours, CPU preset", {"kind": "preset", "vehicles": vehicles, "images": True,
+                                                "ticks": 20 if args.quick else 150, "runs": runs}))
     results = []
     print(f"{'environment':26s} {'NPCs':>5s} {'images':>6s} {'ticks/s (CPU)':>14s} {'ticks/s (wall)':>15s}")
     for label, spec in rows:

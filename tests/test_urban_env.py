@@ -63,6 +63,29 @@ def test_identical_seeds_and_actions_give_identical_episodes():
     assert any(not np.array_equal(frames_a[0][k], frames_c[0][k]) for k in frames_a[0])
 
 
+def test_an_action_repeat_draws_the_images_of_stepping_every_tick():
+    """ActionRepeat draws the sensors on its last tick only (UrbanEnv.tick, then observe); the
+    bird-eye's fading history of the other vehicles must still hold every tick."""
+    config = {"grid": 2, "num_vehicles": 12, "sensors": {"image_size": 32, "view_m": 16.0, "ego_offset_m": 4.0}}
+    action = np.array([0.5, 0.0], np.float32)
+    every_tick, repeated = envs.UrbanEnv(config), envs.make_env(config, action_repeat=4)
+    obs_a, _ = every_tick.reset(seed=5)
+    obs_b, _ = repeated.reset(seed=5)
+    faded = 0
+    for _ in range(15):
+        for _ in range(4):
+            obs_a, _, terminated, truncated, _ = every_tick.step(action)
+        obs_b, _, terminated_b, truncated_b, info = repeated.step(action)
+        assert info["ticks"] == 4 and (terminated, truncated) == (terminated_b, truncated_b) == (False, False)
+        for name in obs_a:
+            np.testing.assert_array_equal(obs_a[name], obs_b[name], err_msg=name)
+        green = obs_b["birdeye"][..., 1]   # a past frame's vehicle: (0, g, 0) with 0 < g < 255
+        faded += bool(np.any((obs_b["birdeye"][..., 0] == 0) & (obs_b["birdeye"][..., 2] == 0)
+                             & (green > 0) & (green < 255)))
+        np.testing.assert_array_equal(repeated.unwrapped.observe()["birdeye"], obs_b["birdeye"])  # drawn once
+    assert faded >= 3   # the history was in view, so the comparison covered it
+
+
 def test_info_has_every_term_and_reward_is_the_paper_formula():
     env = _empty_env()
     _, info = env.reset(seed=1)

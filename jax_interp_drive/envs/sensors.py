@@ -197,6 +197,7 @@ class SensorRig:
         ego, others, route, stop_lines, stop_states = _checked_inputs(
             ego, others, route, stop_lines, stop_states
         )
+        shrunk = self._shrunk_boxes(ego, others)  # (N + 1, 4, 2), the ego last
         canvas_from_world = self._canvas_from_ego_fine @ ego_from_world(ego)  # (3, 3)
         labels = cv2.warpAffine(
             self.world_map.labels,
@@ -204,8 +205,6 @@ class SensorRig:
             (self.fine_size, self.fine_size), flags=cv2.INTER_NEAREST,
             borderMode=cv2.BORDER_CONSTANT, borderValue=LABEL_OFFROAD,
         )  # (Sf, Sf) uint8
-        # OpenCV fills both boundary pixels, so boxes are drawn one canvas pixel smaller.
-        shrunk = box_corners(np.vstack([others, ego[None]]), shrink=1.0 / self.fine_ppm)
         ego_px = fixed(shrunk[-1] @ canvas_from_world[:2, :2].T + canvas_from_world[:2, 2])
         boxes_px = boxes_on_canvas(shrunk[:-1], canvas_from_world, self.fine_size)  # (n, 4, 2) fixed point
         route_px = None
@@ -219,6 +218,17 @@ class SensorRig:
         }
         self.birdeye.remember(shrunk[:-1])
         return images
+
+    def remember(self, ego, others) -> None:
+        """Appends ``others`` to the bird-eye history without drawing (a tick no one observes);
+        ``ego`` (5,) and ``others`` (N, 5) as in :meth:`render`."""
+        ego, others, *_ = _checked_inputs(ego, others, (), None, None)
+        self.birdeye.remember(self._shrunk_boxes(ego, others)[:-1])
+
+    def _shrunk_boxes(self, ego: np.ndarray, others: np.ndarray) -> np.ndarray:
+        """(N + 1, 4, 2) world corners of ``others`` and then the ego, one canvas pixel smaller
+        (OpenCV fills both boundary pixels)."""
+        return box_corners(np.vstack([others, ego[None]]), shrink=1.0 / self.fine_ppm)
 
     def composite(self, images, scale=4) -> np.ndarray:
         """Side-by-side camera | lidar | bird-eye, upscaled ``scale`` times, with titles."""

@@ -217,6 +217,7 @@ class UrbanEnv(gym.Env):
         self.ego: Vehicle | None = None
         self.route: Route | None = None
         self._images: dict[str, np.ndarray] | None = None
+        self._unobserved_boxes: tuple[np.ndarray, np.ndarray] | None = None  # a tick not drawn
 
     @property
     def ticks(self) -> int:
@@ -244,10 +245,10 @@ class UrbanEnv(gym.Env):
         self._start_arc = self._arc
         self._ticks = 0
         self._ended = False
-        self._images = self._observe()
+        self._images = None
         info = self._info(dict.fromkeys(REWARD_TERMS, 0.0), collision=False, out_of_lane=False,
                           completed=False, ran_red=False, lateral=lateral)
-        return self._images, info
+        return self.observe(), info
 
     def _plan_route(self, lane_index: LaneIndex, s: float) -> list[LaneIndex]:
         """Shortest path to a random road end ``min_route_m``..``max_route_m`` ahead."""
@@ -265,6 +266,23 @@ class UrbanEnv(gym.Env):
         return [lane_index, *lanes]
 
     def step(self, action):
+        reward, terminated, truncated, info = self.tick(action)
+        return self.observe(), reward, terminated, truncated, info
+
+    def observe(self) -> dict[str, np.ndarray]:
+        """The observation of the current tick: the three images and the vectors, drawn at the
+        first call after a tick or reset."""
+        if self._images is None:
+            self._unobserved_boxes = None       # drawing the images adds this tick to the history
+            self._images = self._observe()
+        return self._images
+
+    def tick(self, action) -> tuple[float, bool, bool, dict]:
+        """``step`` without drawing the sensors: (reward, terminated, truncated, info).
+
+        The bird-eye's vehicle history still records every tick (this one at the next tick
+        unless ``observe()`` draws it), so ``observe()`` after any number of ticks draws the same
+        images as ``step`` would have (``ActionRepeat`` draws only its last tick)."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (2,):
             raise ValueError(f"action must have shape (2,) [acceleration, steering], got {action.shape}")
@@ -275,6 +293,8 @@ class UrbanEnv(gym.Env):
         if self._ended:
             raise RuntimeError(f"the episode ended at tick {self._ticks} (terminated or truncated): "
                                f"call reset() before step()")
+        if self._unobserved_boxes is not None:
+            self.rig.remember(*self._unobserved_boxes)
         c, ego = self.config, self.ego
         a = np.clip(action, -1.0, 1.0)
         steer = float(c.max_steer * a[1])
@@ -303,10 +323,11 @@ class UrbanEnv(gym.Env):
         terminated = collision or completed or (out_of_lane and c.terminate_out_of_lane)
         truncated = not terminated and self._ticks >= c.max_ticks
         self._ended = terminated or truncated
-        self._images = self._observe()
+        self._unobserved_boxes = self._vehicle_boxes() if c.images else None
+        self._images = None
         info = self._info(terms, collision=collision, out_of_lane=out_of_lane, completed=completed,
                           ran_red=self._ran_red_light(previous, ego.position, states), lateral=lateral)
-        return self._images, float(reward), bool(terminated), bool(truncated), info
+        return float(reward), bool(terminated), bool(truncated), info
 
     def _ran_red_light(self, start: np.ndarray, end: np.ndarray, states: np.ndarray | None) -> bool:
         """Whether the ego's centre crossed a red stop line, driving into the junction."""
@@ -390,15 +411,19 @@ class UrbanEnv(gym.Env):
             [ego.speed / c.desired_speed, lateral / c.out_lane_threshold, heading_error],
             route_points.ravel(), vehicles.ravel(), signal]).astype(np.float32)
 
-    def _render_sensors(self) -> dict[str, np.ndarray]:
+    def _vehicle_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """The ego's (5,) and the other vehicles' (N, 5) [x, y, heading, length, width] boxes,
+        those within reach of the view only."""
         ego = self.ego
         others = [v for v in self.traffic.road.vehicles if v is not ego]
         boxes = np.array([[*v.position, v.heading, v.LENGTH, v.WIDTH] for v in others]).reshape(-1, 5)
         boxes = boxes[np.hypot(*(boxes[:, :2] - ego.position).T) < self._view_radius]
+        return np.array([*ego.position, ego.heading, ego.LENGTH, ego.WIDTH]), boxes
+
+    def _render_sensors(self) -> dict[str, np.ndarray]:
         states = self.traffic.stop_states
         return self.rig.render(
-            np.array([*ego.position, ego.heading, ego.LENGTH, ego.WIDTH]),
-            boxes,
+            *self._vehicle_boxes(),
             self.route.ahead(self._segment, self._arc, ROUTE_AHEAD_M),
             stop_lines=None if states is None else self.town.stop_lines,
             stop_states=states,
@@ -410,5 +435,5 @@ class UrbanEnv(gym.Env):
             return None
         if self.ego is None:
             raise RuntimeError("call reset() before render()")
-        images = self._images if self.config.images else self._render_sensors()
+        images = self.observe() if self.config.images else self._render_sensors()
         return self.rig.composite(images, scale=4)

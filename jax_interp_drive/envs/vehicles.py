@@ -2,7 +2,8 @@
 
 - :class:`FastVehicle` predicts its constant-steering trajectory without the stock ``deepcopy`` of
   the vehicle (which copies the whole road with it), integrating the same model on its state.
-- :class:`FastIDMVehicle`'s two controllers use ``min``/``max`` instead of ``np.clip`` on scalars.
+- :class:`FastIDMVehicle`'s act and its two controllers use ``min``/``max`` instead of ``np.clip`` on
+  scalars.
 
 Both skip their own closest-lane search while a road of ``roads.py`` batches it. The town's
 vehicles add behaviour on top of those exact classes (and are tested on their own):
@@ -59,8 +60,24 @@ class FastIDMVehicle(_DeferredLaneMixin, IDMVehicle):
     TIME_WANTED = 1.5
     DELTA = 4.0
 
-    # The two stock controllers below with np.clip (~10 µs on a scalar) replaced by min/max,
-    # which return the same float; every other operation is the stock one, in the stock order.
+    # The stock act and its two controllers below with np.clip (~10 µs on a scalar) replaced by
+    # min/max, which return the same float; every other operation is the stock one, in the stock order.
+    def act(self, action=None) -> None:
+        if self.crashed:
+            return
+        self.follow_road()
+        if self.enable_lane_change:
+            self.change_lane_policy()
+        steering = _clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
+                         self.MAX_STEERING_ANGLE)
+        front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.lane_index)
+        acceleration = self.acceleration(ego_vehicle=self, front_vehicle=front_vehicle, rear_vehicle=rear_vehicle)
+        if self.lane_index != self.target_lane_index:  # changing lane: the slower of both lanes
+            front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.target_lane_index)
+            acceleration = min(acceleration, self.acceleration(
+                ego_vehicle=self, front_vehicle=front_vehicle, rear_vehicle=rear_vehicle))
+        Vehicle.act(self, {"steering": steering, "acceleration": _clip(acceleration, -self.ACC_MAX, self.ACC_MAX)})
+
     def steering_control(self, target_lane_index: LaneIndex) -> float:
         target_lane = self.road.network.get_lane(target_lane_index)
         lane_coords = target_lane.local_coordinates(self.position)
@@ -117,7 +134,7 @@ class NPCVehicle(FastIDMVehicle):
             return
         obstacle = _StopLine(self.lane.position(s + to_line - 1.0 + self.DISTANCE_WANTED, 0.0))
         stop = self.acceleration(ego_vehicle=self, front_vehicle=obstacle)
-        self.action["acceleration"] = float(np.clip(min(self.action["acceleration"], stop), -self.ACC_MAX, self.ACC_MAX))
+        self.action["acceleration"] = float(_clip(min(self.action["acceleration"], stop), -self.ACC_MAX, self.ACC_MAX))
 
 
 class FastVehicle(_DeferredLaneMixin, Vehicle):

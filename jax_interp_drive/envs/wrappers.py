@@ -21,20 +21,28 @@ class ActionRepeat(gym.Wrapper):
     """Repeats each action ``repeat`` ticks, summing the rewards; stops early when the episode
     ends. The info is the last tick's, with ``collision``, ``ran_red_light`` and ``out_of_lane``
     OR-ed over the ticks run, the reward terms (``REWARD_TERMS``) summed over them, and
-    ``ticks`` the number of ticks run."""
+    ``ticks`` the number of ticks run. An environment with ``tick(action)`` (a step without
+    the observation) and ``observe()``, as ``UrbanEnv``, draws its sensors on the last tick only."""
 
     def __init__(self, env: gym.Env, repeat: int):
         if not isinstance(repeat, int | np.integer) or isinstance(repeat, bool) or repeat < 1:
             raise ValueError(f"action repeat must be a positive int, got {repeat!r}")
         super().__init__(env)
         self.repeat = int(repeat)
+        self._observes_once = hasattr(env, "tick") and hasattr(env, "observe")
+
+    def _tick(self, action):
+        """(observation or None where it is drawn later, reward, terminated, truncated, info)."""
+        if self._observes_once:
+            return None, *self.env.tick(action)
+        return self.env.step(action)
 
     def step(self, action):
         total = 0.0
         flags = dict.fromkeys(_OR_FLAGS, False)
         terms = {}
         for tick in range(1, self.repeat + 1):
-            obs, reward, terminated, truncated, info = self.env.step(action)
+            obs, reward, terminated, truncated, info = self._tick(action)
             total += float(reward)
             for key in _OR_FLAGS:
                 flags[key] |= bool(info.get(key, False))
@@ -43,6 +51,8 @@ class ActionRepeat(gym.Wrapper):
                     terms[key] = terms.get(key, 0.0) + float(info[key])
             if terminated or truncated:
                 break
+        if obs is None:
+            obs = self.env.observe()
         return obs, total, terminated, truncated, {**info, **flags, **terms, "ticks": tick}
 
 
