@@ -38,7 +38,12 @@ def main(argv: list[str] | None = None) -> dict:
                         help="act with the mean action (default: the config's eval.deterministic)")
     parser.add_argument("--action_repeat", type=int, default=None,
                         help="ticks per action (default: the config's eval.action_repeat)")
+    parser.add_argument("--record", type=int, default=None,
+                        help="with --out: episodes whose every frame feeds the figures (default: the "
+                             "config's eval.record_episodes)")
     args = parser.parse_args(argv)
+    if args.record is not None and args.record < 0:
+        parser.error(f"--record must be >= 0, got {args.record}")
     from jax_interp_drive import envs, evaluation, load_policy
     from jax_interp_drive.envs import scenarios
 
@@ -60,9 +65,11 @@ def main(argv: list[str] | None = None) -> dict:
         cfg.deterministic = args.deterministic
     key_eval, key_figures = jax.random.split(jax.random.key(config.seed + 17))
     summary, episodes = evaluation.evaluate(
-        policy.algo, policy.agent_state, policy.make_env(), key_eval,         episodes=scenarios.SIZES[args.split] if args.episodes is None else args.episodes, split=args.split,
+        policy.algo, policy.agent_state, policy.make_env(), key_eval,
+        episodes=scenarios.SIZES[args.split] if args.episodes is None else args.episodes, split=args.split,
         deterministic=cfg.deterministic, gamma=config[config.agent].gamma,
-        record_episodes=cfg.record_episodes if args.out else 0, keep_last=cfg.failure_frames,
+        record_episodes=(cfg.record_episodes if args.record is None else args.record) if args.out else 0,
+        keep_last=cfg.failure_frames,
         min_mask_frames=args.frames)
     summary = {**summary, "split": args.split, "num_vehicles": config.env.num_vehicles, "step": policy.step,
                "rows": evaluation.episode_rows(episodes)}

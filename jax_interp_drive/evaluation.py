@@ -316,6 +316,9 @@ def write_figures(out_dir, algo, state, episodes: list[Episode], cfg,
     - `frames.png`: sampled frames, true row above decoded row (camera | lidar | mask);
     - `episode.mp4`: true and decoded panels side by side, one frame per tick;
     - `prediction.png`: the prior rollout decoded from a filtered latent beside what happened.
+    From all recorded episodes:
+    - `vehicles.png`: frames whose true mask shows another vehicle, spread evenly over all such
+      frames, true above decoded, each with its vehicle IoU.
     From every episode that ended in a collision:
     - `collision_<i>.png`: its last `cfg.failure_frames` frames, true above decoded.
     Returns the paths written.
@@ -362,7 +365,27 @@ def write_figures(out_dir, algo, state, episodes: list[Episode], cfg,
                 *_enlarged(actual, predicted), names,
                 title=f"{title}: open-loop prior prediction from {times([start])[0]}",
                 times=times(range(start + 1, start + 1 + horizon)))))
+    picks = vehicle_frames(recorded, cfg.grid_frames)
+    if picks:
+        stacked = {i: _stacked(recorded[i]) for i, _, _ in picks}
+        written.append(viz.save_png(out / "vehicles.png", viz.frame_grid(
+            *({n: np.stack([stacked[i][side][n][t] for i, t, _ in picks]) for n in names} for side in (0, 1)),
+            names, title=f"{title}: frames with another vehicle in view, true above decoded (vehicle IoU)",
+            times=[f"{times([t])[0]}, IoU {iou:.2f}" for _, t, iou in picks])))
     return [str(p) for p in written]
+
+
+def vehicle_frames(episodes: list[Episode], count: int) -> list[tuple[int, int, float]]:
+    """(episode index, frame, vehicle IoU) of up to ``count`` frames whose true mask shows another
+    vehicle, spread evenly over all such frames of ``episodes`` in order."""
+    vehicle = mask_metrics.REPORTED.index("vehicle")
+    seen = [(i, t, counts[vehicle]) for i, ep in enumerate(episodes)
+            for t, counts in enumerate(ep.mask_counts) if counts[vehicle, 1] > 0]
+    if not seen or count < 1:
+        return []
+    picks = np.linspace(0, len(seen) - 1, min(count, len(seen))).round().astype(int)
+    return [(seen[k][0], seen[k][1], float(seen[k][2][0] / (seen[k][2][1] + seen[k][2][2] - seen[k][2][0])))
+            for k in picks]
 
 
 def _stacked(ep: Episode) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:

@@ -1,9 +1,9 @@
-"""The paper's mask error e against hand-computed cases, and the evaluation summary."""
+"""The paper's mask error e against hand-computed cases, the evaluation summary, the vehicle frames."""
 
 import numpy as np
 import pytest
 
-from jax_interp_drive import evaluation
+from jax_interp_drive import evaluation, mask_metrics
 
 
 def test_mask_error_hand_computed():
@@ -65,3 +65,23 @@ def test_returns_to_go_and_diagnostics_hand_computed():
     np.testing.assert_allclose(summary["q_bias"], (0 + 0 + 0 - 1) / 4)
     np.testing.assert_allclose(summary["reward/v_lon"], (6 + 2) / 2)
     assert summary["length_ticks"] == 8.0
+
+
+def test_vehicle_frames_spread_over_the_frames_with_a_vehicle_and_give_their_iou():
+    k = mask_metrics.REPORTED.index("vehicle")
+
+    def episode(vehicle_counts):   # per frame [I, T, D] of the vehicle class; other classes empty
+        counts = []
+        for ITD in vehicle_counts:
+            frame = np.zeros((len(mask_metrics.REPORTED), 3), np.int64)
+            frame[k] = ITD
+            counts.append(frame)
+        return evaluation.Episode(0.0, 0.0, len(counts), False, False, 0.0, [], {}, {}, [], [],
+                                  mask_counts=counts)
+
+    episodes = [episode([[0, 0, 3], [2, 4, 2], [0, 0, 0]]), episode([[1, 5, 1], [0, 3, 0], [3, 3, 3]])]
+    # Frames with a true vehicle: (0, 1) IoU 2/4, (1, 0) 1/5, (1, 1) 0/3, (1, 2) 3/3.
+    assert evaluation.vehicle_frames(episodes, 4) == [(0, 1, 0.5), (1, 0, 0.2), (1, 1, 0.0), (1, 2, 1.0)]
+    assert evaluation.vehicle_frames(episodes, 2) == [(0, 1, 0.5), (1, 2, 1.0)]   # first and last
+    assert evaluation.vehicle_frames(episodes[:1] + [episode([[0, 0, 5]])], 3) == [(0, 1, 0.5)]
+    assert evaluation.vehicle_frames([episode([[0, 0, 2]])], 3) == []
