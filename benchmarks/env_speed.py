@@ -1,6 +1,6 @@
 """Prints the environment's ticks per second, and the NPC crashes per 500-tick episode.
 
-Run on one core:  python benchmarks/env_speed.py [--quick] [--json PATH]
+Run on one core:  python benchmarks/env_speed.py [--quick] [--json PATH] [--baseline DIR]
 
 Rows: stock highway-env ``intersection-v1`` with continuous actions at 10 Hz (policy and
 simulation), the town built from stock highway-env classes (``fast=False``), and ours
@@ -110,10 +110,14 @@ def _worker(spec):
     return {"ticks_per_s": cpu, "wall_ticks_per_s": wall}
 
 
-def _run(spec):
+def _run(spec, source=None):
+    """Runs one row in a fresh process; with ``source`` (a checkout of another commit) the
+    worker imports that checkout's package instead of this one."""
     env = {**os.environ, **dict.fromkeys(THREAD_VARS, "1")}
-    out = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], env=env,
-                         capture_output=True, text=True)
+    if source:
+        env["PYTHONPATH"] = os.path.abspath(source)
+    out = subprocess.run([sys.executable, os.path.abspath(__file__), "--worker", json.dumps(spec)], env=env,
+                         capture_output=True, text=True, cwd=source)
     if out.returncode:
         raise RuntimeError(f"benchmark worker {spec} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -123,6 +127,9 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="short runs (a smoke test, not a measurement)")
     parser.add_argument("--json", help="also write the figures to this JSON file")
+    parser.add_argument("--baseline", metavar="DIR",
+                        help="a checkout of another commit (git worktree add DIR COMMIT): the CPU preset's "
+                             "rows alternate between it and this tree, run by run, and print the ratio")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -150,6 +157,21 @@ def main():
         print(f"{label:26s} {vehicles:>5} {images:>6s} {result['ticks_per_s']:14.1f} {result['wall_ticks_per_s']:15.1f}",
               flush=True)
         results.append({"environment": label, **spec, **result})
+    if args.baseline:
+        import numpy as np
+
+        print(f"\nCPU preset rows, this tree against {args.baseline}, {runs} alternating runs each "
+              f"(CPU ticks/s, median):")
+        for label, spec in rows:
+            if spec["kind"] != "preset":
+                continue
+            single = {**spec, "runs": 1}
+            pairs = [(_run(single, args.baseline)["ticks_per_s"], _run(single)["ticks_per_s"]) for _ in range(runs)]
+            before, after = (float(np.median([pair[k] for pair in pairs])) for k in (0, 1))
+            print(f"{spec['vehicles']:>5} NPCs: baseline {before:.1f}, this tree {after:.1f}, ratio {after / before:.2f}",
+                  flush=True)
+            results.append({"environment": label + ", baseline", **spec, "baseline": args.baseline,
+                            "ticks_per_s": before, "this_tree_ticks_per_s": after, "pairs": pairs})
     crash_spec = {"kind": "crashes", "vehicles": 100, "ticks": 500, "episodes": 1 if args.quick else 4}
     if args.quick:
         crash_spec["ticks"] = 50
