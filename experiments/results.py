@@ -2,6 +2,9 @@
 
     python -m experiments.results --grid runs/grid --out docs/results   # collect, write, draw
     python -m experiments.results --csv docs/results --out docs/results  # re-draw from the CSVs
+    python -m experiments.results --csv docs/results --grid runs/more --methods a,b --out docs/results
+        # the CSVs' rows with a grid's (of these methods) added; a grid row replaces the CSV's row
+        # of the same evaluation (method, seed, split, num_vehicles, env_steps)
 
 Reads every evaluation of a grid of ``experiments.compare``: GRID/<method>/seed<k>/eval/<step>/
 (training's evaluations on its ``eval.split``, validation) and GRID/<method>/seed<k>/final/<split>_<N>v/
@@ -106,6 +109,11 @@ def collect(grid: Path) -> tuple[list[dict], list[dict]]:
             rows.append(row)
             episodes.extend(of_episodes)
     return rows, episodes
+
+
+def _evaluation_key(row: dict) -> tuple:
+    """The evaluation a results or episode row belongs to."""
+    return tuple(row[k] for k in ("method", "seed", "split", "num_vehicles", "env_steps"))
 
 
 def write_csv(rows: list[dict], columns: tuple[str, ...], path: Path) -> None:
@@ -269,26 +277,40 @@ def write_markdown(rows: list[dict], episodes: list[dict], prefix: Path, command
 
 def main(argv: list[str] | None = None) -> list[Path]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--grid", help="grid directory of experiments.compare (collects and writes the CSVs)")
-    source.add_argument("--csv", help="prefix of earlier CSVs (PREFIX.csv, PREFIX_episodes.csv) to re-draw from")
+    parser.add_argument("--grid", help="grid directory of experiments.compare (collects and writes the CSVs)")
+    parser.add_argument("--csv", help="prefix of earlier CSVs (PREFIX.csv, PREFIX_episodes.csv) to re-draw "
+                                      "from, or, with --grid, to add the grid's rows to")
+    parser.add_argument("--methods", default=None, help="with --grid: only these of its methods (comma list)")
     parser.add_argument("--out", default="docs/results", help="output prefix")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples per interval")
     args = parser.parse_args(argv)
+    if not (args.grid or args.csv):
+        parser.error("give --grid, --csv or both")
+    if args.methods is not None and not args.grid:
+        parser.error("--methods selects methods of --grid")
     prefix = Path(args.out)
     prefix.parent.mkdir(parents=True, exist_ok=True)
-    if args.grid:
-        if not Path(args.grid).is_dir():
-            sys.exit(f"grid directory {args.grid} does not exist")
-        rows, episodes = collect(Path(args.grid))
-        if not rows:
-            sys.exit(f"no evaluations found under {args.grid}/<method>/seed*/")
-        write_csv(rows, COLUMNS, prefix.with_suffix(".csv"))
-        write_csv(episodes, EPISODE_COLUMNS, prefix.with_name(prefix.name + "_episodes.csv"))
-    else:
+    rows, episodes = [], []
+    if args.csv:
         source_prefix = Path(args.csv)
         rows = read_csv(source_prefix.with_suffix(".csv"), COLUMNS)
         episodes = read_csv(source_prefix.with_name(source_prefix.name + "_episodes.csv"), EPISODE_COLUMNS)
+    if args.grid:
+        if not Path(args.grid).is_dir():
+            sys.exit(f"grid directory {args.grid} does not exist")
+        grid_rows, grid_episodes = collect(Path(args.grid))
+        if args.methods is not None:
+            wanted = set(args.methods.split(","))
+            grid_rows = [r for r in grid_rows if r["method"] in wanted]
+            grid_episodes = [e for e in grid_episodes if e["method"] in wanted]
+        if not grid_rows:
+            sys.exit(f"no evaluations found under {args.grid}/<method>/seed*/"
+                     + ("" if args.methods is None else f" of methods {args.methods}"))
+        replaced = {_evaluation_key(r) for r in grid_rows}
+        rows = [r for r in rows if _evaluation_key(r) not in replaced] + grid_rows
+        episodes = [e for e in episodes if _evaluation_key(e) not in replaced] + grid_episodes
+        write_csv(rows, COLUMNS, prefix.with_suffix(".csv"))
+        write_csv(episodes, EPISODE_COLUMNS, prefix.with_name(prefix.name + "_episodes.csv"))
     command = "python -m experiments.results " + " ".join(argv if argv is not None else sys.argv[1:])
     written = [write_markdown(rows, episodes, prefix, command, args.reps)]
     written += sorted(p for p in prefix.parent.glob(prefix.name + "*") if p not in written)

@@ -124,6 +124,24 @@ def test_grid_to_csv_tables_and_figures_and_redraw_from_csv(grid, tmp_path):
     assert strip(tmp_path / "a" / "results.md") == strip(tmp_path / "b" / "results.md")
 
 
+def test_a_grid_adds_its_rows_to_earlier_csvs_and_replaces_the_same_evaluation(grid, tmp_path):
+    results.main(["--grid", str(grid), "--out", str(tmp_path / "a" / "results"), "--reps", "50"])
+    earlier = results.read_csv(tmp_path / "a" / "results.csv", results.COLUMNS)
+    other = [dict(r, method="old_method") for r in earlier if r["method"] == "dqn"]
+    stale = [dict(r, route_progress=-1.0) for r in earlier if r["method"] == "latent_sac"]
+    results.write_csv(other + stale, results.COLUMNS, tmp_path / "b.csv")
+    results.write_csv([], results.EPISODE_COLUMNS, tmp_path / "b_episodes.csv")
+    results.main(["--csv", str(tmp_path / "b"), "--grid", str(grid), "--methods", "latent_sac",
+                  "--out", str(tmp_path / "c" / "results"), "--reps", "50"])
+    merged = results.read_csv(tmp_path / "c" / "results.csv", results.COLUMNS)
+    latent = [r for r in merged if r["method"] == "latent_sac"]
+    assert len(latent) == len(stale) and all(r["route_progress"] >= 0 for r in latent)   # replaced
+    assert len([r for r in merged if r["method"] == "old_method"]) == len(other)           # kept
+    assert {r["method"] for r in merged} == {"latent_sac", "old_method"}                   # dqn filtered
+    with pytest.raises(SystemExit, match="of methods nothing"):
+        results.main(["--grid", str(grid), "--methods", "nothing", "--out", str(tmp_path / "d" / "r")])
+
+
 def test_learning_curves_over_common_steps(grid):
     rows, _ = results.collect(grid)
     curves = results.learning_curves(rows)
