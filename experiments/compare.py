@@ -70,6 +70,9 @@ METHODS = {
     "latent_sac_vehicle_weight10": ("latent_sac", ["latent_sac.mask_class_weights.vehicle=10.0"]),
     "latent_sac_kl_balance": ("latent_sac", ["latent_sac.kl_balance=0.8", "latent_sac.free_nats=1.0"]),
     "latent_sac_view20m": ("latent_sac", ["env.sensors.view_m=24.0", "env.sensors.ego_offset_m=4.0"]),
+    # The two best of them together: the KL balance's driving with two updates' vehicles.
+    "latent_sac_kl_updates2": ("latent_sac", ["latent_sac.kl_balance=0.8", "latent_sac.free_nats=1.0",
+                                              "train.updates_per_step=2"]),
     # Denser training traffic: 30 vehicles rising to the paper's 100 over the first 3000 steps.
     "latent_sac_curriculum100": ("latent_sac", ["train.curriculum_vehicles=100", "train.curriculum_steps=3000"]),
     "latent_sac_no_levers": ("latent_sac", ["latent_sac.sac_transitions=1", "latent_sac.n_step=1",
