@@ -162,10 +162,15 @@ def collision_metrics(marks: Sequence[tuple[np.ndarray, ...]]) -> dict[str, floa
     """Over collisions (one :func:`collision_frames` triple each, frames up to the impact): the
     share whose true mask showed a vehicle in any of the last ``COLLISION_FRAMES`` frames, the
     share whose decoded mask showed that (nearest) vehicle in any of them, and the share where it
-    was drawn (its local IoU at least ``DRAWN_IOU``) in any of them."""
+    was drawn (its local IoU at least ``DRAWN_IOU``) in any of them; and the mean number of
+    frames, ending at the impact, in which a vehicle was in view without a break (capped by the
+    frames kept: the warning the policy had)."""
     if not len(marks):
         return {}
     rates = [np.mean([bool(np.any(mark[k][-COLLISION_FRAMES:])) for mark in marks]) for k in range(3)]
+    view_frames = [len(mark[0]) - (np.flatnonzero(~mark[0])[-1] + 1 if not np.all(mark[0]) else 0)
+                   for mark in marks]
     return {"collision_vehicle_in_view_rate": float(rates[0]),
             "collision_vehicle_decoded_rate": float(rates[1]),
-            "collision_vehicle_drawn_rate": float(rates[2]), "collisions": float(len(marks))}
+            "collision_vehicle_drawn_rate": float(rates[2]), "collisions": float(len(marks)),
+            "collision_vehicle_view_frames": float(np.mean(view_frames))}

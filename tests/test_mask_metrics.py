@@ -107,13 +107,16 @@ def test_collision_frames_take_the_vehicle_nearest_the_ego():
     haze[0] = VEHICLE                             # vehicle everywhere: its 4 pixels among 64
     _, seen, drawn = mm.collision_frames(t, mm.pixel_classes(mm.unit_mask(haze)), geometry())
     assert seen.tolist() == [True, False] and drawn.tolist() == [False, False]
-    # collisions: seen 5 frames before impact only (too early), seen and drawn at impact, never in view
+    # collisions: seen 5 frames before impact only (too early), seen and drawn at impact, never in
+    # view, in view for the last 3 frames after a gap; in view without a break: 5, 2, 0 and 3 frames
     marks = [(np.ones(5, bool), np.array([1, 0, 0, 0, 0], bool), np.array([1, 0, 0, 0, 0], bool)),
              (np.ones(2, bool), np.array([0, 1], bool), np.array([0, 1], bool)),
-             (np.zeros(6, bool), np.zeros(6, bool), np.zeros(6, bool))]
-    assert mm.collision_metrics(marks) == {"collision_vehicle_in_view_rate": 2 / 3,
-                                           "collision_vehicle_decoded_rate": 1 / 3,
-                                           "collision_vehicle_drawn_rate": 1 / 3, "collisions": 3.0}
+             (np.zeros(6, bool), np.zeros(6, bool), np.zeros(6, bool)),
+             (np.array([1, 0, 1, 1, 1], bool), np.zeros(5, bool), np.zeros(5, bool))]
+    assert mm.collision_metrics(marks) == {"collision_vehicle_in_view_rate": 3 / 4,
+                                           "collision_vehicle_decoded_rate": 1 / 4,
+                                           "collision_vehicle_drawn_rate": 1 / 4, "collisions": 4.0,
+                                           "collision_vehicle_view_frames": 10 / 4}
     assert mm.collision_metrics([]) == {}
 
 
