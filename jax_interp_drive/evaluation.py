@@ -384,8 +384,8 @@ def vehicle_frames(episodes: list[Episode], count: int) -> list[tuple[int, int, 
     if not seen or count < 1:
         return []
     picks = np.linspace(0, len(seen) - 1, min(count, len(seen))).round().astype(int)
-    return [(seen[k][0], seen[k][1], float(seen[k][2][0] / (seen[k][2][1] + seen[k][2][2] - seen[k][2][0])))
-            for k in picks]
+    return [(i, t, float(inter / (true + decoded - inter)))
+            for i, t, (inter, true, decoded) in (seen[k] for k in picks)]
 
 
 def _stacked(ep: Episode) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
