@@ -73,6 +73,11 @@ METHODS = {
     # The two best of them together: the KL balance's driving with two updates' vehicles.
     "latent_sac_kl_updates2": ("latent_sac", ["latent_sac.kl_balance=0.8", "latent_sac.free_nats=1.0",
                                               "train.updates_per_step=2"]),
+    # The paper's view on the preset: 64x64 pixels over 32 m (0.5 m per pixel, 20 m ahead and 12 m
+    # behind, 16 m to each side) instead of 32x32 over 16 m (12 m ahead); oneDNN's convolutions,
+    # 1.6x faster than XLA's at 64x64 on the AMD EPYC (benchmarks/README.md).
+    "latent_sac_paper_view": ("latent_sac", ["env.sensors.image_size=64", "env.sensors.view_m=32.0",
+                                             "env.sensors.ego_offset_m=12.0", "latent_sac.conv_backend=onednn"]),
     # Denser training traffic: 30 vehicles rising to the paper's 100 over the first 3000 steps.
     "latent_sac_curriculum100": ("latent_sac", ["train.curriculum_vehicles=100", "train.curriculum_steps=3000"]),
     "latent_sac_no_levers": ("latent_sac", ["latent_sac.sac_transitions=1", "latent_sac.n_step=1",
