@@ -16,7 +16,8 @@ under GRID/reference/ with seed 0. Writes
   PREFIX_episodes.csv  one row per episode of those evaluations (EPISODE_COLUMNS)
   PREFIX.md            per split (test, then validation) and density: method x completion /
                        collisions / route progress (mean with a 95 % stratified bootstrap CI over
-                       seeds and scenarios; progress also as IQM), completion per route type
+                       seeds and scenarios; progress also as IQM), completion per route type;
+                       then e, e per class and the vehicle IoU of the methods with a decoded mask
   PREFIX_curves.png    validation learning curves, mean over seeds with its 95 % CI band
   PREFIX_profile.png   performance profiles of route progress on test, one panel per density
 """
@@ -33,17 +34,22 @@ from pathlib import Path
 
 import numpy as np
 
-from jax_interp_drive import stats
+from jax_interp_drive import mask_metrics, stats
 from jax_interp_drive.envs.scenarios import ROUTE_TYPES
 COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "wall_s", "episodes", "route_progress",
            "route_completion", "collision_rate", "mask_error_e", "mask_iou_vehicle",
            *(f"completion_{kind}" for kind in ROUTE_TYPES))
+# The mask per class (mask_metrics.py): IoU of the vehicles within 10 m ahead and e over each class's
+# pixels. CSVs written before these columns existed lack them; their rows read as empty.
+MASK_CLASS_COLUMNS = ("mask_iou_vehicle_ahead", *(f"mask_error_{name}" for name in mask_metrics.CLASSES))
+COLUMNS = COLUMNS + MASK_CLASS_COLUMNS
 EPISODE_COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "scenario", "route_type",
                    "route_completed", "collision", "route_progress", "mask_error_e")
 # results.csv column -> evaluation.summarize key
 SUMMARY_KEYS = {"route_progress": "route_progress", "route_completion": "route_completion_rate",
                 "collision_rate": "collision_rate", "mask_error_e": "mask_error_e",
-                "mask_iou_vehicle": "mask_iou/vehicle",
+                "mask_iou_vehicle": "mask_iou/vehicle", "mask_iou_vehicle_ahead": "mask_iou/vehicle_ahead",
+                **{f"mask_error_{name}": f"mask_error/{name}" for name in mask_metrics.CLASSES},
                 **{f"completion_{kind}": f"completion/{kind}" for kind in ROUTE_TYPES}}
 REFERENCE = "reference"     # GRID/reference/<policy>/seed0/...: the reference policies
 CURVE_METRICS = ("route_progress", "route_completion", "collision_rate")
@@ -125,18 +131,21 @@ def write_csv(rows: list[dict], columns: tuple[str, ...], path: Path) -> None:
 
 
 def read_csv(path: Path, columns: tuple[str, ...]) -> list[dict]:
-    """Rows of a CSV written by :func:`write_csv`, typed; SystemExit naming a wrong header."""
+    """Rows of a CSV written by :func:`write_csv`, typed, every one of ``columns`` present (the
+    ``MASK_CLASS_COLUMNS`` an older CSV lacks as NaN); SystemExit naming a wrong header."""
     if not path.is_file():
         sys.exit(f"{path}: no such file")
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
-        if tuple(reader.fieldnames or ()) != columns:
+        fields = tuple(reader.fieldnames or ())
+        absent = [c for c in columns if c not in fields]
+        if set(fields) - set(columns) or set(absent) - set(MASK_CLASS_COLUMNS):
             sys.exit(f"{path}: columns {reader.fieldnames}, expected {list(columns)}")
         text = {"method", "split", "route_type"}
         flags = {"route_completed", "collision"}
         ints = {"seed", "num_vehicles", "env_steps", "episodes", "scenario"}
-        return [{k: v if k in text else v == "True" if k in flags else int(v) if k in ints else _number(v)
-                 for k, v in row.items()} for row in reader]
+        return [{**{k: v if k in text else v == "True" if k in flags else int(v) if k in ints else _number(v)
+                    for k, v in row.items()}, **dict.fromkeys(absent, math.nan)} for row in reader]
 
 
 def score_matrix(episodes: list[dict], metric: str) -> np.ndarray:
@@ -190,6 +199,32 @@ def density_tables(methods: dict[str, list[dict]], reps: int = 2000) -> list[str
                          if of_kind else "–")
         types.append(f"| {method} | " + " | ".join(cells) + " |")
     return lines + ["", "Completion per route type (mean [95 % CI]):", ""] + types
+
+
+def mask_table(rows: list[dict], split: str = "test") -> list[str]:
+    """Markdown lines: per density and method with a decoded mask, its seeds' latest ``split``
+    evaluation, mean over seeds of e, e per class and the vehicle IoU (all and within 10 m ahead)."""
+    latest: dict[tuple, dict] = {}
+    for row in rows:
+        key = (row["num_vehicles"], row["method"], row["seed"])
+        if row["split"] == split and not math.isnan(row["mask_error_e"]) and (
+                key not in latest or row["env_steps"] > latest[key]["env_steps"]):
+            latest[key] = row
+    classes = ("road", "marking", "route", "vehicle", "ego", "stop_line")
+    columns = ("mask_error_e", *(f"mask_error_{name}" for name in classes), "mask_iou_vehicle",
+               "mask_iou_vehicle_ahead")
+    lines = ["| vehicles | method | seeds | e | " + " | ".join(f"e {name}" for name in classes)
+             + " | vehicle IoU | IoU 10 m ahead |", "|---" * (len(columns) + 3) + "|"]
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for (vehicles, method, _), row in sorted(latest.items()):
+        groups[(vehicles, method)].append(row)
+    for (vehicles, method), of_seeds in groups.items():
+        cells = []
+        for column in columns:
+            values = [r[column] for r in of_seeds if not math.isnan(r[column])]
+            cells.append(f"{np.mean(values):.3f}" if len(values) == len(of_seeds) else "–")
+        lines.append(f"| {vehicles} | {method} | {len(of_seeds)} | " + " | ".join(cells) + " |")
+    return lines if groups else []
 
 
 def learning_curves(rows: list[dict], split: str = "validation") -> dict[str, dict]:
@@ -263,6 +298,14 @@ def write_markdown(rows: list[dict], episodes: list[dict], prefix: Path, command
         lines += [f"## Test, {vehicles} vehicles", ""] + density_tables(test[vehicles], reps) + [""]
     for vehicles in sorted(validation):
         lines += [f"## Validation, {vehicles} vehicles", ""] + density_tables(validation[vehicles], reps) + [""]
+    for split in ("test", "validation"):
+        table = mask_table(rows, split)
+        if table:
+            lines += [f"## The decoded mask per class ({split})", "",
+                      "Mean over seeds of each seed's latest evaluation: e (the paper's figure, 0.032 in its "
+                      "CARLA town) over every pixel and over the pixels of each class in the true mask, and "
+                      "the vehicle IoU over the frames showing a vehicle (all, and within 10 m ahead). "
+                      "'–': a seed's evaluation predates the metric.", ""] + table + [""]
     curves = learning_curves(rows)
     if curves:
         plot_curves(curves, prefix.with_name(prefix.name + "_curves.png"), reps)

@@ -76,9 +76,10 @@ class Episode:
     reward_terms: dict[str, float] = dataclasses.field(default_factory=dict)  # episode sums
     out_of_lane: bool = False
     ticks: int = 0
-    # Per-class mask metrics (mask_metrics.py): [I, T, D] counts (K, 3) per frame; and for a
+    # Per-class mask metrics (mask_metrics.py): [I, T, D] counts (K, 3) and e's sums per frame; for a
     # collision, per kept frame, whether a true vehicle was in view, decoded and drawn.
     mask_counts: list[np.ndarray] = dataclasses.field(default_factory=list)
+    mask_class_errors: list[np.ndarray] = dataclasses.field(default_factory=list)  # (len(CLASSES), 2) per frame
     collision_marks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     seed: int = -1                                 # the reset seed (the scenario)
     route_type: str = ""                           # scenarios.route_type of its planned route
@@ -122,8 +123,10 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
             decoded = {name: np.asarray(image) for name, image in decoded.items()}
         if MASK in decoded:
             ep.mask_errors.append(float(mask_error(decoded[MASK], obs[MASK])))
+            true_classes = mask_metrics.mask_classes(obs[MASK], view)  # (H, W)
             ep.mask_counts.append(mask_metrics.frame_counts(
-                mask_metrics.mask_classes(obs[MASK], view), mask_metrics.mask_classes(decoded[MASK], view), ahead))
+                true_classes, mask_metrics.mask_classes(decoded[MASK], view), ahead))
+            ep.mask_class_errors.append(mask_metrics.class_error_sums(true_classes, obs[MASK], decoded[MASK]))
         true_images = {name: image for name, image in obs.items() if np.ndim(image) == 3}  # not vectors
         for frames, images in ((ep.true_frames, true_images), (ep.decoded_frames, decoded)):
             for name, image in images.items():
@@ -185,6 +188,9 @@ def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
         summary.update(mask_metrics.class_metrics(np.stack(counts)))
         summary.update(mask_metrics.collision_metrics(
             [ep.collision_marks for ep in episodes if ep.collision_marks is not None]))
+    class_errors = [c for ep in episodes for c in ep.mask_class_errors]
+    if class_errors:
+        summary.update(mask_metrics.class_error_metrics(np.stack(class_errors)))
     for kind in scenarios.ROUTE_TYPES:
         of_kind = [ep for ep in episodes if ep.route_type == kind]
         if of_kind:

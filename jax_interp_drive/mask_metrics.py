@@ -13,7 +13,8 @@ Per class ``c`` and frame: ``I`` = pixels of class c in both masks, ``T`` in the
 the decoded one. Over the frames where the true mask shows the class (``T > 0``), pooled:
 IoU = ΣI / Σ(T + D − I), recall = ΣI / ΣT. ``vehicle_ahead`` is the vehicle class restricted to the
 region ``0 < u <= ahead_m`` ahead of the ego centre and ``|v| <= half_width_m`` beside it (metres,
-the sensors' view geometry).
+the sensors' view geometry). e per class is the mean |decoded − true| over the pixels of that class
+in the true mask (e itself is the same over every pixel).
 """
 
 from __future__ import annotations
@@ -103,6 +104,28 @@ def frame_counts(true_classes: np.ndarray, decoded_classes: np.ndarray, ahead: n
         counts.append(np.stack([np.sum(true & decoded, (-2, -1)), np.sum(true, (-2, -1)),
                                 np.sum(decoded, (-2, -1))], -1))
     return np.stack(counts, -2).astype(np.int64)
+
+
+def class_error_sums(true_classes: np.ndarray, true_mask: np.ndarray, decoded_mask: np.ndarray) -> np.ndarray:
+    """Per frame and class of ``CLASSES`` (true labels), [Σ over the class's pixels of the channel
+    mean of |decoded − true|, pixel count]: (..., H, W) labels and (..., H, W, 3) masks (uint8 or
+    [0, 1] floats) -> (..., len(CLASSES), 2) float64. Summed over classes they give e's numerator
+    and denominator (``evaluation.mask_error``)."""
+    if true_mask.shape != decoded_mask.shape or true_mask.shape[:-1] != true_classes.shape:
+        raise ValueError(f"shapes differ: labels {true_classes.shape}, true mask {true_mask.shape}, "
+                         f"decoded mask {decoded_mask.shape}")
+    error = np.abs(unit_mask(decoded_mask).astype(np.float64) - unit_mask(true_mask)).mean(-1)  # (..., H, W)
+    one_hot = true_classes[..., None] == np.arange(len(CLASSES))  # (..., H, W, K)
+    sums = np.einsum("...hw,...hwk->...k", error, one_hot)  # (..., K)
+    return np.stack([sums, one_hot.sum((-3, -2)).astype(np.float64)], -1)
+
+
+def class_error_metrics(sums: np.ndarray) -> dict[str, float]:
+    """e per class, pooled over the pixels of every frame (N, K, 2) where the true mask shows it:
+    {"mask_error/<class>"} for each class of ``CLASSES`` with pixels."""
+    total = np.asarray(sums).reshape(-1, len(CLASSES), 2).sum(0)  # (K, 2)
+    return {f"mask_error/{name}": float(total[k, 0] / total[k, 1])
+            for k, name in enumerate(CLASSES) if total[k, 1] > 0}
 
 
 def class_metrics(counts: np.ndarray) -> dict[str, float]:

@@ -120,6 +120,26 @@ def test_collision_frames_take_the_vehicle_nearest_the_ego():
     assert mm.collision_metrics([]) == {}
 
 
+def test_e_per_class_against_hand_computed_errors_and_e_itself():
+    from jax_interp_drive import evaluation
+
+    true = np.zeros((2, 2, 3), np.uint8)               # off-road
+    true[0, 0], true[0, 1], true[1, 0] = VEHICLE, VEHICLE, ROAD
+    decoded = true.astype(np.float32) / 255.0
+    decoded[0, 0] = 0.0                                 # a vehicle pixel lost: error (0 + 1 + 0) / 3
+    decoded[1, 1] = [0.3, 0.0, 0.0]                     # off-road off by 0.3 in one channel: 0.1
+    labels = mm.pixel_classes(mm.unit_mask(true))
+    sums = mm.class_error_sums(labels, true, decoded)   # (K, 2)
+    assert sums.shape == (len(mm.CLASSES), 2) and sums.dtype == np.float64
+    metrics = mm.class_error_metrics(np.stack([sums, sums]))
+    assert metrics == pytest.approx({"mask_error/vehicle": (1 / 3) / 2, "mask_error/road": 0.0,
+                                     "mask_error/offroad": 0.1})
+    # pooled over every class, the sums give e
+    assert sums[:, 0].sum() / sums[:, 1].sum() == pytest.approx(float(evaluation.mask_error(decoded, true)))
+    with pytest.raises(ValueError, match="shapes differ"):
+        mm.class_error_sums(labels, true, decoded[:1])
+
+
 def test_evaluation_summary_keeps_the_class_metrics_and_collision_share():
     from jax_interp_drive import evaluation
 
@@ -129,11 +149,14 @@ def test_evaluation_summary_keeps_the_class_metrics_and_collision_share():
     episodes = [evaluation.Episode(0.0, 0.0, 2, collision, False, 0.5, [0.1, 0.2], {}, {}, [], [])
                 for collision in (True, False)]
     episodes[0].mask_counts = list(counts)
+    episodes[1].mask_class_errors = list(mm.class_error_sums(t, true, decoded))
     episodes[0].collision_marks = mm.collision_frames(t, d, geometry())
     summary = evaluation.summarize(episodes)
     assert summary["mask_iou/vehicle"] == pytest.approx(2 / 6) and summary["mask_recall/vehicle_ahead"] == 0.5
     assert summary["collision_vehicle_decoded_rate"] == summary["collision_vehicle_drawn_rate"] == 1.0
     assert summary["collisions"] == 1.0
+    errors = mm.class_error_metrics(mm.class_error_sums(t, true, decoded))
+    assert errors and all(summary[name] == value for name, value in errors.items())
     assert mm.collision_frames(t, d, geometry())[1].tolist() == [True, False]
 
 

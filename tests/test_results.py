@@ -49,7 +49,8 @@ def _run(grid, method, seed, curve, final):
     with MetricsLogger(run) as logger:
         for step, completed in curve:
             logger.write(step, {"return": 1.0}, prefix="eval/")
-            _write(run / "eval" / f"{step:08d}", _episodes(completed, e=0.05), mask_error_e=0.05)
+            _write(run / "eval" / f"{step:08d}", _episodes(completed, e=0.05), mask_error_e=0.05,
+                   **{"mask_error/vehicle": 0.1 * (seed + 1)})
     for vehicles, completed in final.items():
         _write(run / "final" / f"test_{vehicles}v", _episodes(completed), in_summary=True,
                step=curve[-1][0], split="test", num_vehicles=vehicles, **{"mask_iou/vehicle": 0.4})
@@ -140,6 +141,21 @@ def test_a_grid_adds_its_rows_to_earlier_csvs_and_replaces_the_same_evaluation(g
     assert {r["method"] for r in merged} == {"latent_sac", "old_method"}                   # dqn filtered
     with pytest.raises(SystemExit, match="of methods nothing"):
         results.main(["--grid", str(grid), "--methods", "nothing", "--out", str(tmp_path / "d" / "r")])
+
+
+def test_mask_table_and_an_older_csv_without_the_class_columns(grid, tmp_path):
+    rows, _ = results.collect(grid)
+    table = results.mask_table(rows, "validation")
+    cells = {l.split(" | ")[1]: l.strip("| ").split(" | ") for l in table[2:]}
+    # latent_sac: e 0.05 in every seed; e on vehicles 0.1, 0.2, 0.3 -> 0.200; dqn (seed 0): 0.100
+    assert cells["latent_sac"][:4] == ["30", "latent_sac", "3", "0.050"] and cells["latent_sac"][7] == "0.200"
+    assert cells["dqn"][7] == "0.100" and cells["dqn"][4] == "–"          # no e on road in its summary
+    assert results.mask_table(rows, "test") == []                          # no e on test in the grid
+    old = [c for c in results.COLUMNS if c not in results.MASK_CLASS_COLUMNS]
+    results.write_csv([{c: r[c] for c in old} for r in rows], tuple(old), tmp_path / "old.csv")
+    read = results.read_csv(tmp_path / "old.csv", results.COLUMNS)
+    assert len(read) == len(rows) and all(math.isnan(r["mask_error_vehicle"]) for r in read)
+    assert all(set(r) == set(results.COLUMNS) for r in read)
 
 
 def test_learning_curves_over_common_steps(grid):
