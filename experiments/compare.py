@@ -78,6 +78,9 @@ METHODS = {
     # 1.6x faster than XLA's at 64x64 on the AMD EPYC (benchmarks/README.md).
     "latent_sac_paper_view": ("latent_sac", ["env.sensors.image_size=64", "env.sensors.view_m=32.0",
                                              "env.sensors.ego_offset_m=12.0", "latent_sac.conv_backend=onednn"]),
+    # The traffic signals in the reward: crossing a red stop line costs what a collision costs
+    # (200), without ending the episode (the paper's reward does not see the signals).
+    "latent_sac_red_penalty": ("latent_sac", ["env.reward.r_red=200.0"]),
     # Denser training traffic: 30 vehicles rising to the paper's 100 over the first 3000 steps.
     "latent_sac_curriculum100": ("latent_sac", ["train.curriculum_vehicles=100", "train.curriculum_steps=3000"]),
     "latent_sac_no_levers": ("latent_sac", ["latent_sac.sac_transitions=1", "latent_sac.n_step=1",

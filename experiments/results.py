@@ -39,10 +39,12 @@ from jax_interp_drive.envs.scenarios import ROUTE_TYPES
 COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "wall_s", "episodes", "route_progress",
            "route_completion", "collision_rate", "mask_error_e", "mask_iou_vehicle",
            *(f"completion_{kind}" for kind in ROUTE_TYPES))
-# The mask per class (mask_metrics.py): IoU of the vehicles within 10 m ahead and e over each class's
-# pixels. CSVs written before these columns existed lack them; their rows read as empty.
-MASK_CLASS_COLUMNS = ("mask_iou_vehicle_ahead", *(f"mask_error_{name}" for name in mask_metrics.CLASSES))
-COLUMNS = COLUMNS + MASK_CLASS_COLUMNS
+# Columns added later, which older CSVs lack (their rows read as empty): the mask per class
+# (mask_metrics.py: IoU of the vehicles within 10 m ahead, e over each class's pixels), and the
+# traffic signals (episodes that crossed a red stop line; the share of collisions right after one).
+LATER_COLUMNS = ("mask_iou_vehicle_ahead", *(f"mask_error_{name}" for name in mask_metrics.CLASSES),
+                 "red_light_rate", "collision_after_red_light")
+COLUMNS = COLUMNS + LATER_COLUMNS
 EPISODE_COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "scenario", "route_type",
                    "route_completed", "collision", "route_progress", "mask_error_e")
 # results.csv column -> evaluation.summarize key
@@ -50,7 +52,8 @@ SUMMARY_KEYS = {"route_progress": "route_progress", "route_completion": "route_c
                 "collision_rate": "collision_rate", "mask_error_e": "mask_error_e",
                 "mask_iou_vehicle": "mask_iou/vehicle", "mask_iou_vehicle_ahead": "mask_iou/vehicle_ahead",
                 **{f"mask_error_{name}": f"mask_error/{name}" for name in mask_metrics.CLASSES},
-                **{f"completion_{kind}": f"completion/{kind}" for kind in ROUTE_TYPES}}
+                **{f"completion_{kind}": f"completion/{kind}" for kind in ROUTE_TYPES},
+                "red_light_rate": "red_light_rate", "collision_after_red_light": "collision_after_red_light_share"}
 REFERENCE = "reference"     # GRID/reference/<policy>/seed0/...: the reference policies
 CURVE_METRICS = ("route_progress", "route_completion", "collision_rate")
 
@@ -132,14 +135,14 @@ def write_csv(rows: list[dict], columns: tuple[str, ...], path: Path) -> None:
 
 def read_csv(path: Path, columns: tuple[str, ...]) -> list[dict]:
     """Rows of a CSV written by :func:`write_csv`, typed, every one of ``columns`` present (the
-    ``MASK_CLASS_COLUMNS`` an older CSV lacks as NaN); SystemExit naming a wrong header."""
+    ``LATER_COLUMNS`` an older CSV lacks as NaN); SystemExit naming a wrong header."""
     if not path.is_file():
         sys.exit(f"{path}: no such file")
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         fields = tuple(reader.fieldnames or ())
         absent = [c for c in columns if c not in fields]
-        if set(fields) - set(columns) or set(absent) - set(MASK_CLASS_COLUMNS):
+        if set(fields) - set(columns) or set(absent) - set(LATER_COLUMNS):
             sys.exit(f"{path}: columns {reader.fieldnames}, expected {list(columns)}")
         text = {"method", "split", "route_type"}
         flags = {"route_completed", "collision"}
@@ -201,30 +204,57 @@ def density_tables(methods: dict[str, list[dict]], reps: int = 2000) -> list[str
     return lines + ["", "Completion per route type (mean [95 % CI]):", ""] + types
 
 
-def mask_table(rows: list[dict], split: str = "test") -> list[str]:
-    """Markdown lines: per density and method with a decoded mask, its seeds' latest ``split``
-    evaluation, mean over seeds of e, e per class and the vehicle IoU (all and within 10 m ahead)."""
+def latest_means(rows: list[dict], split: str, columns: tuple[str, ...], present: str,
+                 partial: tuple[str, ...] = ()) -> list[tuple]:
+    """(vehicles, method, seeds, cells) per density and method: each seed's latest ``split``
+    evaluation with a value in column ``present``, and the mean over those seeds of each column
+    ("–" where a seed lacks it; for the ``partial`` columns, over the seeds that have it)."""
     latest: dict[tuple, dict] = {}
     for row in rows:
         key = (row["num_vehicles"], row["method"], row["seed"])
-        if row["split"] == split and not math.isnan(row["mask_error_e"]) and (
+        if row["split"] == split and not math.isnan(row[present]) and (
                 key not in latest or row["env_steps"] > latest[key]["env_steps"]):
             latest[key] = row
-    classes = ("road", "marking", "route", "vehicle", "ego", "stop_line")
-    columns = ("mask_error_e", *(f"mask_error_{name}" for name in classes), "mask_iou_vehicle",
-               "mask_iou_vehicle_ahead")
-    lines = ["| vehicles | method | seeds | e | " + " | ".join(f"e {name}" for name in classes)
-             + " | vehicle IoU | IoU 10 m ahead |", "|---" * (len(columns) + 3) + "|"]
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for (vehicles, method, _), row in sorted(latest.items()):
         groups[(vehicles, method)].append(row)
+    table = []
     for (vehicles, method), of_seeds in groups.items():
         cells = []
         for column in columns:
             values = [r[column] for r in of_seeds if not math.isnan(r[column])]
-            cells.append(f"{np.mean(values):.3f}" if len(values) == len(of_seeds) else "–")
-        lines.append(f"| {vehicles} | {method} | {len(of_seeds)} | " + " | ".join(cells) + " |")
-    return lines if groups else []
+            enough = len(values) == len(of_seeds) or (column in partial and values)
+            cells.append(f"{np.mean(values):.3f}" if enough else "–")
+        table.append((vehicles, method, len(of_seeds), cells))
+    return table
+
+
+def mask_table(rows: list[dict], split: str = "test") -> list[str]:
+    """Markdown lines: per density and method with a decoded mask, its seeds' latest ``split``
+    evaluation, mean over seeds of e, e per class and the vehicle IoU (all and within 10 m ahead)."""
+    classes = ("road", "marking", "route", "vehicle", "ego", "stop_line")
+    columns = ("mask_error_e", *(f"mask_error_{name}" for name in classes), "mask_iou_vehicle",
+               "mask_iou_vehicle_ahead")
+    table = latest_means(rows, split, columns, present="mask_error_e")
+    lines = ["| vehicles | method | seeds | e | " + " | ".join(f"e {name}" for name in classes)
+             + " | vehicle IoU | IoU 10 m ahead |", "|---" * (len(columns) + 3) + "|"]
+    lines += [f"| {vehicles} | {method} | {seeds} | " + " | ".join(cells) + " |"
+              for vehicles, method, seeds, cells in table]
+    return lines if table else []
+
+
+def signal_table(rows: list[dict], split: str = "test") -> list[str]:
+    """Markdown lines: per density and method, its seeds' latest ``split`` evaluation, mean over
+    seeds of the collision rate, the share of episodes that crossed a red stop line and the share
+    of collisions within ``evaluation.RED_LIGHT_WINDOW_S`` after such a crossing (over the seeds
+    that collided)."""
+    columns = ("collision_rate", "red_light_rate", "collision_after_red_light")
+    table = latest_means(rows, split, columns, present="red_light_rate", partial=columns[2:])
+    lines = ["| vehicles | method | seeds | collisions | ran a red light | collisions after a red light |",
+             "|---" * (len(columns) + 3) + "|"]
+    lines += [f"| {vehicles} | {method} | {seeds} | " + " | ".join(cells) + " |"
+              for vehicles, method, seeds, cells in table]
+    return lines if table else []
 
 
 def learning_curves(rows: list[dict], split: str = "validation") -> dict[str, dict]:
@@ -306,6 +336,12 @@ def write_markdown(rows: list[dict], episodes: list[dict], prefix: Path, command
                       "CARLA town) over every pixel and over the pixels of each class in the true mask, and "
                       "the vehicle IoU over the frames showing a vehicle (all, and within 10 m ahead). "
                       "'–': a seed's evaluation predates the metric.", ""] + table + [""]
+        table = signal_table(rows, split)
+        if table:
+            lines += [f"## Traffic signals ({split})", "",
+                      "Mean over seeds of each seed's latest evaluation: the episodes whose ego crossed a red "
+                      "stop line into a junction, and the collisions that came within 4 s of such a crossing, "
+                      "as a share of all collisions (mean over the seeds that collided).", ""] + table + [""]
     curves = learning_curves(rows)
     if curves:
         plot_curves(curves, prefix.with_name(prefix.name + "_curves.png"), reps)

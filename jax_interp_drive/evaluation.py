@@ -25,6 +25,7 @@ from jax_interp_drive.envs.sensors import SENSOR_NAMES
 from jax_interp_drive.envs.urban import REWARD_TERMS
 
 FIGURE_PANEL_PX = 128   # frames are enlarged to at least this many pixels across in figures
+RED_LIGHT_WINDOW_S = 4.0   # a collision this soon after crossing a red stop line follows from it
 
 MASK = "birdeye"
 
@@ -83,6 +84,10 @@ class Episode:
     collision_marks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     seed: int = -1                                 # the reset seed (the scenario)
     route_type: str = ""                           # scenarios.route_type of its planned route
+    # The episode's tick count after each step in which the ego crossed a red stop line, and
+    # whether it collided within RED_LIGHT_WINDOW_S of such a crossing.
+    red_light_ticks: list[int] = dataclasses.field(default_factory=list)
+    collision_after_red_light: bool = False
 
     def returns_to_go(self, gamma: float) -> np.ndarray:
         """(length,) discounted return from each step to the episode's end, G_t = r_t + γ G_{t+1}."""
@@ -145,6 +150,8 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
         ep.speeds.append(float(info.get("speed", 0.0)))
         ep.lateral_offsets.append(float(info.get("lateral_offset", 0.0)))
         ep.ticks += int(info.get("ticks", 1))
+        if info.get("ran_red_light", False):
+            ep.red_light_ticks.append(ep.ticks)
         for name in REWARD_TERMS:    # summed over the step's ticks by ActionRepeat
             ep.reward_terms[name] = ep.reward_terms.get(name, 0.0) + float(info.get(name, 0.0))
         ep.out_of_lane |= bool(info.get("out_of_lane", False))
@@ -156,11 +163,19 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
         ep.route_completed |= bool(info.get("route_completed", False))
         ep.route_progress = float(info.get("route_progress", 0.0))
         if step.episode is not None:
+            ep.collision_after_red_light = collided_after_red_light(
+                ep, RED_LIGHT_WINDOW_S / env.unwrapped.config.dt)
             if ep.collision and MASK in ep.decoded_frames:
                 ep.collision_marks = mask_metrics.collision_frames(
                     *(mask_metrics.mask_classes(np.stack(f[MASK]), view) for f in (ep.true_frames, ep.decoded_frames)),
                     view)
             return ep
+
+
+def collided_after_red_light(ep: Episode, window_ticks: float) -> bool:
+    """Whether the episode ended in a collision at most ``window_ticks`` ticks after the end of a
+    step in which the ego crossed a red stop line (``ep.ticks``: the tick of the impact)."""
+    return bool(ep.collision) and any(ep.ticks - tick <= window_ticks for tick in ep.red_light_ticks)
 
 
 def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
@@ -179,7 +194,13 @@ def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
         "route_progress": float(np.mean([ep.route_progress for ep in episodes])),
         "collision_rate": float(np.mean([ep.collision for ep in episodes])),
         "episodes": float(len(episodes)),
+        # Traffic signals: episodes whose ego crossed a red stop line.
+        "red_light_rate": float(np.mean([bool(ep.red_light_ticks) for ep in episodes])),
     }
+    collisions = [ep for ep in episodes if ep.collision]
+    if collisions:   # the share of them within RED_LIGHT_WINDOW_S of crossing a red stop line
+        summary["collision_after_red_light_share"] = float(np.mean([ep.collision_after_red_light
+                                                                    for ep in collisions]))
     if errors:
         summary["mask_error_e"] = float(np.mean(errors))
         summary["mask_error_frames"] = float(len(errors))
@@ -223,10 +244,12 @@ def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
 
 def episode_rows(episodes: list[Episode]) -> list[dict]:
     """One plain row per episode, for statistics over episodes: its scenario (seed, route type),
-    completion, collision, route progress, return, length in ticks and e (None without a mask)."""
+    completion, collision, route progress, return, length in ticks, whether it ran a red light
+    (and collided after it) and e (None without a mask)."""
     return [{"seed": ep.seed, "route_type": ep.route_type, "route_completed": bool(ep.route_completed),
              "collision": bool(ep.collision), "route_progress": ep.route_progress, "return": ep.ret,
-             "length_ticks": ep.ticks,
+             "length_ticks": ep.ticks, "ran_red_light": bool(ep.red_light_ticks),
+             "collision_after_red_light": bool(ep.collision_after_red_light),
              "mask_error_e": float(np.mean(ep.mask_errors)) if ep.mask_errors else None}
             for ep in episodes]
 

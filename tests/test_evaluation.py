@@ -43,6 +43,28 @@ def test_summarize_rates_and_e():
     assert summary["mask_error_frames"] == 3
 
 
+def test_red_light_runs_and_the_collisions_after_them():
+    def episode(collision, ticks, red_light_ticks):
+        ep = evaluation.Episode(0.0, 0.0, ticks // 4, collision, False, 0.5, [], {}, {}, [], [])
+        ep.ticks, ep.red_light_ticks = ticks, list(red_light_ticks)
+        ep.collision_after_red_light = evaluation.collided_after_red_light(ep, window_ticks=40)
+        return ep
+
+    near = episode(True, 120, [84])           # impact 36 ticks after the crossing: within 40
+    far = episode(True, 120, [76])            # 44 ticks after it: not
+    clean = episode(True, 120, [])            # a collision without a red light
+    red_only = episode(False, 200, [40, 160])  # ran two red lights, no collision
+    assert near.collision_after_red_light and not far.collision_after_red_light
+    assert not clean.collision_after_red_light and not red_only.collision_after_red_light
+    summary = evaluation.summarize([near, far, clean, red_only])
+    assert summary["red_light_rate"] == 0.75
+    np.testing.assert_allclose(summary["collision_after_red_light_share"], 1 / 3)
+    assert "collision_after_red_light_share" not in evaluation.summarize([red_only])
+    rows = evaluation.episode_rows([near, red_only])
+    assert [r["ran_red_light"] for r in rows] == [True, True]
+    assert [r["collision_after_red_light"] for r in rows] == [True, False]
+
+
 def test_returns_to_go_and_diagnostics_hand_computed():
     def episode(rewards, q, steering, lateral, out_of_lane):
         ep = evaluation.Episode(sum(rewards), 0.0, len(rewards), False, False, 0.5, [], {}, {}, [], [])

@@ -151,11 +151,25 @@ def test_mask_table_and_an_older_csv_without_the_class_columns(grid, tmp_path):
     assert cells["latent_sac"][:4] == ["30", "latent_sac", "3", "0.050"] and cells["latent_sac"][7] == "0.200"
     assert cells["dqn"][7] == "0.100" and cells["dqn"][4] == "–"          # no e on road in its summary
     assert results.mask_table(rows, "test") == []                          # no e on test in the grid
-    old = [c for c in results.COLUMNS if c not in results.MASK_CLASS_COLUMNS]
+    old = [c for c in results.COLUMNS if c not in results.LATER_COLUMNS]
     results.write_csv([{c: r[c] for c in old} for r in rows], tuple(old), tmp_path / "old.csv")
     read = results.read_csv(tmp_path / "old.csv", results.COLUMNS)
     assert len(read) == len(rows) and all(math.isnan(r["mask_error_vehicle"]) for r in read)
     assert all(set(r) == set(results.COLUMNS) for r in read)
+
+
+def test_signal_table_means_over_seeds_and_the_share_over_seeds_that_collided():
+    def row(seed, steps, collisions, red, after):
+        return {**dict.fromkeys(results.COLUMNS, math.nan), "method": "latent_sac", "seed": seed,
+                "split": "test", "num_vehicles": 30, "env_steps": steps, "collision_rate": collisions,
+                "red_light_rate": red, "collision_after_red_light": after}
+
+    rows = [row(0, 4000, 0.2, 0.5, 0.5), row(1, 4000, 0.0, 0.1, math.nan),
+            row(0, 2000, 0.9, 0.9, 0.9),                                   # not the latest: ignored
+            {**row(2, 4000, 0.3, math.nan, math.nan)}]                     # predates the metric
+    lines = results.signal_table(rows, "test")
+    assert lines[2] == "| 30 | latent_sac | 2 | 0.100 | 0.300 | 0.500 |"
+    assert results.signal_table(rows, "validation") == []
 
 
 def test_learning_curves_over_common_steps(grid):

@@ -11,7 +11,7 @@ from jax_interp_drive.envs import traffic as traffic_lib
 from jax_interp_drive.envs import urban
 
 SMALL = {"grid": 2, "num_vehicles": 4}
-TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat")
+TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat", "r_red")
 INFO_KEYS = (*TERMS, "collision", "out_of_lane", "route_progress", "route_completed", "ran_red_light",
              "speed", "npc_crashes", "route_type")
 
@@ -177,8 +177,9 @@ def test_route_completion_terminates():
     assert terminated and info["route_completed"] and info["route_progress"] == 1.0
 
 
-def test_running_a_red_light_is_reported():
-    env = _empty_env(terminate_out_of_lane=False)      # the ego is placed off its route
+@pytest.mark.parametrize("r_red", [0.0, 50.0])
+def test_running_a_red_light_is_reported_and_costs_its_weight(r_red):
+    env = _empty_env(terminate_out_of_lane=False, reward={"r_red": r_red})   # the ego off its route
     k = 0
     plan = env.traffic.signals
     plan.offsets[:] = 0.0
@@ -188,10 +189,12 @@ def test_running_a_red_light_is_reported():
     lane = env.town.network.get_lane(env.town.stop_lanes[k])
     env.ego.position = lane.position(lane.length - 0.5, 0.0)
     env.ego.heading, env.ego.speed = lane.heading_at(lane.length), 8.0
-    _, _, _, _, info = env.step(np.zeros(2))
-    assert info["ran_red_light"]
+    _, reward, _, _, info = env.step(np.zeros(2))
+    assert info["ran_red_light"] and info["r_red"] == -1.0
+    others = sum(env.config.reward[name] * info[name] for name in TERMS if name != "r_red")
+    np.testing.assert_allclose(reward, others + env.config.reward.constant - r_red)
     _, _, _, _, info = env.step(np.zeros(2))  # already past the line
-    assert not info["ran_red_light"]
+    assert not info["ran_red_light"] and info["r_red"] == 0.0
 
 
 def test_routes_are_long_enough_and_starts_are_clear():

@@ -11,7 +11,9 @@ that order; the default weights are the paper's (gym-carla's terms),
 ``r = 200·r_collision + v_lon + 10·r_fast + r_out − 5·steer² + 0.2·r_lat − 0.1``, with
 ``r_collision = −1`` on a collision, ``v_lon`` the speed along the route's heading,
 ``r_fast = −1`` above ``desired_speed``, ``r_out = −1`` beyond ``out_lane_threshold`` from the
-route, ``r_steer = −steer²`` (``steer`` in rad) and ``r_lat = −|steer|·v_lon²``.
+route, ``r_steer = −steer²`` (``steer`` in rad) and ``r_lat = −|steer|·v_lon²``. One more term,
+``r_red = −1`` on crossing a red stop line into a junction, has weight 0 (the paper's reward does
+not see the signals; a lever for the collisions at junctions).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from jax_interp_drive.envs.vehicles import EgoVehicle
 ROUTE_END_M = 2.0  # [m] the route is completed this close to its end
 ROUTE_AHEAD_M = 48.0  # [m] route polyline handed to the sensors
 # The reward's terms (info keys, each with a weight in env.reward), in the order they are summed.
-REWARD_TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat")
+REWARD_TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat", "r_red")
 
 # The privileged "state" observation (``observe_state=True``), float32, ego frame (x forward,
 # y left), each group scaled to roughly [-1, 1]:
@@ -93,6 +95,7 @@ def default_config() -> ml_collections.ConfigDict:
             r_out=1.0,  # × (−1 beyond out_lane_threshold from the route)
             r_steer=5.0,  # × (−steer²) [rad²]
             r_lat=0.2,  # × (−|steer|·v_lon²), the lateral acceleration's penalty
+            r_red=0.0,  # × (−1 on crossing a red stop line into a junction); not in the paper
             constant=-0.1,  # added every tick (standing still costs)
         )),
     ))
@@ -303,6 +306,7 @@ class UrbanEnv(gym.Env):
         self.traffic.tick()
         self._ticks += 1
         self._segment, self._arc, lateral, route_heading = self.route.project(ego.position, self._segment)
+        ran_red = self._ran_red_light(previous, ego.position, states)
 
         collision = bool(ego.crashed)
         out_of_lane = abs(lateral) > c.out_lane_threshold
@@ -315,6 +319,7 @@ class UrbanEnv(gym.Env):
             r_out=-1.0 if out_of_lane else 0.0,
             r_steer=-(steer**2),
             r_lat=-abs(steer) * v_lon**2,
+            r_red=-1.0 if ran_red else 0.0,
         )
         reward = 0.0
         for name in REWARD_TERMS:  # left to right, in a fixed order (sum() of floats compensates)
@@ -326,7 +331,7 @@ class UrbanEnv(gym.Env):
         self._unobserved_boxes = self._vehicle_boxes() if c.images else None
         self._images = None
         info = self._info(terms, collision=collision, out_of_lane=out_of_lane, completed=completed,
-                          ran_red=self._ran_red_light(previous, ego.position, states), lateral=lateral)
+                          ran_red=ran_red, lateral=lateral)
         return float(reward), bool(terminated), bool(truncated), info
 
     def _ran_red_light(self, start: np.ndarray, end: np.ndarray, states: np.ndarray | None) -> bool:
