@@ -37,8 +37,10 @@ METHODS = {
     "ddpg": ("ddpg", []),
     "td3": ("td3", []),
     "sac": ("sac", []),
-    # The privileged-state oracle: how much of the gap is perception.
+    # The privileged-state oracle: how much of the gap is perception; and trained 3x longer (does
+    # perfect perception stop colliding with more experience?).
     "sac_state": ("sac_state", []),
+    "sac_state_12000": ("sac_state", ["train.total_steps=12000"]),
     # Ablations of the CPU preset's levers (CHANGELOG.md), one switched off each, and all.
     "latent_sac_1transition": ("latent_sac", ["latent_sac.sac_transitions=1"]),
     "latent_sac_1step": ("latent_sac", ["latent_sac.n_step=1"]),
