@@ -36,6 +36,7 @@ import numpy as np
 
 from jax_interp_drive import mask_metrics, stats
 from jax_interp_drive.envs.scenarios import ROUTE_TYPES
+from jax_interp_drive.envs.urban import COLLISION_KINDS
 COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "wall_s", "episodes", "route_progress",
            "route_completion", "collision_rate", "mask_error_e", "mask_iou_vehicle",
            *(f"completion_{kind}" for kind in ROUTE_TYPES))
@@ -43,7 +44,7 @@ COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "wall_s", "ep
 # (mask_metrics.py: IoU of the vehicles within 10 m ahead, e over each class's pixels), and the
 # traffic signals (episodes that crossed a red stop line; the share of collisions right after one).
 LATER_COLUMNS = ("mask_iou_vehicle_ahead", *(f"mask_error_{name}" for name in mask_metrics.CLASSES),
-                 "red_light_rate", "collision_after_red_light")
+                 "red_light_rate", "collision_after_red_light", *(f"collision_{kind}" for kind in COLLISION_KINDS))
 COLUMNS = COLUMNS + LATER_COLUMNS
 EPISODE_COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "scenario", "route_type",
                    "route_completed", "collision", "route_progress", "mask_error_e")
@@ -53,7 +54,8 @@ SUMMARY_KEYS = {"route_progress": "route_progress", "route_completion": "route_c
                 "mask_iou_vehicle": "mask_iou/vehicle", "mask_iou_vehicle_ahead": "mask_iou/vehicle_ahead",
                 **{f"mask_error_{name}": f"mask_error/{name}" for name in mask_metrics.CLASSES},
                 **{f"completion_{kind}": f"completion/{kind}" for kind in ROUTE_TYPES},
-                "red_light_rate": "red_light_rate", "collision_after_red_light": "collision_after_red_light_share"}
+                "red_light_rate": "red_light_rate", "collision_after_red_light": "collision_after_red_light_share",
+                **{f"collision_{kind}": f"collision_kind/{kind}" for kind in COLLISION_KINDS}}
 REFERENCE = "reference"     # GRID/reference/<policy>/seed0/...: the reference policies
 CURVE_METRICS = ("route_progress", "route_completion", "collision_rate")
 
@@ -245,12 +247,14 @@ def mask_table(rows: list[dict], split: str = "test") -> list[str]:
 
 def signal_table(rows: list[dict], split: str = "test") -> list[str]:
     """Markdown lines: per density and method, its seeds' latest ``split`` evaluation, mean over
-    seeds of the collision rate, the share of episodes that crossed a red stop line and the share
-    of collisions within ``evaluation.RED_LIGHT_WINDOW_S`` after such a crossing (over the seeds
-    that collided)."""
-    columns = ("collision_rate", "red_light_rate", "collision_after_red_light")
+    seeds of the collision rate, the share of episodes that crossed a red stop line, the share
+    of collisions within ``evaluation.RED_LIGHT_WINDOW_S`` after such a crossing and the share of
+    each collision kind (``envs.urban.COLLISION_KINDS``; these over the seeds that collided)."""
+    columns = ("collision_rate", "red_light_rate", "collision_after_red_light",
+               *(f"collision_{kind}" for kind in COLLISION_KINDS))
     table = latest_means(rows, split, columns, present="red_light_rate", partial=columns[2:])
-    lines = ["| vehicles | method | seeds | collisions | ran a red light | collisions after a red light |",
+    lines = ["| vehicles | method | seeds | collisions | ran a red light | collisions after a red light | "
+             + " | ".join(kind.replace("_", " ") for kind in COLLISION_KINDS) + " |",
              "|---" * (len(columns) + 3) + "|"]
     lines += [f"| {vehicles} | {method} | {seeds} | " + " | ".join(cells) + " |"
               for vehicles, method, seeds, cells in table]
@@ -338,10 +342,12 @@ def write_markdown(rows: list[dict], episodes: list[dict], prefix: Path, command
                       "'–': a seed's evaluation predates the metric.", ""] + table + [""]
         table = signal_table(rows, split)
         if table:
-            lines += [f"## Traffic signals ({split})", "",
+            lines += [f"## Traffic signals and collisions ({split})", "",
                       "Mean over seeds of each seed's latest evaluation: the episodes whose ego crossed a red "
-                      "stop line into a junction, and the collisions that came within 4 s of such a crossing, "
-                      "as a share of all collisions (mean over the seeds that collided).", ""] + table + [""]
+                      "stop line into a junction, the collisions that came within 4 s of such a crossing, "
+                      "and the collisions by kind (the other vehicle ahead in the same direction: rear end; "
+                      "behind; crossing at 45–135°; head on), each as a share of all collisions (mean over "
+                      "the seeds that collided).", ""] + table + [""]
     curves = learning_curves(rows)
     if curves:
         plot_curves(curves, prefix.with_name(prefix.name + "_curves.png"), reps)

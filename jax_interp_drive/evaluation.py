@@ -22,7 +22,7 @@ from jax_interp_drive import acting, envs, mask_metrics, viz
 from jax_interp_drive.config import write_atomic
 from jax_interp_drive.envs import scenarios
 from jax_interp_drive.envs.sensors import SENSOR_NAMES
-from jax_interp_drive.envs.urban import REWARD_TERMS
+from jax_interp_drive.envs.urban import COLLISION_KINDS, REWARD_TERMS
 
 FIGURE_PANEL_PX = 128   # frames are enlarged to at least this many pixels across in figures
 RED_LIGHT_WINDOW_S = 4.0   # a collision this soon after crossing a red stop line follows from it
@@ -88,6 +88,7 @@ class Episode:
     # whether it collided within RED_LIGHT_WINDOW_S of such a crossing.
     red_light_ticks: list[int] = dataclasses.field(default_factory=list)
     collision_after_red_light: bool = False
+    collision_kind: str = ""                       # envs.urban.COLLISION_KINDS entry ("": none)
 
     def returns_to_go(self, gamma: float) -> np.ndarray:
         """(length,) discounted return from each step to the episode's end, G_t = r_t + γ G_{t+1}."""
@@ -160,6 +161,8 @@ def run_episode(algo, state, env, key: jax.Array, seed: int, *,
         discount *= gamma
         ep.length += 1
         ep.collision |= bool(info.get("collision", False))
+        if info.get("collision", False):
+            ep.collision_kind = str(info.get("collision_kind", "other"))
         ep.route_completed |= bool(info.get("route_completed", False))
         ep.route_progress = float(info.get("route_progress", 0.0))
         if step.episode is not None:
@@ -198,9 +201,11 @@ def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
         "red_light_rate": float(np.mean([bool(ep.red_light_ticks) for ep in episodes])),
     }
     collisions = [ep for ep in episodes if ep.collision]
-    if collisions:   # the share of them within RED_LIGHT_WINDOW_S of crossing a red stop line
+    if collisions:   # the share of them within RED_LIGHT_WINDOW_S of crossing a red stop line, and by kind
         summary["collision_after_red_light_share"] = float(np.mean([ep.collision_after_red_light
                                                                     for ep in collisions]))
+        for kind in COLLISION_KINDS:
+            summary[f"collision_kind/{kind}"] = float(np.mean([ep.collision_kind == kind for ep in collisions]))
     if errors:
         summary["mask_error_e"] = float(np.mean(errors))
         summary["mask_error_frames"] = float(len(errors))
@@ -245,11 +250,11 @@ def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
 def episode_rows(episodes: list[Episode]) -> list[dict]:
     """One plain row per episode, for statistics over episodes: its scenario (seed, route type),
     completion, collision, route progress, return, length in ticks, whether it ran a red light
-    (and collided after it) and e (None without a mask)."""
+    (and collided after it), the collision's kind and e (None without a mask)."""
     return [{"seed": ep.seed, "route_type": ep.route_type, "route_completed": bool(ep.route_completed),
              "collision": bool(ep.collision), "route_progress": ep.route_progress, "return": ep.ret,
              "length_ticks": ep.ticks, "ran_red_light": bool(ep.red_light_ticks),
-             "collision_after_red_light": bool(ep.collision_after_red_light),
+             "collision_after_red_light": bool(ep.collision_after_red_light), "collision_kind": ep.collision_kind,
              "mask_error_e": float(np.mean(ep.mask_errors)) if ep.mask_errors else None}
             for ep in episodes]
 

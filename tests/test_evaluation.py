@@ -54,11 +54,14 @@ def test_red_light_runs_and_the_collisions_after_them():
     far = episode(True, 120, [76])            # 44 ticks after it: not
     clean = episode(True, 120, [])            # a collision without a red light
     red_only = episode(False, 200, [40, 160])  # ran two red lights, no collision
+    near.collision_kind, far.collision_kind, clean.collision_kind = "crossing", "rear_end", "rear_end"
     assert near.collision_after_red_light and not far.collision_after_red_light
     assert not clean.collision_after_red_light and not red_only.collision_after_red_light
     summary = evaluation.summarize([near, far, clean, red_only])
     assert summary["red_light_rate"] == 0.75
     np.testing.assert_allclose(summary["collision_after_red_light_share"], 1 / 3)
+    np.testing.assert_allclose([summary["collision_kind/rear_end"], summary["collision_kind/crossing"],
+                                summary["collision_kind/head_on"]], [2 / 3, 1 / 3, 0.0])
     assert "collision_after_red_light_share" not in evaluation.summarize([red_only])
     rows = evaluation.episode_rows([near, red_only])
     assert [r["ran_red_light"] for r in rows] == [True, True]

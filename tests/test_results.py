@@ -168,7 +168,7 @@ def test_signal_table_means_over_seeds_and_the_share_over_seeds_that_collided():
             row(0, 2000, 0.9, 0.9, 0.9),                                   # not the latest: ignored
             {**row(2, 4000, 0.3, math.nan, math.nan)}]                     # predates the metric
     lines = results.signal_table(rows, "test")
-    assert lines[2] == "| 30 | latent_sac | 2 | 0.100 | 0.300 | 0.500 |"
+    assert lines[2] == "| 30 | latent_sac | 2 | 0.100 | 0.300 | 0.500 | – | – | – | – | – |"
     assert results.signal_table(rows, "validation") == []
 
 

@@ -13,7 +13,7 @@ from jax_interp_drive.envs import urban
 SMALL = {"grid": 2, "num_vehicles": 4}
 TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat", "r_red")
 INFO_KEYS = (*TERMS, "collision", "out_of_lane", "route_progress", "route_completed", "ran_red_light",
-             "speed", "npc_crashes", "route_type")
+             "speed", "npc_crashes", "route_type", "collision_kind")
 
 
 def _paper_reward(info):
@@ -175,6 +175,33 @@ def test_route_completion_terminates():
     env._segment = len(env.route.seg_len) - 5
     _, _, terminated, _, info = env.step(np.zeros(2))
     assert terminated and info["route_completed"] and info["route_progress"] == 1.0
+
+
+@pytest.mark.parametrize("other, heading, kind", [
+    ((5.0, 0.5), 0.1, "rear_end"), ((-5.0, 0.0), -0.2, "from_behind"),
+    ((3.0, 3.0), np.pi / 2, "crossing"), ((3.0, -2.0), -2.0, "crossing"), ((4.0, 0.0), np.pi, "head_on"),
+    ((4.0, 0.0), -2.5, "head_on")])
+def test_collision_kind_from_the_other_vehicles_heading_and_place(other, heading, kind):
+    # The ego at (10, 20) heading +y (π/2): rotate the ego-frame cases (x forward) into the world.
+    ego_xy, ego_heading = np.array([10.0, 20.0]), np.pi / 2
+    forward, left = np.array([0.0, 1.0]), np.array([-1.0, 0.0])
+    world = ego_xy + other[0] * forward + other[1] * left
+    assert urban.collision_kind(ego_xy, ego_heading, world, ego_heading + heading) == kind
+
+
+def test_a_collision_reports_its_kind():
+    env = _empty_env(terminate_out_of_lane=False)
+    lane = env.town.network.get_lane(env.town.stop_lanes[0])
+    env.ego.position, env.ego.heading, env.ego.speed = lane.position(5.0, 0.0), lane.heading_at(5.0), 8.0
+    npc = env.traffic.npc_cls(env.traffic.road, lane.position(9.0, 0.0), lane.heading_at(9.0), speed=0.0,
+                              target_lane_index=env.town.stop_lanes[0], route=[env.town.stop_lanes[0]])
+    env.traffic.road.vehicles.append(npc)
+    info = {"collision": False}
+    for _ in range(10):
+        _, _, terminated, _, info = env.step(np.zeros(2))
+        if terminated:
+            break
+    assert info["collision"] and info["collision_kind"] == "rear_end"
 
 
 @pytest.mark.parametrize("r_red", [0.0, 50.0])

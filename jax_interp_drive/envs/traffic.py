@@ -78,6 +78,7 @@ class Traffic:
         """A new empty road (add the ego, then call :meth:`populate`)."""
         self.rng, self.time, self.ego = rng, 0.0, None
         self.removed = collections.Counter()  # NPCs removed this episode, by reason
+        self.ego_collider: tuple[np.ndarray, float] | None = None   # (position, heading) after a tick
         # highway-env's connected-lane neighbour search: a vehicle sees the leader beyond its
         # lane's end (without it, queues spilling into a junction were rear-ended).
         self.road = self.road_cls(network=self.town.network, np_random=rng, neighbour_vehicles_connected_lanes=True)
@@ -199,8 +200,13 @@ class Traffic:
     def _maintain(self) -> int:
         crashes = self.npc_crashes
         kept = []
+        self.ego_collider = None   # the crashed NPC nearest the ego on the tick the ego crashed
         for v in self.road.vehicles:
             reason = None if v is self.ego else self._removal(v)
+            if reason == "crashed" and self.ego is not None and self.ego.crashed and (
+                    self.ego_collider is None or np.linalg.norm(v.position - self.ego.position)
+                    < np.linalg.norm(self.ego_collider[0] - self.ego.position)):
+                self.ego_collider = (v.position.copy(), float(v.heading))
             if reason is not None:
                 self.removed[reason] += 1
                 continue

@@ -35,6 +35,10 @@ from jax_interp_drive.envs.road_network import FastRoadNetwork
 from jax_interp_drive.envs.vehicles import EgoVehicle
 
 ROUTE_END_M = 2.0  # [m] the route is completed this close to its end
+# What the ego collided with, from the other vehicle's heading relative to the ego's and where it
+# was: "rear_end" (same direction, ahead: the ego ran into it), "from_behind" (same direction,
+# behind), "crossing" (45°–135° apart), "head_on" (more than 135°), "other" (no vehicle found).
+COLLISION_KINDS = ("rear_end", "from_behind", "crossing", "head_on", "other")
 ROUTE_AHEAD_M = 48.0  # [m] route polyline handed to the sensors
 # The reward's terms (info keys, each with a weight in env.reward), in the order they are summed.
 REWARD_TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat", "r_red")
@@ -177,6 +181,18 @@ class Route:
         start = self.points[segment] + (arc - self.cum[segment]) * self.seg_dir[segment]
         end = np.searchsorted(self.cum, arc + length, side="right")
         return np.vstack([start[None], self.points[segment + 1: end + 1]])
+
+
+def collision_kind(ego_xy: np.ndarray, ego_heading: float, other_xy: np.ndarray, other_heading: float) -> str:
+    """The ``COLLISION_KINDS`` entry of a collision between the ego and another vehicle (positions
+    [m], headings [rad])."""
+    apart = abs((other_heading - ego_heading + np.pi) % (2 * np.pi) - np.pi)   # [0, π]
+    if apart > 3 * np.pi / 4:
+        return "head_on"
+    if apart >= np.pi / 4:
+        return "crossing"
+    ahead = float(np.dot(np.asarray(other_xy) - ego_xy, (np.cos(ego_heading), np.sin(ego_heading))))
+    return "rear_end" if ahead >= 0 else "from_behind"
 
 
 class UrbanEnv(gym.Env):
@@ -334,6 +350,12 @@ class UrbanEnv(gym.Env):
                           ran_red=ran_red, lateral=lateral)
         return float(reward), bool(terminated), bool(truncated), info
 
+    def _collision_kind(self) -> str:
+        """One of ``COLLISION_KINDS`` for the ego's collision on this tick."""
+        if self.traffic.ego_collider is None:
+            return "other"
+        return collision_kind(self.ego.position, self.ego.heading, *self.traffic.ego_collider)
+
     def _ran_red_light(self, start: np.ndarray, end: np.ndarray, states: np.ndarray | None) -> bool:
         """Whether the ego's centre crossed a red stop line, driving into the junction."""
         if states is None or not np.any(states == town_lib.RED):
@@ -361,6 +383,7 @@ class UrbanEnv(gym.Env):
             route_progress=progress,
             route_completed=completed,
             ran_red_light=ran_red,
+            collision_kind=self._collision_kind() if collision else "",
             lateral_offset=lateral,
             speed=float(self.ego.speed),
             npc_crashes=self.traffic.npc_crashes,
