@@ -366,6 +366,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("--csv", help="prefix of earlier CSVs (PREFIX.csv, PREFIX_episodes.csv) to re-draw "
                                       "from, or, with --grid, to add the grid's rows to")
     parser.add_argument("--methods", default=None, help="with --grid: only these of its methods (comma list)")
+    parser.add_argument("--splits", default="validation,test",
+                        help="with --grid: only its evaluations of these splits (comma list)")
     parser.add_argument("--out", default="docs/results", help="output prefix")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples per interval")
     args = parser.parse_args(argv)
@@ -384,13 +386,15 @@ def main(argv: list[str] | None = None) -> list[Path]:
         if not Path(args.grid).is_dir():
             sys.exit(f"grid directory {args.grid} does not exist")
         grid_rows, grid_episodes = collect(Path(args.grid))
-        if args.methods is not None:
-            wanted = set(args.methods.split(","))
-            grid_rows = [r for r in grid_rows if r["method"] in wanted]
-            grid_episodes = [e for e in grid_episodes if e["method"] in wanted]
+        splits = set(args.splits.split(","))
+        if splits - {"validation", "test"}:
+            parser.error(f"--splits must name validation and/or test, got {args.splits!r}")
+        wanted = set(args.methods.split(",")) if args.methods is not None else {r["method"] for r in grid_rows}
+        grid_rows = [r for r in grid_rows if r["method"] in wanted and r["split"] in splits]
+        grid_episodes = [e for e in grid_episodes if e["method"] in wanted and e["split"] in splits]
         if not grid_rows:
-            sys.exit(f"no evaluations found under {args.grid}/<method>/seed*/"
-                     + ("" if args.methods is None else f" of methods {args.methods}"))
+            sys.exit(f"no evaluations found under {args.grid}/<method>/seed*/ of splits {args.splits}"
+                     + ("" if args.methods is None else f" and methods {args.methods}"))
         replaced = {_evaluation_key(r) for r in grid_rows}
         rows = [r for r in rows if _evaluation_key(r) not in replaced] + grid_rows
         episodes = [e for e in episodes if _evaluation_key(e) not in replaced] + grid_episodes

@@ -139,8 +139,15 @@ def test_a_grid_adds_its_rows_to_earlier_csvs_and_replaces_the_same_evaluation(g
     assert len(latent) == len(stale) and all(r["route_progress"] >= 0 for r in latent)   # replaced
     assert len([r for r in merged if r["method"] == "old_method"]) == len(other)           # kept
     assert {r["method"] for r in merged} == {"latent_sac", "old_method"}                   # dqn filtered
-    with pytest.raises(SystemExit, match="of methods nothing"):
+    with pytest.raises(SystemExit, match="and methods nothing"):
         results.main(["--grid", str(grid), "--methods", "nothing", "--out", str(tmp_path / "d" / "r")])
+    results.main(["--grid", str(grid), "--splits", "validation", "--out", str(tmp_path / "e" / "results"),
+                  "--reps", "50"])
+    validation = results.read_csv(tmp_path / "e" / "results.csv", results.COLUMNS)
+    assert validation and {r["split"] for r in validation} == {"validation"}               # test left out
+    assert "## Test" not in (tmp_path / "e" / "results.md").read_text()
+    with pytest.raises(SystemExit):
+        results.main(["--grid", str(grid), "--splits", "train", "--out", str(tmp_path / "f" / "r")])
 
 
 def test_mask_table_and_an_older_csv_without_the_class_columns(grid, tmp_path):
