@@ -31,7 +31,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGKILL)
-VOLATILE = ("wall_time", "train/steps_per_second")      # differ between runs of the same seed
 
 
 def _command(args, run_dir: Path, resume: bool) -> list[str]:
@@ -100,7 +99,7 @@ def compare(reference: Path, run_dir: Path) -> dict:
     import jax
     import numpy as np
 
-    from jax_interp_drive.logger import read_metrics
+    from jax_interp_drive.logger import is_volatile, read_metrics
 
     (ref_state, ref_step), (state, step) = _final_state(reference), _final_state(run_dir)
     ref_leaves = jax.tree_util.tree_flatten_with_path(ref_state)[0]
@@ -109,7 +108,7 @@ def compare(reference: Path, run_dir: Path) -> dict:
                  if not np.array_equal(np.asarray(a), np.asarray(b))]
 
     def lines(directory):
-        return [json.dumps({k: v for k, v in r.items() if k not in VOLATILE}, sort_keys=True)
+        return [json.dumps({k: v for k, v in r.items() if not is_volatile(k)}, sort_keys=True)
                 for r in read_metrics(directory)]
 
     ref_lines, soak_lines = collections.Counter(lines(reference)), collections.Counter(lines(run_dir))

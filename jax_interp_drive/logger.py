@@ -161,8 +161,15 @@ def _truncate_after(path: Path, step: int) -> None:
     partial.replace(path)
 
 
+def is_volatile(key: str) -> bool:
+    """Whether a metrics.jsonl key differs between runs of the same seed (times and rates)."""
+    return key in ("wall_time", "train/steps_per_second") or key.startswith("train/seconds/")
+
+
 class Timings(defaultdict):
-    """Wall seconds per loop phase; ``with timings("train"):`` adds the block's."""
+    """Wall seconds per loop phase; ``with timings("train"):`` adds the block's. The train log
+    lines carry them as ``train/seconds/<phase>`` (since this process started: a resume restarts
+    them from 0)."""
 
     def __init__(self):
         super().__init__(float)

@@ -148,6 +148,8 @@ class Trainer:
                 metrics["updates"] = float(self.updates)                            # gradient steps
                 metrics["pretrain_updates"] = float(self.updater.pretrain_updates)  # model-only ones
                 metrics.update(self.collector.metrics())                             # e.g. actor restarts
+                metrics.update({f"seconds/{phase}": seconds                          # wall s per loop
+                                for phase, seconds in self.timings.items()})         # phase, so far
                 self.log.write(step, metrics, prefix="train/")
 
     def evaluate(self) -> dict[str, float]:

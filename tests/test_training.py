@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from jax_interp_drive import evaluation, training, viz
-from jax_interp_drive.logger import read_metrics
+from jax_interp_drive.logger import is_volatile, read_metrics
 from tiny import tiny_config
 
 
@@ -29,6 +29,9 @@ def test_run_directory_has_every_output(finished_run):
     # Train iterations from step 10 every 2 steps (the first at 10 is logged from step 12 on).
     assert [r["train/updates"] for r in train][-1] == (40 - 10) // 2 + 1
     assert train[-1]["train/pretrain_updates"] == 3
+    seconds = {k: v for k, v in train[-1].items() if k.startswith("train/seconds/")}
+    assert {"train/seconds/env", "train/seconds/act", "train/seconds/train"} <= set(seconds)
+    assert all(v > 0 for v in seconds.values()), seconds
     for record in train:
         values = [v for k, v in record.items() if k.startswith("train/")]
         assert all(np.isfinite(values))
@@ -116,7 +119,7 @@ def test_cli_errors_are_one_line_naming_the_field(tmp_path):
 
 def _records(run_dir):
     """metrics.jsonl without what differs between runs of the same seed (times, rates)."""
-    return [{k: v for k, v in record.items() if k not in ("wall_time", "train/steps_per_second")}
+    return [{k: v for k, v in record.items() if not is_volatile(k)}
             for record in read_metrics(run_dir)]
 
 
