@@ -12,14 +12,19 @@ over this machine's dense fp32 4096² matmul GFLOP/s, measured in the same run r
 config; ``bf16_speedup`` = fp32 s/step / bf16 s/step of the same backend; ``onednn_speedup`` = XLA
 fp32 s/step / the oneDNN run's s/step. A row whose convolutions fell back to XLA (bf16 on a CPU
 without AVX-512 BF16 / AMX) shows its backend as ``onednn>xla`` (``runs_on`` in the JSON).
+``--variant NAME:FIELD=VALUE,...`` adds a config: the cpu one with those ``latent_sac`` fields
+changed (e.g. ``sac16:batch_size=16`` or ``view64:image_size=64``), timed in the same run.
 
-    python benchmarks/train_step.py [--quick] [--configs paper,cpu] [--backends xla,onednn] [--steps N] [--json PATH]
+    python benchmarks/train_step.py [--quick] [--configs paper,cpu] [--backends xla,onednn]
+        [--dtypes float32] [--variant NAME:FIELD=VALUE,...] [--steps N] [--json PATH]
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import json
+import re
 import resource
 import statistics
 import time
@@ -115,18 +120,38 @@ def bench_step(overrides: dict, backend: str, dtype: str, steps: int) -> dict:
                 loss_finite=float(metrics["loss/finite"]))
 
 
-def bench_config(overrides: dict, backends: list[str], steps: int) -> dict:
+def parse_variant(text: str) -> tuple[str, dict]:
+    """``NAME:FIELD=VALUE,FIELD=VALUE`` -> (NAME, the cpu config with those latent_sac fields);
+    values are Python literals. SystemExit naming the problem for a malformed or unknown field."""
+    name, _, assignments = text.partition(":")
+    overrides = cpu_preset()
+    fields = latent_sac.default_config()
+    for item in filter(None, re.split(r",(?=\s*\w+=)", assignments)):   # commas inside values stay
+        field, _, value = item.partition("=")
+        if not name or field not in fields or not value:
+            raise SystemExit(f"--variant {text!r}: expected NAME:FIELD=VALUE,... with latent_sac "
+                             f"fields; {item!r} is not one")
+        try:
+            overrides[field] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            raise SystemExit(f"--variant {text!r}: {field}={value!r} is not a Python literal") from None
+    return name, overrides
+
+
+def bench_config(overrides: dict, backends: list[str], steps: int,
+                 dtypes: tuple[str, ...] = DTYPES) -> dict:
     """Every backend × dtype run of one config, with the fp32 matmul peak measured just before."""
     peak = matmul_gflops()
     runs = {f"{backend}/{dtype}": bench_step(overrides, backend, dtype, steps)
-            for backend in ["xla"] + [b for b in backends if b != "xla"] for dtype in DTYPES}
+            for backend in ["xla"] + [b for b in backends if b != "xla"] for dtype in dtypes}
     flops = runs["xla/float32"]["xla_counted_flops"]
     for run in runs.values():
         run.update(gflops_per_second=flops / run["seconds_per_step"] / 1e9,
                    utilisation=flops / run["seconds_per_step"] / 1e9 / peak,
                    onednn_speedup=runs["xla/float32"]["seconds_per_step"] / run["seconds_per_step"])
-        run["bf16_speedup"] = (runs[f"{run['conv_backend']}/float32"]["seconds_per_step"]
-                               / runs[f"{run['conv_backend']}/bfloat16"]["seconds_per_step"])
+        pair = [runs.get(f"{run['conv_backend']}/{dtype}") for dtype in DTYPES]
+        run["bf16_speedup"] = (pair[0]["seconds_per_step"] / pair[1]["seconds_per_step"]
+                               if all(pair) else float("nan"))
     if "xla" not in backends:
         runs = {name: run for name, run in runs.items() if not name.startswith("xla/")}
     return dict(**overrides, flops=flops, matmul_gflops_per_second=peak, runs=runs)
@@ -138,11 +163,22 @@ def main() -> None:
     parser.add_argument("--configs", default="paper,cpu,cpu_paper_widths",
                         help="comma-separated subset of paper,cpu,cpu_paper_widths")
     parser.add_argument("--backends", default="xla,onednn", help="comma-separated subset of xla,onednn")
+    parser.add_argument("--dtypes", default=",".join(DTYPES), help="comma-separated subset of "
+                        + ",".join(DTYPES) + " (float32 always runs)")
+    parser.add_argument("--variant", action="append", default=[], metavar="NAME:FIELD=VALUE,...",
+                        help="also time the cpu config with these latent_sac fields (repeatable)")
     parser.add_argument("--steps", type=int, default=None, help="timed steps per run (default 3 paper, 10 cpu)")
     parser.add_argument("--json", default=None, help="write the results to this path")
     args = parser.parse_args()
     configs = {"paper": {}, "cpu": cpu_preset(), "cpu_paper_widths": cpu_preset_paper_widths()}
     names = ["cpu", "cpu_paper_widths"] if args.quick else [name.strip() for name in args.configs.split(",")]
+    for text in args.variant:
+        name, overrides = parse_variant(text)
+        configs[name] = overrides
+        names.append(name)
+    dtypes = tuple(dict.fromkeys(("float32", *(d.strip() for d in args.dtypes.split(",")))))
+    if any(dtype not in DTYPES for dtype in dtypes):
+        raise SystemExit(f"unknown dtype(s) in --dtypes {args.dtypes!r}; choose from {DTYPES}")
     backends = [name.strip() for name in args.backends.split(",")]
     unknown = [name for name in names if name not in configs] + [b for b in backends if b not in CONV_BACKENDS]
     if unknown:
@@ -158,7 +194,7 @@ def main() -> None:
     results = {}
     for name in names:
         steps = args.steps or (3 if args.quick or name == "paper" else 10)
-        results[name] = result = bench_config(configs[name], backends, steps)
+        results[name] = result = bench_config(configs[name], backends, steps, dtypes)
         print(header)
         for run in result["runs"].values():
             bf16 = run["compute_dtype"] == "bfloat16"
