@@ -41,6 +41,8 @@ METHODS = {
     # perfect perception stop colliding with more experience?).
     "sac_state": ("sac_state", []),
     "sac_state_12000": ("sac_state", ["train.total_steps=12000"]),
+    # The CPU preset trained 1.5x longer than the README's 4000 steps.
+    "latent_sac_6000": ("latent_sac", ["train.total_steps=6000"]),
     # Ablations of the CPU preset's levers (CHANGELOG.md), one switched off each, and all.
     "latent_sac_1transition": ("latent_sac", ["latent_sac.sac_transitions=1"]),
     "latent_sac_1step": ("latent_sac", ["latent_sac.n_step=1"]),
