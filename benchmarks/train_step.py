@@ -124,11 +124,13 @@ def parse_variant(text: str) -> tuple[str, dict]:
     """``NAME:FIELD=VALUE,FIELD=VALUE`` -> (NAME, the cpu config with those latent_sac fields);
     values are Python literals. SystemExit naming the problem for a malformed or unknown field."""
     name, _, assignments = text.partition(":")
+    if not name:
+        raise SystemExit(f"--variant {text!r}: expected NAME:FIELD=VALUE,... (no NAME)")
     overrides = cpu_preset()
     fields = latent_sac.default_config()
     for item in filter(None, re.split(r",(?=\s*\w+=)", assignments)):   # commas inside values stay
         field, _, value = item.partition("=")
-        if not name or field not in fields or not value:
+        if field not in fields or not value:
             raise SystemExit(f"--variant {text!r}: expected NAME:FIELD=VALUE,... with latent_sac "
                              f"fields; {item!r} is not one")
         try:

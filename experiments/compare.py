@@ -79,7 +79,7 @@ METHODS = {
                                               "train.updates_per_step=2"]),
     # The paper's view on the preset: 64x64 pixels over 32 m (0.5 m per pixel, 20 m ahead and 12 m
     # behind, 16 m to each side) instead of 32x32 over 16 m (12 m ahead); oneDNN's convolutions
-    # (0.18 s per train step against XLA's 0.29 s at 64x64 on the AMD EPYC, docs/vehicles.md).
+    # (0.18 s per train step against XLA's 0.24 s at 64x64 on the AMD EPYC, benchmarks/README.md).
     "latent_sac_paper_view": ("latent_sac", ["env.sensors.image_size=64", "env.sensors.view_m=32.0",
                                              "env.sensors.ego_offset_m=12.0", "latent_sac.conv_backend=onednn"]),
     # The traffic signals in the reward: crossing a red stop line costs what a collision costs
