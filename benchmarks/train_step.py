@@ -8,12 +8,14 @@ with ``conv_backend`` "xla" and "onednn" (the latter only where the oneDNN exten
 ``compute_dtype`` float32 and bfloat16, all in one process. FLOPs per step are XLA's cost analysis of
 the XLA-backend fp32 step (XLA does not count the FLOPs inside oneDNN's custom calls, and every run
 computes the same function), so GFLOP/s = those FLOPs / the run's median s/step; utilisation = that
-over this machine's dense fp32 4096² matmul GFLOP/s, measured in the same run right before the
-config; ``bf16_speedup`` = fp32 s/step / bf16 s/step of the same backend; ``onednn_speedup`` = XLA
+over this machine's dense fp32 4096² matmul GFLOP/s, measured in the same rounds; ``bf16_speedup`` = fp32 s/step / bf16 s/step of the same backend; ``onednn_speedup`` = XLA
 fp32 s/step / the oneDNN run's s/step. A row whose convolutions fell back to XLA (bf16 on a CPU
 without AVX-512 BF16 / AMX) shows its backend as ``onednn>xla`` (``runs_on`` in the JSON).
 ``--variant NAME:FIELD=VALUE,...`` adds a config: the cpu one with those ``latent_sac`` fields
 changed (e.g. ``sac16:batch_size=16`` or ``view64:image_size=64``), timed in the same run.
+Every run is compiled and warmed up first, then all are timed round-robin (one step of each, and
+one fp32 matmul, per round), so that the machine's drift and the first-timed run's slower start
+fall on every row alike; s/step is each run's median over the rounds.
 
     python benchmarks/train_step.py [--quick] [--configs paper,cpu] [--backends xla,onednn]
         [--dtypes float32] [--variant NAME:FIELD=VALUE,...] [--steps N] [--json PATH]
@@ -79,21 +81,23 @@ def flops_of(compiled) -> float:
     return float(analysis.get("flops", float("nan")))
 
 
+def matmul_seconds(dtype=jnp.float32, size: int = 4096) -> float:
+    """Seconds of one dense size² matmul (compiled and warmed up on first use per dtype)."""
+    a = jnp.ones((size, size), dtype)
+    f = jax.jit(lambda x, y: jnp.matmul(x, y, preferred_element_type=jnp.float32))
+    f(a, a).block_until_ready()
+    start = time.perf_counter()
+    f(a, a).block_until_ready()
+    return time.perf_counter() - start
+
+
 def matmul_gflops(dtype=jnp.float32, size: int = 4096, repeats: int = 5) -> float:
-    """Median dense matmul throughput through JAX (``dtype`` inputs, f32 accumulation and output)."""
-    a = jax.random.normal(jax.random.PRNGKey(0), (size, size), jnp.float32).astype(dtype)
-    matmul = jax.jit(lambda x: jnp.dot(x, x, preferred_element_type=jnp.float32))
-    matmul(a).block_until_ready()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        matmul(a).block_until_ready()
-        times.append(time.perf_counter() - start)
-    return 2.0 * size**3 / statistics.median(times) / 1e9
+    """Dense matmul GFLOP/s, median of `repeats`: the machine's practical peak for this dtype."""
+    return 2.0 * size**3 / statistics.median(matmul_seconds(dtype, size) for _ in range(repeats)) / 1e9
 
 
-def bench_step(overrides: dict, backend: str, dtype: str, steps: int) -> dict:
-    """Compile and time latent_sac.train_step for one config, conv backend and compute dtype."""
+def prepare_step(overrides: dict, backend: str, dtype: str) -> dict:
+    """Compile latent_sac.train_step for one config, conv backend and compute dtype, and run it once."""
     config = latent_sac.default_config()
     config.update(overrides, compute_dtype=dtype, conv_backend=backend)
     size = config.image_size
@@ -105,19 +109,36 @@ def bench_step(overrides: dict, backend: str, dtype: str, steps: int) -> dict:
     start = time.perf_counter()
     compiled = latent_sac._train_step_jit.lower(state, batch, key).compile()
     compile_seconds = time.perf_counter() - start
-    flops = flops_of(compiled)
     state, metrics = compiled(state, batch, key)  # warm-up
     jax.block_until_ready(metrics)
-    times = []
-    for step in range(steps):
-        start = time.perf_counter()
-        state, metrics = compiled(state, batch, jax.random.PRNGKey(step))
-        jax.block_until_ready(metrics)
-        times.append(time.perf_counter() - start)
     return dict(conv_backend=backend, compute_dtype=dtype, runs_on=networks.resolve_conv_backend(backend, dtype),
-                seconds_per_step=statistics.median(times),
-                seconds_all=times, compile_seconds=compile_seconds, xla_counted_flops=flops,
-                loss_finite=float(metrics["loss/finite"]))
+                compile_seconds=compile_seconds, xla_counted_flops=flops_of(compiled),
+                compiled=compiled, state=state, batch=batch, metrics=metrics, seconds_all=[])
+
+
+def time_step(run: dict, step: int) -> None:
+    """One timed train step of a prepared run (its state carried on)."""
+    start = time.perf_counter()
+    run["state"], run["metrics"] = run["compiled"](run["state"], run["batch"], jax.random.PRNGKey(step))
+    jax.block_until_ready(run["metrics"])
+    run["seconds_all"].append(time.perf_counter() - start)
+
+
+def time_interleaved(runs: list[dict], steps: int) -> float:
+    """Times `steps` steps of every run round-robin (one step of each per round, plus one fp32 matmul),
+    so that drift and the first-timed run's penalty fall on every run alike; returns the fp32 matmul
+    GFLOP/s of those rounds (median). Each run gets seconds_per_step (median) and loss_finite."""
+    matmul = []
+    for step in range(steps):
+        matmul.append(matmul_seconds())
+        for run in runs:
+            time_step(run, step)
+    for run in runs:
+        run["seconds_per_step"] = statistics.median(run["seconds_all"])
+        run["loss_finite"] = float(run.pop("metrics")["loss/finite"])
+        for name in ("compiled", "state", "batch"):
+            del run[name]
+    return 2.0 * 4096**3 / statistics.median(matmul) / 1e9
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
@@ -140,13 +161,16 @@ def parse_variant(text: str) -> tuple[str, dict]:
     return name, overrides
 
 
-def bench_config(overrides: dict, backends: list[str], steps: int,
-                 dtypes: tuple[str, ...] = DTYPES) -> dict:
-    """Every backend × dtype run of one config, with the fp32 matmul peak measured just before."""
-    peak = matmul_gflops()
-    runs = {f"{backend}/{dtype}": bench_step(overrides, backend, dtype, steps)
+def prepare_config(overrides: dict, backends: list[str], dtypes: tuple[str, ...] = DTYPES) -> dict:
+    """Every backend × dtype run of one config, compiled and warmed up (timed later)."""
+    runs = {f"{backend}/{dtype}": prepare_step(overrides, backend, dtype)
             for backend in ["xla"] + [b for b in backends if b != "xla"] for dtype in dtypes}
-    flops = runs["xla/float32"]["xla_counted_flops"]
+    return dict(**overrides, flops=runs["xla/float32"]["xla_counted_flops"], runs=runs)
+
+
+def finish_config(result: dict, backends: list[str], peak: float) -> dict:
+    """Adds GFLOP/s, utilisation against `peak` and the speed-ups to a timed config's runs."""
+    runs, flops = result["runs"], result["flops"]
     for run in runs.values():
         run.update(gflops_per_second=flops / run["seconds_per_step"] / 1e9,
                    utilisation=flops / run["seconds_per_step"] / 1e9 / peak,
@@ -155,8 +179,9 @@ def bench_config(overrides: dict, backends: list[str], steps: int,
         run["bf16_speedup"] = (pair[0]["seconds_per_step"] / pair[1]["seconds_per_step"]
                                if all(pair) else float("nan"))
     if "xla" not in backends:
-        runs = {name: run for name, run in runs.items() if not name.startswith("xla/")}
-    return dict(**overrides, flops=flops, matmul_gflops_per_second=peak, runs=runs)
+        result["runs"] = {name: run for name, run in runs.items() if not name.startswith("xla/")}
+    result["matmul_gflops_per_second"] = peak
+    return result
 
 
 def main() -> None:
@@ -169,7 +194,7 @@ def main() -> None:
                         + ",".join(DTYPES) + " (float32 always runs)")
     parser.add_argument("--variant", action="append", default=[], metavar="NAME:FIELD=VALUE,...",
                         help="also time the cpu config with these latent_sac fields (repeatable)")
-    parser.add_argument("--steps", type=int, default=None, help="timed steps per run (default 3 paper, 10 cpu)")
+    parser.add_argument("--steps", type=int, default=None, help="timed steps (rounds) per run (default 3 with paper or --quick, else 10)")
     parser.add_argument("--json", default=None, help="write the results to this path")
     args = parser.parse_args()
     configs = {"paper": {}, "cpu": cpu_preset(), "cpu_paper_widths": cpu_preset_paper_widths()}
@@ -193,11 +218,12 @@ def main() -> None:
     print(f"bf16→f32 matmul 4096²: {bf16_peak:.1f} GFLOP/s")
     header = (f"{'config':<16} {'backend':<7} {'dtype':<9} {'s/step':>8} {'compile s':>9} {'GFLOP':>7} {'GFLOP/s':>8} "
               f"{'fp32 mm GFLOP/s':>15} {'util':>5} {'bf16 x':>6} {'vs xla fp32':>11}")
-    results = {}
+    steps = args.steps or (3 if args.quick or "paper" in names else 10)
+    results = {name: prepare_config(configs[name], backends, dtypes) for name in names}
+    peak = time_interleaved([run for name in names for run in results[name]["runs"].values()], steps)
+    print(header)
     for name in names:
-        steps = args.steps or (3 if args.quick or name == "paper" else 10)
-        results[name] = result = bench_config(configs[name], backends, steps, dtypes)
-        print(header)
+        result = finish_config(results[name], backends, peak)
         for run in result["runs"].values():
             bf16 = run["compute_dtype"] == "bfloat16"
             shown = run["conv_backend"] if run["runs_on"] == run["conv_backend"] else f"{run['conv_backend']}>{run['runs_on']}"

@@ -43,6 +43,10 @@ METHODS = {
     "sac_state_12000": ("sac_state", ["train.total_steps=12000"]),
     # The CPU preset trained 1.5x longer than the README's 4000 steps.
     "latent_sac_6000": ("latent_sac", ["train.total_steps=6000"]),
+    # A cheaper train step: 6 model windows instead of 8, on oneDNN's convolutions (0.056 s against
+    # the XLA preset's 0.083-0.089 s in one interleaved run, benchmarks/README.md), 6000 steps.
+    "latent_sac_mb6_onednn_6000": ("latent_sac", ["latent_sac.model_batch=6", "latent_sac.conv_backend=onednn",
+                                                  "train.total_steps=6000"]),
     # Ablations of the CPU preset's levers (CHANGELOG.md), one switched off each, and all.
     "latent_sac_1transition": ("latent_sac", ["latent_sac.sac_transitions=1"]),
     "latent_sac_1step": ("latent_sac", ["latent_sac.n_step=1"]),

@@ -1,8 +1,10 @@
-"""The benchmark scripts' options: ``train_step.py --variant`` builds the config it names."""
+"""The benchmark scripts' options and timing: ``train_step.py --variant`` builds the config it names,
+and its runs are timed round-robin."""
 
 import sys
 from pathlib import Path
 
+import jax.numpy as jnp
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -27,3 +29,24 @@ def test_variant_changes_only_the_named_fields_of_the_cpu_config():
 def test_bad_variant_names_the_problem(text, message):
     with pytest.raises(SystemExit, match=message):
         train_step.parse_variant(text)
+
+
+def test_runs_are_timed_round_robin_with_their_state_carried_on(monkeypatch):
+    calls = []
+
+    def toy_run(name):
+        def compiled(state, batch, key):
+            calls.append((name, float(state)))
+            return state + batch, {"loss/finite": jnp.float32(1.0)}
+        return dict(compiled=compiled, state=jnp.float32(0.0), batch=jnp.float32(1.0),
+                    metrics={}, seconds_all=[])
+
+    monkeypatch.setattr(train_step, "matmul_seconds", lambda *args, **kwargs: 0.5)
+    runs = [toy_run("a"), toy_run("b")]
+    peak = train_step.time_interleaved(runs, steps=3)
+    assert calls == [("a", 0.0), ("b", 0.0), ("a", 1.0), ("b", 1.0), ("a", 2.0), ("b", 2.0)]  # round-robin
+    assert peak == pytest.approx(2 * 4096**3 / 0.5 / 1e9)
+    for run in runs:
+        assert len(run["seconds_all"]) == 3 and run["seconds_per_step"] >= 0
+        assert run["loss_finite"] == 1.0
+        assert not {"compiled", "state", "batch"} & set(run)   # device buffers released
