@@ -1,10 +1,9 @@
 """Seconds per latent_sac.train_step for each conv backend × compute dtype, utilisation, bf16 speed-up.
 
 Configs: "paper" (batch 256/32 windows of 11 steps, 2 encoders, 3 decoders, 64×64), "cpu" (the
-``latent_sac`` group of ``experiments/urban_cpu.py``: 32×32, batch 32/6, 8 steps, its narrow widths
-and 4 of 8 frames reconstructed), "cpu_8_windows" (the same with 8 model windows, the preset until
-2026-12-22) and "cpu_paper_widths" (that with the paper's widths and every frame reconstructed,
-i.e. the preset before its networks were sized for 32×32). Each config runs
+``latent_sac`` group of ``experiments/urban_cpu.py``: 32×32, batch 32/8, 8 steps, its narrow widths
+and 4 of 8 frames reconstructed) and "cpu_paper_widths" (the same with the paper's widths and every
+frame reconstructed, i.e. the preset before its networks were sized for 32×32). Each config runs
 with ``conv_backend`` "xla" and "onednn" (the latter only where the oneDNN extension loads) and
 ``compute_dtype`` float32 and bfloat16, all in one process. FLOPs per step are XLA's cost analysis of
 the XLA-backend fp32 step (XLA does not count the FLOPs inside oneDNN's custom calls, and every run
@@ -18,7 +17,7 @@ Every run is compiled and warmed up first, then all are timed round-robin (one s
 one fp32 matmul, per round), so that the machine's drift and the first-timed run's slower start
 fall on every row alike; s/step is each run's median over the rounds.
 
-    python benchmarks/train_step.py [--quick] [--configs paper,cpu,cpu_8_windows] [--backends xla,onednn]
+    python benchmarks/train_step.py [--quick] [--configs paper,cpu] [--backends xla,onednn]
         [--dtypes float32] [--variant NAME:FIELD=VALUE,...] [--steps N] [--json PATH]
 """
 
@@ -56,15 +55,10 @@ def cpu_preset() -> dict:
     return {name: group[name] for name in PRESET_FIELDS}
 
 
-def cpu_preset_8_windows() -> dict:
-    """The CPU preset with 8 model windows (its model batch until 2026-12-22)."""
-    return dict(cpu_preset(), model_batch=8)
-
-
 def cpu_preset_paper_widths() -> dict:
-    """The CPU preset with the paper's conv widths, every frame reconstructed and 8 model windows
-    (the preset before its networks were sized for 32×32 pixels)."""
-    return dict(cpu_preset_8_windows(), encoder_channels=networks.ENCODER_CHANNELS,
+    """The CPU preset with the paper's conv widths and every frame reconstructed (the preset
+    before its networks were sized for 32×32 pixels)."""
+    return dict(cpu_preset(), encoder_channels=networks.ENCODER_CHANNELS,
                 decoder_channels=networks.DECODER_CHANNELS, decode_frames=0)
 
 
@@ -193,8 +187,8 @@ def finish_config(result: dict, backends: list[str], peak: float) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="the cpu configs only, 3 timed steps (~1 min)")
-    parser.add_argument("--configs", default="paper,cpu,cpu_8_windows,cpu_paper_widths",
-                        help="comma-separated subset of paper,cpu,cpu_8_windows,cpu_paper_widths")
+    parser.add_argument("--configs", default="paper,cpu,cpu_paper_widths",
+                        help="comma-separated subset of paper,cpu,cpu_paper_widths")
     parser.add_argument("--backends", default="xla,onednn", help="comma-separated subset of xla,onednn")
     parser.add_argument("--dtypes", default=",".join(DTYPES), help="comma-separated subset of "
                         + ",".join(DTYPES) + " (float32 always runs)")
@@ -203,9 +197,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None, help="timed steps (rounds) per run (default 3 with paper or --quick, else 10)")
     parser.add_argument("--json", default=None, help="write the results to this path")
     args = parser.parse_args()
-    configs = {"paper": {}, "cpu": cpu_preset(), "cpu_8_windows": cpu_preset_8_windows(),
-               "cpu_paper_widths": cpu_preset_paper_widths()}
-    names = ["cpu", "cpu_8_windows", "cpu_paper_widths"] if args.quick else [name.strip() for name in args.configs.split(",")]
+    configs = {"paper": {}, "cpu": cpu_preset(), "cpu_paper_widths": cpu_preset_paper_widths()}
+    names = ["cpu", "cpu_paper_widths"] if args.quick else [name.strip() for name in args.configs.split(",")]
     for text in args.variant:
         name, overrides = parse_variant(text)
         configs[name] = overrides

@@ -2,7 +2,7 @@
 
 Trade-offs against `urban.py`: 32x32 images over 16 m instead of 64x64 over 32 m (the same 0.5 m
 per pixel, 12 m ahead instead of 20 m), 30 vehicles, batch
-32 (SAC) / 6 (model) windows of 8 steps, a 2e4-step replay; plus the levers measured on it
+32 (SAC) / 8 (model) windows of 8 steps, a 2e4-step replay; plus the levers measured on it
 (CHANGELOG.md) and an evaluation consistent with training. The README's main command runs it
 for a bounded budget.
 """
@@ -22,10 +22,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.env.sensors.view_m = 16.0
     config.env.sensors.ego_offset_m = 4.0
     config.latent_sac.batch_size = 32
-    # 6 of the 32 windows train the model (8 before 2026-12-22): with oneDNN's convolutions the train
-    # step takes 0.056 s against 0.073 s at 8 (0.083-0.089 s on XLA; benchmarks/README.md, one
-    # interleaved run), and three seeds learned at least as well on validation (docs/results.md).
-    config.latent_sac.model_batch = 6
+    config.latent_sac.model_batch = 8
     config.latent_sac.seq_len = 8
     # Networks sized for 32x32 pixels (benchmarks/README.md, "CPU preset widths"): half the paper's
     # encoder widths, a decoder from 64 channels at 4x4, and 4 of each window's 8 frames
@@ -58,10 +55,10 @@ def get_config() -> ml_collections.ConfigDict:
     # them (held-out IoU 0.19; 10: 0.002, 100: 0.12 and the road lost), and a training run of seed 0
     # reached validation progress 0.86, collisions 0 % (uniform weights: 0.73, 10 %).
     config.latent_sac.mask_class_weights.vehicle = 30.0
-    # Latent SAC keeps urban.py's "auto": oneDNN's convolutions where the `onednn` extra loads
-    # (1.14-1.31x XLA's step at these widths, timed round-robin), else XLA. The baselines pin XLA,
-    # on which their runs in docs/results.md were trained.
-    for name in ("dqn", "ddpg", "td3", "sac"):
+    # XLA's convolutions: at 32x32 the oneDNN kernels gain nothing end to end (benchmarks/README.md:
+    # 4.53 env steps/s on xla/fp32 vs 4.05 on onednn/fp32 in one quiet window), and the learning
+    # runs of CHANGELOG.md ran on XLA. urban.py keeps "auto" (oneDNN where it loads).
+    for name in ("latent_sac", "dqn", "ddpg", "td3", "sac"):
         config[name].conv_backend = "xla"
     config.replay.capacity = 20_000
     config.train.total_steps = 4000
