@@ -44,7 +44,8 @@ METHODS = {
     # The CPU preset trained 1.5x longer than the README's 4000 steps.
     "latent_sac_6000": ("latent_sac", ["train.total_steps=6000"]),
     # A cheaper train step: 6 model windows instead of 8, on oneDNN's convolutions (0.056 s against
-    # the XLA preset's 0.083-0.089 s in one interleaved run, benchmarks/README.md), 6000 steps.
+    # the XLA preset's 0.083-0.089 s in one interleaved run, benchmarks/README.md), 6000 steps;
+    # drives as the preset, decodes the cars ahead worse (docs/results.md).
     "latent_sac_mb6_onednn_6000": ("latent_sac", ["latent_sac.model_batch=6", "latent_sac.conv_backend=onednn",
                                                   "train.total_steps=6000"]),
     # Ablations of the CPU preset's levers (CHANGELOG.md), one switched off each, and all.
