@@ -78,6 +78,8 @@ METHODS = {
     "latent_sac_vehicle_weight1": ("latent_sac", ["latent_sac.mask_class_weights.vehicle=1.0"]),
     "latent_sac_vehicle_weight10": ("latent_sac", ["latent_sac.mask_class_weights.vehicle=10.0"]),
     "latent_sac_kl_balance": ("latent_sac", ["latent_sac.kl_balance=0.8", "latent_sac.free_nats=1.0"]),
+    # The lidar's pixels under a vehicle of the true mask weighted 30x, as the mask's vehicle pixels.
+    "latent_sac_lidar_vehicle30": ("latent_sac", ["latent_sac.lidar_vehicle_weight=30.0"]),
     "latent_sac_view20m": ("latent_sac", ["env.sensors.view_m=24.0", "env.sensors.ego_offset_m=4.0"]),
     # The two best of them together: the KL balance's driving with two updates' vehicles.
     "latent_sac_kl_updates2": ("latent_sac", ["latent_sac.kl_balance=0.8", "latent_sac.free_nats=1.0",

@@ -57,6 +57,9 @@ def default_config() -> ml_collections.ConfigDict:
         # Levers for small mask classes; the defaults are the paper's ELBO exactly. The bird-eye
         # log-density of each pixel is weighted by its TRUE class (mask_metrics.CLASSES).
         mask_class_weights={name: 1.0 for name in CLASSES},
+        # The lidar's log-density on the pixels where the TRUE bird-eye mask shows a vehicle (the
+        # two images share the ego-centred grid), weighted by this; needs the mask in the batch.
+        lidar_vehicle_weight=1.0,
         # KL balancing and free nats as in DreamerV3: the KL term's value is max(KL, free_nats) per
         # step; its gradient reaches the prior through KL(sg(q) ‖ p) weighted 2·kl_balance and the
         # posterior through KL(q ‖ sg(p)) weighted 2·(1 − kl_balance), each clipped at free_nats
@@ -89,6 +92,12 @@ def check_config(config: ml_collections.ConfigDict) -> None:
     weights = dict(config.mask_class_weights)
     if set(weights) != set(CLASSES) or not all(w >= 0 for w in weights.values()):
         raise ValueError(f"config.mask_class_weights must give a weight >= 0 to each of {CLASSES}, got {weights}")
+    if not config.lidar_vehicle_weight >= 0:
+        raise ValueError(f"config.lidar_vehicle_weight must be >= 0, got {config.lidar_vehicle_weight}")
+    if config.lidar_vehicle_weight != 1.0 and not ("lidar" in config.reconstruct and MASK in
+                                                   (*config.inputs, *config.reconstruct)):
+        raise ValueError("config.lidar_vehicle_weight != 1 needs 'lidar' in config.reconstruct and the "
+                         f"mask '{MASK}' in config.inputs or config.reconstruct")
     if not 0.0 <= config.kl_balance <= 1.0:
         raise ValueError(f"config.kl_balance must lie in [0, 1], got {config.kl_balance}")
     if not config.free_nats >= 0:
@@ -337,14 +346,20 @@ def decoded_frames(config: ml_collections.ConfigDict, batch: int, steps: int,
 
 
 def image_log_likelihood(config: ml_collections.ConfigDict, name: str, target: jax.Array,
-                         mean: jax.Array) -> jax.Array:
+                         mean: jax.Array, mask: jax.Array | None = None) -> jax.Array:
     """log N(target; mean, likelihood_std²) summed over (..., S, S, 3) -> (...); for the mask, each
-    pixel's log-density is weighted by ``config.mask_class_weights`` of its class in ``target``."""
+    pixel's log-density is weighted by ``config.mask_class_weights`` of its class in ``target``;
+    for the lidar, by ``config.lidar_vehicle_weight`` where the true ``mask`` (same shape, in
+    [0, 1]) shows a vehicle."""
     weights = dict(config.mask_class_weights)
-    if name != MASK or all(weights[c] == 1.0 for c in CLASSES):
+    if name == MASK and any(weights[c] != 1.0 for c in CLASSES):
+        weight = jnp.asarray([weights[c] for c in CLASSES], jnp.float32)[pixel_classes(target, xp=jnp)]
+    elif name == "lidar" and config.lidar_vehicle_weight != 1.0:
+        vehicle = pixel_classes(mask, xp=jnp) == CLASSES.index("vehicle")              # (..., S, S)
+        weight = jnp.where(vehicle, jnp.float32(config.lidar_vehicle_weight), jnp.float32(1.0))
+    else:
         return normal_log_likelihood(target, mean, config.likelihood_std)
     per_pixel = normal_log_likelihood(target, mean, config.likelihood_std, event_ndims=1)  # (..., S, S)
-    weight = jnp.asarray([weights[c] for c in CLASSES], jnp.float32)[pixel_classes(target, xp=jnp)]
     return jnp.sum(weight * per_pixel, axis=(-2, -1))
 
 
@@ -378,9 +393,10 @@ def elbo_terms(params: dict, config: ml_collections.ConfigDict, batch: Mapping[s
     decoded = decode(params, config, pick(latents))  # name -> (B, K, S, S, 3)
     metrics = {}
     log_likelihood = jnp.zeros_like(kl1)  # (B, T)
+    true_mask = pick(batch[MASK]).astype(jnp.float32) / 255.0 if MASK in batch else None  # (B, K, S, S, 3)
     for name, mean in decoded.items():
         target = pick(batch[name]).astype(jnp.float32) / 255.0  # (B, K, S, S, 3)
-        image_ll = scale * image_log_likelihood(config, name, target, mean)  # (B, K)
+        image_ll = scale * image_log_likelihood(config, name, target, mean, true_mask)  # (B, K)
         log_likelihood = log_likelihood.at[:, : image_ll.shape[1]].add(image_ll)  # summed over time below
         metrics[f"model/log_likelihood/{name}"] = jnp.mean(jnp.sum(image_ll, axis=1))
         metrics[f"model/mse/{name}"] = jnp.mean((mean - target) ** 2)

@@ -324,3 +324,21 @@ def test_decoding_a_subset_of_frames_is_the_scaled_sum_over_those_frames():
     assert float(full["model/loss"]) == float(metrics["model/loss"])
     with pytest.raises(ValueError, match="decode_frames"):
         latent.check_config(tiny_config(decode_frames=-1))
+
+
+def test_lidar_vehicle_weight_matches_hand_computation():
+    # The 1x2 images of the mask test: the mask shows a vehicle at pixel 0 and off-road at pixel 1;
+    # the lidar, decoded 0.5 off everywhere, has its log-density at pixel 0 weighted 4x.
+    mask = jnp.array([[[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]]])             # (S=1, S=2, 3)
+    lidar, mean = jnp.zeros((1, 2, 3)), jnp.full((1, 2, 3), 0.5)
+    std = np.sqrt(0.1)
+    c = -0.5 * (0.5 / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
+    weighted = tiny_config(lidar_vehicle_weight=4.0)
+    np.testing.assert_allclose(latent.image_log_likelihood(weighted, "lidar", lidar, mean, mask), (12 + 3) * c,
+                               rtol=1e-6)
+    np.testing.assert_allclose(latent.image_log_likelihood(tiny_config(), "lidar", lidar, mean, mask), 6 * c, rtol=1e-6)
+    np.testing.assert_allclose(latent.image_log_likelihood(weighted, "camera", lidar, mean, mask), 6 * c, rtol=1e-6)
+    with pytest.raises(ValueError, match="lidar_vehicle_weight"):
+        latent.check_config(tiny_config(lidar_vehicle_weight=-1.0))
+    with pytest.raises(ValueError, match="needs 'lidar'"):
+        latent.check_config(tiny_config(lidar_vehicle_weight=2.0, reconstruct=("camera", "lidar")))
