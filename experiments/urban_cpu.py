@@ -55,9 +55,10 @@ def get_config() -> ml_collections.ConfigDict:
     # them (held-out IoU 0.19; 10: 0.002, 100: 0.12 and the road lost), and a training run of seed 0
     # reached validation progress 0.86, collisions 0 % (uniform weights: 0.73, 10 %).
     config.latent_sac.mask_class_weights.vehicle = 30.0
-    # XLA's convolutions: at 32x32 the oneDNN kernels gain nothing end to end (benchmarks/README.md:
-    # 4.53 env steps/s on xla/fp32 vs 4.05 on onednn/fp32 in one quiet window), and the learning
-    # runs of CHANGELOG.md ran on XLA. urban.py keeps "auto" (oneDNN where it loads).
+    # XLA's convolutions, on which the learning runs of CHANGELOG.md ran: at 32x32 oneDNN's train
+    # step is 1.14-1.21x faster timed round-robin, but it gained nothing end to end in one quiet
+    # window (benchmarks/README.md: 4.53 env steps/s on xla/fp32 vs 4.05 on onednn/fp32).
+    # urban.py keeps "auto" (oneDNN where it loads).
     for name in ("latent_sac", "dqn", "ddpg", "td3", "sac"):
         config[name].conv_backend = "xla"
     config.replay.capacity = 20_000
