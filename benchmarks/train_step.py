@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import functools
 import json
 import re
 import resource
@@ -81,13 +82,24 @@ def flops_of(compiled) -> float:
     return float(analysis.get("flops", float("nan")))
 
 
+@jax.jit
+def _matmul(x: jax.Array) -> jax.Array:
+    return jnp.dot(x, x, preferred_element_type=jnp.float32)
+
+
+@functools.cache
+def _matmul_operand(dtype, size: int) -> jax.Array:
+    """A random (size, size) operand, its matmul compiled and run once."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (size, size), jnp.float32).astype(dtype)
+    _matmul(a).block_until_ready()
+    return a
+
+
 def matmul_seconds(dtype=jnp.float32, size: int = 4096) -> float:
-    """Seconds of one dense size² matmul (compiled and warmed up on first use per dtype)."""
-    a = jnp.ones((size, size), dtype)
-    f = jax.jit(lambda x, y: jnp.matmul(x, y, preferred_element_type=jnp.float32))
-    f(a, a).block_until_ready()
+    """Seconds of one dense size² matmul (``dtype`` inputs, f32 accumulation and output)."""
+    a = _matmul_operand(dtype, size)
     start = time.perf_counter()
-    f(a, a).block_until_ready()
+    _matmul(a).block_until_ready()
     return time.perf_counter() - start
 
 
