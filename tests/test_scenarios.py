@@ -24,6 +24,8 @@ def test_split_ranges_are_disjoint_and_name_their_seeds():
         scenarios.split_of(0)
     with pytest.raises(ValueError, match="lies in no split's range"):
         scenarios.split_of(2_000_000)                      # the retired first test draw
+    with pytest.raises(ValueError, match="lies in no split's range"):
+        scenarios.split_of(2_500_000)                      # the retired second test draw
     assert scenarios.RANGES["train"][1] <= 2**31           # a checkpoint stores seeds as int32
 
 

@@ -35,9 +35,10 @@ from jax_interp_drive.envs.route_types import ROUTE_TYPES, junction_moves, route
 SPLITS = ("train", "validation", "test")
 RANGES = {                                   # [start, stop) of each split's seeds, disjoint
     "validation": (1_000_000, 2_000_000),
-    # [2_000_000, 2_500_000) held the first test draw; a setting was chosen after reading it, so it
-    # was retired (no split owns it now) and the test split drawn afresh (CHANGELOG.md).
-    "test": (2_500_000, 3_000_000),
+    # [2_000_000, 2_500_000) and [2_500_000, 3_000_000) held the first and second test draws; each
+    # was read before a setting was chosen, so each was retired (no split owns them now) and the
+    # test split drawn afresh (CHANGELOG.md).
+    "test": (3_000_000, 3_500_000),
     "train": (2**30, 2**31),                 # fits an int32, as every seed of a checkpoint must
 }
 SIZES = {"validation": 25, "test": 60}      # scenarios a split's evaluation runs by default
