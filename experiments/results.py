@@ -17,7 +17,9 @@ under GRID/reference/ with seed 0. Writes
   PREFIX.md            per split (test, then validation) and density: method x completion /
                        collisions / route progress (mean with a 95 % stratified bootstrap CI over
                        seeds and scenarios; progress also as IQM), completion per route type;
-                       then e, e per class and the vehicle IoU of the methods with a decoded mask
+                       then e, e per class and the vehicle IoU of the methods with a decoded mask;
+                       a test evaluation of a retired draw (its scenarios outside today's
+                       ``scenarios.RANGES["test"]``) stays in the CSVs and out of these tables
   PREFIX_curves.png    validation learning curves, mean over seeds with its 95 % CI band
   PREFIX_profile.png   performance profiles of route progress on test, one panel per density
 """
@@ -35,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from jax_interp_drive import mask_metrics, stats
-from jax_interp_drive.envs.scenarios import ROUTE_TYPES
+from jax_interp_drive.envs.scenarios import RANGES, ROUTE_TYPES
 from jax_interp_drive.envs.urban import COLLISION_KINDS
 COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "wall_s", "episodes", "route_progress",
            "route_completion", "collision_rate", "mask_error_e", "mask_iou_vehicle",
@@ -125,6 +127,13 @@ def collect(grid: Path) -> tuple[list[dict], list[dict]]:
 def _evaluation_key(row: dict) -> tuple:
     """The evaluation a results or episode row belongs to."""
     return tuple(row[k] for k in ("method", "seed", "split", "num_vehicles", "env_steps"))
+
+
+def retired_evaluations(episodes: list[dict]) -> set[tuple]:
+    """The keys of the test evaluations that drove a scenario outside ``RANGES["test"]``: those of
+    a retired test draw, read before a setting was chosen."""
+    start, stop = RANGES["test"]
+    return {_evaluation_key(ep) for ep in episodes if ep["split"] == "test" and not start <= ep["scenario"] < stop}
 
 
 def write_csv(rows: list[dict], columns: tuple[str, ...], path: Path) -> None:
@@ -322,12 +331,19 @@ def plot_profiles(test: dict[int, dict[str, list[dict]]], path: Path, reps: int 
 
 
 def write_markdown(rows: list[dict], episodes: list[dict], prefix: Path, command: str, reps: int = 2000) -> Path:
+    retired = retired_evaluations(episodes)
+    rows = [r for r in rows if _evaluation_key(r) not in retired]
+    episodes = [e for e in episodes if _evaluation_key(e) not in retired]
     test, validation = final_episodes(episodes), final_episodes(episodes, "validation")
+    start, stop = RANGES["test"]
     lines = ["# Results", "", f"Drawn by `{command}` from `{prefix.name}.csv` (one row per evaluation) and "
              f"`{prefix.name}_episodes.csv` (one row per episode). Intervals: 95 % stratified bootstrap "
              "over seeds and scenarios (`jax_interp_drive/stats.py`, rliable); IQM: the interquartile "
              "mean of route progress over all episodes. Each method's latest test evaluation, and its "
-             "latest validation evaluation (the last one during training: what tuning reads).", ""]
+             "latest validation evaluation (the last one during training: what tuning reads). Test: "
+             f"the scenarios of today's test draw (episode seeds {start:_} to {stop:_})"
+             + (f"; {len(retired)} test evaluations of retired draws stay in the CSVs and out of these tables."
+                if retired else "."), ""]
     for vehicles in sorted(test):
         lines += [f"## Test, {vehicles} vehicles", ""] + density_tables(test[vehicles], reps) + [""]
     for vehicles in sorted(validation):

@@ -12,13 +12,14 @@ from experiments import results
 from jax_interp_drive.logger import MetricsLogger
 
 TYPES = results.ROUTE_TYPES
-SCENARIOS = [2_500_000 + i for i in range(10)]        # two of each route type, in turn
+SCENARIOS = [3_000_000 + i for i in range(10)]        # two of each route type, in turn
+RETIRED = [2_500_000 + i for i in range(10)]          # the same kinds in a retired test draw
 
 
-def _episodes(completed, e=None):
+def _episodes(completed, e=None, scenarios=SCENARIOS):
     return [{"seed": s, "route_type": TYPES[i % 5], "route_completed": bool(c), "collision": not c and i % 2 == 0,
              "route_progress": 1.0 if c else 0.1 * (i + 1), "return": 1.0, "length_ticks": 10,
-             "mask_error_e": e} for i, (s, c) in enumerate(zip(SCENARIOS, completed))]
+             "mask_error_e": e} for i, (s, c) in enumerate(zip(scenarios, completed))]
 
 
 def _summary(episodes, **extra):
@@ -68,6 +69,25 @@ def grid(tmp_path_factory):
     reference = grid / results.REFERENCE / "straight" / "seed0" / "final" / "test_30v"
     _write(reference, _episodes(half), in_summary=True, step=0)
     return grid
+
+
+def test_a_retired_test_draw_stays_in_the_csv_and_out_of_the_tables(grid, tmp_path):
+    results.main(["--grid", str(grid), "--out", str(tmp_path / "a" / "results"), "--reps", "50"])
+    rows = results.read_csv(tmp_path / "a" / "results.csv", results.COLUMNS)
+    episodes = results.read_csv(tmp_path / "a" / "results_episodes.csv", results.EPISODE_COLUMNS)
+    old = [dict(r, method="old_draw") for r in rows if r["method"] == "dqn"]
+    old_episodes = [dict(e, method="old_draw", scenario=RETIRED[e["scenario"] - SCENARIOS[0]])
+                    if e["split"] == "test" else dict(e, method="old_draw")
+                    for e in episodes if e["method"] == "dqn"]
+    results.write_csv(rows + old, results.COLUMNS, tmp_path / "b.csv")
+    results.write_csv(episodes + old_episodes, results.EPISODE_COLUMNS, tmp_path / "b_episodes.csv")
+    assert results.retired_evaluations(episodes + old_episodes) == {("old_draw", 0, "test", 30, 2000)}
+    results.main(["--csv", str(tmp_path / "b"), "--out", str(tmp_path / "c" / "results"), "--reps", "50"])
+    text = (tmp_path / "c" / "results.md").read_text()
+    test, validation = text.split("## Validation")[0], text.split("## Validation")[1]
+    assert "| old_draw |" not in test and "| dqn | 1 | 10 |" in test      # its test rows left out
+    assert "| old_draw | 1 | 10 |" in validation                           # its validation rows kept
+    assert "1 test evaluations of retired draws stay in the CSVs" in text
 
 
 def test_collect_rows_by_hand(grid):
