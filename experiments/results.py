@@ -44,9 +44,11 @@ COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "wall_s", "ep
            *(f"completion_{kind}" for kind in ROUTE_TYPES))
 # Columns added later, which older CSVs lack (their rows read as empty): the mask per class
 # (mask_metrics.py: IoU of the vehicles within 10 m ahead, e over each class's pixels), and the
-# traffic signals (episodes that crossed a red stop line; the share of collisions right after one).
+# traffic signals (episodes that crossed a red stop line; the share of collisions right after one);
+# the collisions counted and the share whose colliding car the decoded mask showed before impact.
 LATER_COLUMNS = ("mask_iou_vehicle_ahead", *(f"mask_error_{name}" for name in mask_metrics.CLASSES),
-                 "red_light_rate", "collision_after_red_light", *(f"collision_{kind}" for kind in COLLISION_KINDS))
+                 "red_light_rate", "collision_after_red_light", *(f"collision_{kind}" for kind in COLLISION_KINDS),
+                 "collisions", "collision_vehicle_decoded")
 COLUMNS = COLUMNS + LATER_COLUMNS
 EPISODE_COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "scenario", "route_type",
                    "route_completed", "collision", "route_progress", "mask_error_e")
@@ -57,7 +59,8 @@ SUMMARY_KEYS = {"route_progress": "route_progress", "route_completion": "route_c
                 **{f"mask_error_{name}": f"mask_error/{name}" for name in mask_metrics.CLASSES},
                 **{f"completion_{kind}": f"completion/{kind}" for kind in ROUTE_TYPES},
                 "red_light_rate": "red_light_rate", "collision_after_red_light": "collision_after_red_light_share",
-                **{f"collision_{kind}": f"collision_kind/{kind}" for kind in COLLISION_KINDS}}
+                **{f"collision_{kind}": f"collision_kind/{kind}" for kind in COLLISION_KINDS},
+                "collisions": "collisions", "collision_vehicle_decoded": "collision_vehicle_decoded_rate"}
 REFERENCE = "reference"     # GRID/reference/<policy>/seed0/...: the reference policies
 CURVE_METRICS = ("route_progress", "route_completion", "collision_rate")
 
@@ -215,11 +218,8 @@ def density_tables(methods: dict[str, list[dict]], reps: int = 2000) -> list[str
     return lines + ["", "Completion per route type (mean [95 % CI]):", ""] + types
 
 
-def latest_means(rows: list[dict], split: str, columns: tuple[str, ...], present: str,
-                 partial: tuple[str, ...] = ()) -> list[tuple]:
-    """(vehicles, method, seeds, cells) per density and method: each seed's latest ``split``
-    evaluation with a value in column ``present``, and the mean over those seeds of each column
-    ("–" where a seed lacks it; for the ``partial`` columns, over the seeds that have it)."""
+def latest_rows(rows: list[dict], split: str, present: str) -> dict[tuple, list[dict]]:
+    """(vehicles, method) -> each seed's latest ``split`` evaluation with a value in column ``present``."""
     latest: dict[tuple, dict] = {}
     for row in rows:
         key = (row["num_vehicles"], row["method"], row["seed"])
@@ -229,8 +229,25 @@ def latest_means(rows: list[dict], split: str, columns: tuple[str, ...], present
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for (vehicles, method, _), row in sorted(latest.items()):
         groups[(vehicles, method)].append(row)
+    return groups
+
+
+def decoded_before_impact(of_seeds: list[dict]) -> str:
+    """"decoded / collisions" over the seeds' evaluations that count both; "–" if none does."""
+    counted = [r for r in of_seeds if not (math.isnan(r["collisions"]) or math.isnan(r["collision_vehicle_decoded"]))]
+    if not counted:
+        return "–"
+    decoded = sum(round(r["collision_vehicle_decoded"] * r["collisions"]) for r in counted)
+    return f"{decoded} / {sum(round(r['collisions']) for r in counted)}"
+
+
+def latest_means(rows: list[dict], split: str, columns: tuple[str, ...], present: str,
+                 partial: tuple[str, ...] = ()) -> list[tuple]:
+    """(vehicles, method, seeds, cells) per density and method: each seed's latest ``split``
+    evaluation with a value in column ``present``, and the mean over those seeds of each column
+    ("–" where a seed lacks it; for the ``partial`` columns, over the seeds that have it)."""
     table = []
-    for (vehicles, method), of_seeds in groups.items():
+    for (vehicles, method), of_seeds in latest_rows(rows, split, present).items():
         cells = []
         for column in columns:
             values = [r[column] for r in of_seeds if not math.isnan(r[column])]
@@ -242,14 +259,17 @@ def latest_means(rows: list[dict], split: str, columns: tuple[str, ...], present
 
 def mask_table(rows: list[dict], split: str = "test") -> list[str]:
     """Markdown lines: per density and method with a decoded mask, its seeds' latest ``split``
-    evaluation, mean over seeds of e, e per class and the vehicle IoU (all and within 10 m ahead)."""
+    evaluation, mean over seeds of e, e per class and the vehicle IoU (all and within 10 m ahead),
+    and over all their collisions, how many had the colliding car decoded in the last frames."""
     classes = ("road", "marking", "route", "vehicle", "ego", "stop_line")
     columns = ("mask_error_e", *(f"mask_error_{name}" for name in classes), "mask_iou_vehicle",
                "mask_iou_vehicle_ahead")
     table = latest_means(rows, split, columns, present="mask_error_e")
+    groups = latest_rows(rows, split, present="mask_error_e")
     lines = ["| vehicles | method | seeds | e | " + " | ".join(f"e {name}" for name in classes)
-             + " | vehicle IoU | IoU 10 m ahead |", "|---" * (len(columns) + 3) + "|"]
-    lines += [f"| {vehicles} | {method} | {seeds} | " + " | ".join(cells) + " |"
+             + " | vehicle IoU | IoU 10 m ahead | car decoded before impact |", "|---" * (len(columns) + 4) + "|"]
+    lines += [f"| {vehicles} | {method} | {seeds} | " + " | ".join(cells)
+              + f" | {decoded_before_impact(groups[(vehicles, method)])} |"
               for vehicles, method, seeds, cells in table]
     return lines if table else []
 
@@ -354,7 +374,9 @@ def write_markdown(rows: list[dict], episodes: list[dict], prefix: Path, command
             lines += [f"## The decoded mask per class ({split})", "",
                       "Mean over seeds of each seed's latest evaluation: e (the paper's figure, 0.032 in its "
                       "CARLA town) over every pixel and over the pixels of each class in the true mask, and "
-                      "the vehicle IoU over the frames showing a vehicle (all, and within 10 m ahead). "
+                      "the vehicle IoU over the frames showing a vehicle (all, and within 10 m ahead); the "
+                      "collisions whose colliding car the decoded mask showed in one of the last 4 frames, "
+                      "over all seeds' collisions. "
                       "'–': a seed's evaluation predates the metric.", ""] + table + [""]
         table = signal_table(rows, split)
         if table:

@@ -217,3 +217,15 @@ def test_bad_inputs_are_named(tmp_path):
         results.read_evaluation(tmp_path / "ev")
     with pytest.raises(SystemExit, match="does not exist"):
         results.main(["--grid", str(tmp_path / "none")])
+
+
+def test_collisions_with_the_car_decoded_pool_over_seeds():
+    def row(seed, collisions, decoded):
+        return {**dict.fromkeys(results.COLUMNS, math.nan), "method": "latent_sac", "seed": seed, "split": "test",
+                "num_vehicles": 30, "env_steps": 4000, "mask_error_e": 0.1, "collisions": collisions,
+                "collision_vehicle_decoded": decoded}
+
+    rows = [row(0, 4.0, 0.5), row(1, 2.0, 1.0), row(2, math.nan, math.nan)]    # seed 2: no collision
+    assert results.decoded_before_impact(rows) == "4 / 6"
+    assert results.decoded_before_impact(rows[2:]) == "–"
+    assert results.mask_table(rows)[2].endswith("| 3 | 0.100 | – | – | – | – | – | – | – | – | 4 / 6 |")
