@@ -103,7 +103,7 @@ def collect(grid: Path) -> tuple[list[dict], list[dict]]:
     walls = {(r["method"], r["seed"], r["env_steps"]): r["wall_s"] for r in plot.learning_rows(grid)}
     rows, episodes = [], []
     runs = [p for p in grid.glob("*/seed*") if p.parent.name != REFERENCE] + list(grid.glob(f"{REFERENCE}/*/seed*"))
-    for run in sorted(p for p in runs if p.is_dir()):
+    for run in sorted(p for p in runs if p.is_dir() and p.name.removeprefix("seed").isdigit()):
         reference = run.parent.parent.name == REFERENCE
         seed = int(run.name.removeprefix("seed"))
         config = {} if reference else json.loads((run / "config.json").read_text())

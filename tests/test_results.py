@@ -66,6 +66,7 @@ def grid(tmp_path_factory):
         _run(grid, "latent_sac", seed, [(1000, half), (2000, ones if seed else half)],
              {30: ones if seed < 2 else half, 100: half})
     _run(grid, "dqn", 0, [(1000, zeros), (2000, zeros)], {30: zeros})
+    (grid / "dqn" / "seed0.old").mkdir()                   # not a run directory: left alone
     reference = grid / results.REFERENCE / "straight" / "seed0" / "final" / "test_30v"
     _write(reference, _episodes(half), in_summary=True, step=0)
     return grid
