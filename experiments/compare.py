@@ -114,12 +114,14 @@ BASELINE_SWEEP = {"dqn": ("dqn", "dqn_reward_scale0.1", "dqn_reward_scale0.01"),
                   "ddpg": ("ddpg_noise0.1", "ddpg", "ddpg_noise0.4"),
                   "td3": ("td3_noise0.05", "td3", "td3_noise0.2"),
                   "sac": ("sac_lr1e-4", "sac", "sac_lr1e-3")}
+GRID_BASELINES = ("dqn_reward_scale0.1", "ddpg", "td3_noise0.2", "sac_lr1e-3", "sac_state")
 
 # The grids that `--preset` names: method -> seeds, the overrides of every cell, the test densities.
 PRESETS = {
-    # The comparison: latent SAC on 5 seeds, every baseline and the oracle on 3, the preset's budget.
-    "grid": {"cells": {"latent_sac": range(5), **{m: range(3) for m in ("dqn", "ddpg", "td3", "sac", "sac_state")}},
-             "sets": [], "densities": (30, 100)},
+    # The comparison of docs/results.md: latent SAC on 5 seeds; every baseline, at the best setting
+    # of its validation sweep (docs/baseline_sweep.md), and the oracle on 3; 6000 steps for all.
+    "grid": {"cells": {"latent_sac_6000": range(5), **{m: range(3) for m in GRID_BASELINES}},
+             "sets": ["train.total_steps=6000"], "densities": (30, 100)},
     # The levers for the other vehicles in the latent, on validation (no test evaluation): 2 seeds each.
     "vehicle_levers": {"cells": {m: range(2) for m in ("latent_sac_view20m", "latent_sac_curriculum100",
                                                        "latent_sac_kl_balance", "latent_sac_updates2")},
