@@ -2,6 +2,7 @@
 
     python -m experiments.results --grid runs/grid --out docs/results   # collect, write, draw
     python -m experiments.results --csv docs/results --out docs/results  # re-draw from the CSVs
+    python -m experiments.results --csv docs/results --steps 4000 --out docs/results_4000  # at one budget
     python -m experiments.results --csv docs/results --grid runs/more --methods a,b --out docs/results
         # the CSVs' rows with a grid's (of these methods) added; a grid row replaces the CSV's row
         # of the same evaluation (method, seed, split, num_vehicles, env_steps)
@@ -408,6 +409,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
                         help="with --grid: only its evaluations of these splits (comma list)")
     parser.add_argument("--out", default="docs/results", help="output prefix")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples per interval")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="tables of the evaluations at this many env steps (and the reference policies) "
+                             "instead of each seed's latest: the methods at one budget")
     args = parser.parse_args(argv)
     if not (args.grid or args.csv):
         parser.error("give --grid, --csv or both")
@@ -439,6 +443,12 @@ def main(argv: list[str] | None = None) -> list[Path]:
         write_csv(rows, COLUMNS, prefix.with_suffix(".csv"))
         write_csv(episodes, EPISODE_COLUMNS, prefix.with_name(prefix.name + "_episodes.csv"))
     command = "python -m experiments.results " + " ".join(argv if argv is not None else sys.argv[1:])
+    if args.steps is not None:
+        budget = {args.steps, 0}                                       # 0: the reference policies
+        if not any(r["env_steps"] == args.steps for r in rows):
+            sys.exit(f"no evaluations at {args.steps} env steps")
+        rows = [r for r in rows if r["env_steps"] in budget]
+        episodes = [e for e in episodes if e["env_steps"] in budget]
     written = [write_markdown(rows, episodes, prefix, command, args.reps)]
     written += sorted(p for p in prefix.parent.glob(prefix.name + "*") if p not in written)
     print("\n".join(str(p) for p in written))

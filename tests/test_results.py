@@ -230,3 +230,18 @@ def test_collisions_with_the_car_decoded_pool_over_seeds():
     assert results.decoded_before_impact(rows) == "4 / 6"
     assert results.decoded_before_impact(rows[2:]) == "–"
     assert results.mask_table(rows)[2].endswith("| 3 | 0.100 | – | – | – | – | – | – | – | – | 4 / 6 |")
+
+
+def test_tables_at_one_budget(grid, tmp_path):
+    results.main(["--grid", str(grid), "--out", str(tmp_path / "a" / "results"), "--reps", "50"])
+    results.main(["--csv", str(tmp_path / "a" / "results"), "--steps", "1000", "--out", str(tmp_path / "b" / "r"),
+                  "--reps", "50"])
+    text = (tmp_path / "b" / "r.md").read_text()
+    # at 1000 steps every latent_sac seed completes 4 of 10 on validation (2000: 24 of 30); no test
+    # evaluation was at 1000 steps, so the test tables hold the reference policy alone
+    validation = text.split("## Validation, 30 vehicles")[1].split("##")[0]
+    assert "| latent_sac | 3 | 10 | 0.40 [" in validation
+    test = text.split("## Test, 30 vehicles")[1].split("##")[0]
+    assert "| straight | 1 | 10 |" in test and "| latent_sac |" not in test
+    with pytest.raises(SystemExit, match="no evaluations at 7 env steps"):
+        results.main(["--csv", str(tmp_path / "a" / "results"), "--steps", "7", "--out", str(tmp_path / "c" / "r")])
