@@ -351,14 +351,19 @@ def plot_profiles(test: dict[int, dict[str, list[dict]]], path: Path, reps: int 
     plt.close(fig)
 
 
-def write_markdown(rows: list[dict], episodes: list[dict], prefix: Path, command: str, reps: int = 2000) -> Path:
+def write_markdown(rows: list[dict], episodes: list[dict], prefix: Path, command: str, reps: int = 2000,
+                   source: Path | None = None, steps: int | None = None) -> Path:
+    """PREFIX.md and its figures from the rows of the CSVs at ``source`` (default: ``prefix``);
+    ``steps``: the rows are those of one budget (the title says so)."""
+    source = prefix if source is None else source
     retired = retired_evaluations(episodes)
     rows = [r for r in rows if _evaluation_key(r) not in retired]
     episodes = [e for e in episodes if _evaluation_key(e) not in retired]
     test, validation = final_episodes(episodes), final_episodes(episodes, "validation")
     start, stop = RANGES["test"]
-    lines = ["# Results", "", f"Drawn by `{command}` from `{prefix.name}.csv` (one row per evaluation) and "
-             f"`{prefix.name}_episodes.csv` (one row per episode). Intervals: 95 % stratified bootstrap "
+    title = "# Results" if steps is None else f"# Results at {steps} environment steps"
+    lines = [title, "", f"Drawn by `{command}` from `{source.name}.csv` (one row per evaluation) and "
+             f"`{source.name}_episodes.csv` (one row per episode). Intervals: 95 % stratified bootstrap "
              "over seeds and scenarios (`jax_interp_drive/stats.py`, rliable); IQM: the interquartile "
              "mean of route progress over all episodes. Each method's latest test evaluation, and its "
              "latest validation evaluation (the last one during training: what tuning reads). Test: "
@@ -449,7 +454,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
             sys.exit(f"no evaluations at {args.steps} env steps")
         rows = [r for r in rows if r["env_steps"] in budget]
         episodes = [e for e in episodes if e["env_steps"] in budget]
-    written = [write_markdown(rows, episodes, prefix, command, args.reps)]
+    source = prefix if args.grid else Path(args.csv)
+    written = [write_markdown(rows, episodes, prefix, command, args.reps, source, args.steps)]
     written += sorted(p for p in prefix.parent.glob(prefix.name + "*") if p not in written)
     print("\n".join(str(p) for p in written))
     return written

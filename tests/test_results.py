@@ -237,6 +237,7 @@ def test_tables_at_one_budget(grid, tmp_path):
     results.main(["--csv", str(tmp_path / "a" / "results"), "--steps", "1000", "--out", str(tmp_path / "b" / "r"),
                   "--reps", "50"])
     text = (tmp_path / "b" / "r.md").read_text()
+    assert text.startswith("# Results at 1000 environment steps") and "from `results.csv`" in text
     # at 1000 steps every latent_sac seed completes 4 of 10 on validation (2000: 24 of 30); no test
     # evaluation was at 1000 steps, so the test tables hold the reference policy alone
     validation = text.split("## Validation, 30 vehicles")[1].split("##")[0]
