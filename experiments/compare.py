@@ -105,14 +105,14 @@ METHODS = {
     # (actor, critic and α alike, default 3e-4).
     "ddpg_noise0.1": ("ddpg", ["ddpg.exploration_noise=0.1"]),
     "ddpg_noise0.4": ("ddpg", ["ddpg.exploration_noise=0.4"]),
-    "td3_noise0.05": ("td3", ["td3.exploration_noise=0.05"]),
     "td3_noise0.2": ("td3", ["td3.exploration_noise=0.2"]),
+    "td3_noise0.4": ("td3", ["td3.exploration_noise=0.4"]),
     "sac_lr1e-4": ("sac", ["sac.actor_lr=1e-4", "sac.critic_lr=1e-4", "sac.alpha_lr=1e-4"]),
     "sac_lr1e-3": ("sac", ["sac.actor_lr=1e-3", "sac.critic_lr=1e-3", "sac.alpha_lr=1e-3"]),
 }
 BASELINE_SWEEP = {"dqn": ("dqn", "dqn_reward_scale0.1", "dqn_reward_scale0.01"),
                   "ddpg": ("ddpg_noise0.1", "ddpg", "ddpg_noise0.4"),
-                  "td3": ("td3_noise0.05", "td3", "td3_noise0.2"),
+                  "td3": ("td3", "td3_noise0.2", "td3_noise0.4"),
                   "sac": ("sac_lr1e-4", "sac", "sac_lr1e-3")}
 GRID_BASELINES = ("dqn_reward_scale0.1", "ddpg", "td3_noise0.2", "sac_lr1e-3", "sac_state")
 
