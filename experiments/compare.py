@@ -114,7 +114,7 @@ BASELINE_SWEEP = {"dqn": ("dqn", "dqn_reward_scale0.1", "dqn_reward_scale0.01"),
                   "ddpg": ("ddpg_noise0.1", "ddpg", "ddpg_noise0.4"),
                   "td3": ("td3", "td3_noise0.2", "td3_noise0.4"),
                   "sac": ("sac_lr1e-4", "sac", "sac_lr1e-3")}
-GRID_BASELINES = ("dqn_reward_scale0.1", "ddpg", "td3_noise0.2", "sac_lr1e-3", "sac_state")
+GRID_BASELINES = ("dqn_reward_scale0.1", "ddpg_noise0.4", "td3_noise0.4", "sac_lr1e-3", "sac_state")
 
 # The grids that `--preset` names: method -> seeds, the overrides of every cell, the test densities.
 PRESETS = {

@@ -134,7 +134,8 @@ def test_compare_grid_preset_cells_overrides_and_densities():
     for method, seed in args.cells:
         seeds.setdefault(method, []).append(seed)
     assert seeds == {"latent_sac_6000": [0, 1, 2, 3, 4],
-                     **{m: [0, 1, 2] for m in ("dqn_reward_scale0.1", "ddpg", "td3_noise0.2", "sac_lr1e-3", "sac_state")}}
+                     **{m: [0, 1, 2] for m in ("dqn_reward_scale0.1", "ddpg_noise0.4", "td3_noise0.4", "sac_lr1e-3",
+                                                "sac_state")}}
     assert args.set == ["train.total_steps=6000"] and args.densities == [30, 100]
     agents = {compare.METHODS[m][0] for m in seeds}
     assert agents == {"latent_sac", "dqn", "ddpg", "td3", "sac", "sac_state"}          # every baseline
