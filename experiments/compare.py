@@ -72,6 +72,8 @@ METHODS = {
                                                "latent_sac.decoder_channels=(256,128,64,32)",
                                                "latent_sac.decode_frames=0"]),
     "latent_sac_updates2": ("latent_sac", ["train.updates_per_step=2"]),   # 2 train iterations per env step
+    # The lever that decoded the cars best at 4000 steps, trained as long as the grid's latent SAC.
+    "latent_sac_updates2_6000": ("latent_sac", ["train.updates_per_step=2", "train.total_steps=6000"]),
     # Levers for the other vehicles in the latent: vehicle pixels weighted 1x (every pixel alike, as
     # in the paper) and 10x in the mask likelihood instead of the preset's 30x; DreamerV3's KL
     # balance and free nats; a view reaching 20 m ahead (24 m at 0.75 m/px).
