@@ -10,8 +10,9 @@
 Reads every evaluation of a grid of ``experiments.compare``: GRID/<method>/seed<k>/eval/<step>/
 (training's evaluations on its ``eval.split``, validation) and GRID/<method>/seed<k>/final/<split>_<N>v/
 (``experiments.evaluate --split test --num_vehicles N``), each a ``summary.json`` with the episode
-rows (in it as ``rows`` or beside it as ``episodes.json``). The reference policies are the methods
-under GRID/reference/ with seed 0. Writes
+rows (in it as ``rows`` or beside it as ``episodes.json``); a run without ``final_eval.json`` (not
+finished) is left out unless ``--unfinished``. The reference policies are the methods under
+GRID/reference/ with seed 0. Writes
 
   PREFIX.csv           one row per (method, seed, split, num_vehicles, env_steps) evaluation (COLUMNS)
   PREFIX_episodes.csv  one row per episode of those evaluations (EPISODE_COLUMNS)
@@ -96,16 +97,21 @@ def evaluation_rows(meta: dict, summary: dict, episodes: list[dict]) -> tuple[di
     return row, rows
 
 
-def collect(grid: Path) -> tuple[list[dict], list[dict]]:
-    """Every evaluation under GRID (see the module docstring): (results rows, episode rows)."""
+def collect(grid: Path, unfinished: bool = False) -> tuple[list[dict], list[dict]]:
+    """Every evaluation under GRID (see the module docstring): (results rows, episode rows). A
+    trained run without ``final_eval.json`` has not finished: left out (and named on stderr)
+    unless ``unfinished``, as its latest evaluation is of fewer env steps than its config's."""
     from experiments import plot
 
     # (method, seed, env steps) -> wall seconds the run had been running at that evaluation
     walls = {(r["method"], r["seed"], r["env_steps"]): r["wall_s"] for r in plot.learning_rows(grid)}
-    rows, episodes = [], []
+    rows, episodes, left_out = [], [], []
     runs = [p for p in grid.glob("*/seed*") if p.parent.name != REFERENCE] + list(grid.glob(f"{REFERENCE}/*/seed*"))
     for run in sorted(p for p in runs if p.is_dir() and p.name.removeprefix("seed").isdigit()):
         reference = run.parent.parent.name == REFERENCE
+        if not (reference or unfinished or (run / "final_eval.json").is_file()):
+            left_out.append(str(run.relative_to(grid)))
+            continue
         seed = int(run.name.removeprefix("seed"))
         config = {} if reference else json.loads((run / "config.json").read_text())
         found = []
@@ -125,6 +131,9 @@ def collect(grid: Path) -> tuple[list[dict], list[dict]]:
             row, of_episodes = evaluation_rows(meta, summary, episode_rows)
             rows.append(row)
             episodes.extend(of_episodes)
+    if left_out:
+        print(f"left out {len(left_out)} unfinished runs (no final_eval.json; --unfinished includes them): "
+              + ", ".join(left_out), file=sys.stderr)
     return rows, episodes
 
 
@@ -417,6 +426,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("--steps", type=int, default=None,
                         help="tables of the evaluations at this many env steps (and the reference policies) "
                              "instead of each seed's latest: the methods at one budget")
+    parser.add_argument("--unfinished", action="store_true",
+                        help="with --grid: include the runs that have not finished (no final_eval.json)")
     args = parser.parse_args(argv)
     if not (args.grid or args.csv):
         parser.error("give --grid, --csv or both")
@@ -432,7 +443,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     if args.grid:
         if not Path(args.grid).is_dir():
             sys.exit(f"grid directory {args.grid} does not exist")
-        grid_rows, grid_episodes = collect(Path(args.grid))
+        grid_rows, grid_episodes = collect(Path(args.grid), args.unfinished)
         splits = set(args.splits.split(","))
         if splits - {"validation", "test"}:
             parser.error(f"--splits must name validation and/or test, got {args.splits!r}")

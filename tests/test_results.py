@@ -42,10 +42,13 @@ def _write(directory, episodes, in_summary=False, **extra):
     (directory / "summary.json").write_text(json.dumps(summary))
 
 
-def _run(grid, method, seed, curve, final):
-    """A run: validation evaluations at 1000 / 2000 (completion pattern per step) and a final test."""
+def _run(grid, method, seed, curve, final, finished=True):
+    """A run: validation evaluations at 1000 / 2000 (completion pattern per step) and a final test;
+    ``final_eval.json`` when ``finished``."""
     run = grid / method / f"seed{seed}"
     run.mkdir(parents=True)
+    if finished:
+        (run / "final_eval.json").write_text(json.dumps({"step": curve[-1][0]}))
     (run / "config.json").write_text(json.dumps({"env": {"num_vehicles": 30}, "eval": {"split": "validation"}}))
     with MetricsLogger(run) as logger:
         for step, completed in curve:
@@ -106,6 +109,21 @@ def test_collect_rows_by_hand(grid):
     assert math.isnan(reference["wall_s"]) and reference["seed"] == 0
     assert len(episodes) == 10 * len(rows)
     assert {ep["scenario"] for ep in episodes} == set(SCENARIOS)
+
+
+def test_an_unfinished_run_is_left_out_unless_asked_for(tmp_path, capsys):
+    grid, half = tmp_path / "grid", [1, 0, 1, 0, 0] * 2
+    _run(grid, "td3", 0, [(1000, half), (2000, half)], {30: half})
+    _run(grid, "td3", 1, [(1000, [0] * 10)], {}, finished=False)          # stopped after 1000 steps
+    rows, _ = results.collect(grid)
+    assert {(r["seed"], r["env_steps"]) for r in rows} == {(0, 1000), (0, 2000)}
+    err = capsys.readouterr().err
+    assert "left out 1 unfinished runs" in err and "td3/seed1" in err
+    rows, _ = results.collect(grid, unfinished=True)
+    assert {(r["seed"], r["env_steps"]) for r in rows} == {(0, 1000), (0, 2000), (1, 1000)}
+    results.main(["--grid", str(grid), "--out", str(tmp_path / "a" / "results"), "--reps", "50"])
+    validation = (tmp_path / "a" / "results.md").read_text().split("## Validation, 30 vehicles")[1]
+    assert "| td3 | 1 | 10 | 0.40 [" in validation             # seed 0 alone, at 2000 steps
 
 
 def test_score_matrix_aligns_scenarios_across_seeds():
