@@ -94,6 +94,9 @@ METHODS = {
     # The traffic signals in the reward: crossing a red stop line costs what a collision costs
     # (200), without ending the episode (the paper's reward does not see the signals).
     "latent_sac_red_penalty": ("latent_sac", ["env.reward.r_red=200.0"]),
+    # A dense signal before the rear ends: the bumper gap's shortfall below 2 m + 1 s x speed to the
+    # nearest vehicle in the ego's path costs up to 10 per tick (env.reward.r_headway), 6000 steps.
+    "latent_sac_headway_6000": ("latent_sac", ["env.reward.r_headway=10.0", "train.total_steps=6000"]),
     # Denser training traffic: 30 vehicles rising to the paper's 100 over the first 3000 steps.
     "latent_sac_curriculum100": ("latent_sac", ["train.curriculum_vehicles=100", "train.curriculum_steps=3000"]),
     "latent_sac_no_levers": ("latent_sac", ["latent_sac.sac_transitions=1", "latent_sac.n_step=1",

@@ -11,7 +11,7 @@ from jax_interp_drive.envs import traffic as traffic_lib
 from jax_interp_drive.envs import urban
 
 SMALL = {"grid": 2, "num_vehicles": 4}
-TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat", "r_red")
+TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat", "r_red", "r_headway")
 INFO_KEYS = (*TERMS, "collision", "out_of_lane", "route_progress", "route_completed", "ran_red_light",
              "speed", "npc_crashes", "route_type", "collision_kind")
 
@@ -222,6 +222,31 @@ def test_running_a_red_light_is_reported_and_costs_its_weight(r_red):
     np.testing.assert_allclose(reward, others + env.config.reward.constant - r_red)
     _, _, _, _, info = env.step(np.zeros(2))  # already past the line
     assert not info["ran_red_light"] and info["r_red"] == 0.0
+
+
+@pytest.mark.parametrize("r_headway", [0.0, 10.0])
+def test_a_vehicle_within_the_headway_distance_costs_its_shortfall(r_headway):
+    env = _empty_env(terminate_out_of_lane=False, reward={"r_headway": r_headway})
+    lane = env.town.network.get_lane(env.town.stop_lanes[0])   # straight
+    env.ego.position, env.ego.heading, env.ego.speed = lane.position(5.0, 0.0), lane.heading_at(5.0), 8.0
+    _, _, _, _, info = env.step(np.zeros(2))
+    assert info["r_headway"] == 0.0                              # nobody ahead
+    env.ego.position, env.ego.speed = lane.position(5.0, 0.0), 8.0
+    npc = env.traffic.npc_cls(env.traffic.road, lane.position(18.8, 0.0), lane.heading_at(18.8), speed=0.0,
+                              target_lane_index=env.town.stop_lanes[0], route=[env.town.stop_lanes[0]])
+    npc.stuck_time = 0.0                                         # as Traffic's own spawns have
+    env.traffic.road.vehicles.append(npc)
+    _, reward, _, _, info = env.step(np.zeros(2))
+    # After the tick the ego is 0.8 m on (8 m/s × 0.1 s): centres 13 m apart, bumpers 13 − 5 = 8 m,
+    # headway distance 2 m + 1 s × 8 m/s = 10 m: shortfall 1 − 8 / 10 = 0.2.
+    assert info["r_headway"] == pytest.approx(-0.2, abs=1e-6)
+    others = sum(env.config.reward[name] * info[name] for name in TERMS if name != "r_headway")
+    np.testing.assert_allclose(reward, others + env.config.reward.constant - 0.2 * r_headway)
+    env.ego.position = lane.position(5.0, 3.0)                   # one lane over: not in the path
+    _, _, _, _, info = env.step(np.zeros(2))
+    assert info["r_headway"] == 0.0
+    with pytest.raises(ValueError, match="env.headway_s must be >= 0"):
+        envs.UrbanEnv({**SMALL, "headway_s": -1.0})
 
 
 def test_routes_are_long_enough_and_starts_are_clear():

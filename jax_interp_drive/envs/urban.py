@@ -13,7 +13,10 @@ that order; the default weights are the paper's (gym-carla's terms),
 ``r_fast = −1`` above ``desired_speed``, ``r_out = −1`` beyond ``out_lane_threshold`` from the
 route, ``r_steer = −steer²`` (``steer`` in rad) and ``r_lat = −|steer|·v_lon²``. One more term,
 ``r_red = −1`` on crossing a red stop line into a junction, has weight 0 (the paper's reward does
-not see the signals; a lever for the collisions at junctions).
+not see the signals; a lever for the collisions at junctions). So has ``r_headway``, the shortfall
+of the bumper gap ``g`` to the nearest vehicle in the ego's path below the headway distance
+``d = headway_gap_m + headway_s · speed``: ``r_headway = −max(0, 1 − g / d)`` (−1 at contact, 0 at
+``g >= d``; a lever for the rear ends, which the collision's penalty signals only on impact).
 """
 
 from __future__ import annotations
@@ -41,7 +44,8 @@ ROUTE_END_M = 2.0  # [m] the route is completed this close to its end
 COLLISION_KINDS = ("rear_end", "from_behind", "crossing", "head_on", "other")
 ROUTE_AHEAD_M = 48.0  # [m] route polyline handed to the sensors
 # The reward's terms (info keys, each with a weight in env.reward), in the order they are summed.
-REWARD_TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat", "r_red")
+REWARD_TERMS = ("r_collision", "v_lon", "r_fast", "r_out", "r_steer", "r_lat", "r_red", "r_headway")
+HEADWAY_LATERAL_M = 2.0  # [m] a vehicle is in the ego's path within this offset across its heading
 
 # The privileged "state" observation (``observe_state=True``), float32, ego frame (x forward,
 # y left), each group scaled to roughly [-1, 1]:
@@ -87,6 +91,8 @@ def default_config() -> ml_collections.ConfigDict:
         spawn_clearance_m=8.0,  # no vehicle this close to the ego's start
         max_acc=3.0,  # [m/s²] at |a[0]| = 1
         max_steer=0.3,  # [rad] at |a[1]| = 1
+        headway_s=1.0,  # [s] r_headway's time gap (its distance d = headway_gap_m + headway_s·speed)
+        headway_gap_m=2.0,  # [m] r_headway's bumper gap when standing
         images=True,  # False: observations are black (simulation-only benchmarks)
         observe_state=False,  # True: also a privileged "state" vector (STATE_FIELDS), for oracles
         measurements=(),  # names from MEASUREMENTS, each an extra float32 (1,) observation
@@ -100,6 +106,7 @@ def default_config() -> ml_collections.ConfigDict:
             r_steer=5.0,  # × (−steer²) [rad²]
             r_lat=0.2,  # × (−|steer|·v_lon²), the lateral acceleration's penalty
             r_red=0.0,  # × (−1 on crossing a red stop line into a junction); not in the paper
+            r_headway=0.0,  # × (−(1 − gap / headway distance) when closer); not in the paper
             constant=-0.1,  # added every tick (standing still costs)
         )),
     ))
@@ -127,7 +134,7 @@ def max_vehicles(grid: int, spacing: float, roundabout: bool, fast: bool = True)
 
 def _validate(config: ml_collections.ConfigDict) -> None:
     for key in ("junction_spacing_m", "dt", "max_ticks", "desired_speed", "out_lane_threshold",
-                "max_acc", "max_steer", "max_route_m"):
+                "max_acc", "max_steer", "max_route_m", "headway_gap_m"):
         if not config[key] > 0:
             raise ValueError(f"env.{key} must be positive, got {config[key]}")
     if config.num_vehicles < 0:
@@ -136,6 +143,8 @@ def _validate(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"env.dt must be at most 0.5 s (road rules run at 2 Hz), got {config.dt}")
     if not 0 <= config.min_route_m <= config.max_route_m:
         raise ValueError(f"env.min_route_m must lie in [0, max_route_m], got {config.min_route_m}")
+    if config.headway_s < 0:
+        raise ValueError(f"env.headway_s must be >= 0, got {config.headway_s}")
     if config.spawn_clearance_m < 0:
         raise ValueError(f"env.spawn_clearance_m must be >= 0, got {config.spawn_clearance_m}")
     for key, weight in config.reward.items():
@@ -336,6 +345,7 @@ class UrbanEnv(gym.Env):
             r_steer=-(steer**2),
             r_lat=-abs(steer) * v_lon**2,
             r_red=-1.0 if ran_red else 0.0,
+            r_headway=-self._headway_shortfall(),
         )
         reward = 0.0
         for name in REWARD_TERMS:  # left to right, in a fixed order (sum() of floats compensates)
@@ -349,6 +359,25 @@ class UrbanEnv(gym.Env):
         info = self._info(terms, collision=collision, out_of_lane=out_of_lane, completed=completed,
                           ran_red=ran_red, lateral=lateral)
         return float(reward), bool(terminated), bool(truncated), info
+
+    def _headway_shortfall(self) -> float:
+        """``max(0, 1 − g / d)`` for the nearest vehicle in the ego's path (0 when there is none):
+        ``g`` its bumper gap along the ego's heading, ``d`` the headway distance."""
+        c, ego = self.config, self.ego
+        reach = c.headway_gap_m + c.headway_s * ego.speed       # [m] d
+        others = [v for v in self.traffic.road.vehicles if v is not ego]
+        if not others:
+            return 0.0
+        boxes = np.array([[*v.position, v.LENGTH] for v in others])   # (N, 3)
+        offset = boxes[:, :2] - ego.position                           # (N, 2)
+        forward = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+        along = offset @ forward                                       # (N,) [m]
+        across = np.abs(offset @ np.array([-forward[1], forward[0]]))  # (N,) [m]
+        gap = along - (ego.LENGTH + boxes[:, 2]) / 2                   # (N,) bumper to bumper
+        in_path = (along > 0) & (across <= HEADWAY_LATERAL_M) & (gap < reach)
+        if not np.any(in_path):
+            return 0.0
+        return float(1.0 - max(float(gap[in_path].min()), 0.0) / reach)
 
     def _collision_kind(self) -> str:
         """One of ``COLLISION_KINDS`` for the ego's collision on this tick."""
