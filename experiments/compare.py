@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from experiments.cli import resolve_config_argv
+from jax_interp_drive.config import finished
 
 # Method name -> (agent, config overrides). The three latent_sac entries are the paper's variants.
 METHODS = {
@@ -260,7 +261,7 @@ def plan_evaluations(out: Path, cells: list[tuple[str, int]], densities: list[in
     for vehicles in densities:
         for method, seed in cells:
             run_dir = out / method / f"seed{seed}"
-            if (run_dir / "final_eval.json").exists() and not (evaluation_dir(run_dir, vehicles) / "summary.json").exists():
+            if finished(run_dir) and not (evaluation_dir(run_dir, vehicles) / "summary.json").exists():
                 jobs.append((f"test {method} seed {seed} {vehicles}v", evaluation_command(run_dir, vehicles),
                              run_dir.parent / f"seed{seed}.test_{vehicles}v.log"))
         for policy in reference_policies_names():
@@ -307,7 +308,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.reference is not None:
         print(evaluate_reference(args.reference, args.num_vehicles, out, args.config))
         return
-    todo = [(m, s) for m, s in args.cells if not (out / m / f"seed{s}" / "final_eval.json").exists()]
+    todo = [(m, s) for m, s in args.cells if not finished(out / m / f"seed{s}")]
     print(f"{len(args.cells)} cells, {len(args.cells) - len(todo)} done, {len(todo)} to run")
     failed = run_jobs([(f"{m} seed {s}", cell_command(m, s, out / m / f"seed{s}", args.config, args.set),
                         out / m / f"seed{s}.log") for m, s in todo], args.parallel)

@@ -129,8 +129,9 @@ def _active_seconds(times: list[float], starts: list[float]) -> list[float]:
 
 def learning_rows(grid: Path) -> list[dict]:
     """Every evaluation of every run under GRID/<method>/seed<k>: its steps, wall seconds the run had
-    been running (:func:`_active_seconds`: the random phase and evaluations count, the time between
-    a stop and its resume does not) and the LEARNING_KEYS metrics (NaN if absent)."""
+    been running (the random phase and evaluations count, the time between a stop and its resume
+    does not: the run's own ``eval/run_seconds``, else estimated by :func:`_active_seconds` from
+    the events files' stamps) and the LEARNING_KEYS metrics (NaN if absent)."""
     from jax_interp_drive.logger import read_metrics
 
     rows = []
@@ -144,7 +145,8 @@ def learning_rows(grid: Path) -> list[dict]:
         for step in sorted(by_step):
             record = by_step[step]
             rows.append({"method": run.parent.name, "seed": int(run.name.removeprefix("seed")),
-                         "env_steps": int(step), "wall_s": round(active[record["wall_time"]], 1),
+                         "env_steps": int(step),
+                         "wall_s": record.get("eval/run_seconds", round(active[record["wall_time"]], 1)),
                          **{name: _number(record.get(key)) for name, key in LEARNING_KEYS.items()},
                          **{IOU_PREFIX + key.split("/")[-1]: _number(value) for key, value in record.items()
                             if key.startswith("eval/mask_iou/")}})

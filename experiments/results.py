@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from jax_interp_drive import mask_metrics, stats
+from jax_interp_drive.config import finished
 from jax_interp_drive.envs.scenarios import RANGES, ROUTE_TYPES
 from jax_interp_drive.envs.urban import COLLISION_KINDS
 COLUMNS = ("method", "seed", "split", "num_vehicles", "env_steps", "wall_s", "episodes", "route_progress",
@@ -109,7 +110,7 @@ def collect(grid: Path, unfinished: bool = False) -> tuple[list[dict], list[dict
     runs = [p for p in grid.glob("*/seed*") if p.parent.name != REFERENCE] + list(grid.glob(f"{REFERENCE}/*/seed*"))
     for run in sorted(p for p in runs if p.is_dir() and p.name.removeprefix("seed").isdigit()):
         reference = run.parent.parent.name == REFERENCE
-        if not (reference or unfinished or (run / "final_eval.json").is_file()):
+        if not (reference or unfinished or finished(run)):
             left_out.append(str(run.relative_to(grid)))
             continue
         seed = int(run.name.removeprefix("seed"))

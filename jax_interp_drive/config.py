@@ -4,7 +4,8 @@ Each module owns a ``default_config()`` returning an ``ml_collections.ConfigDict
 paper's defaults; ``ConfigDict`` locks the type of each field. Constructors accept overrides as a
 ``ConfigDict``, a plain mapping or ``None`` and merge them with :func:`merge_config`, which refuses
 unknown keys by name instead of silently ignoring them. A run directory holds its resolved
-experiment config as JSON (:data:`CONFIG_FILE`, :func:`save_config`, :func:`load_config`).
+experiment config as JSON (:data:`CONFIG_FILE`, :func:`save_config`, :func:`load_config`), and
+a finished run its final evaluation (:data:`FINAL_EVAL_FILE`, :func:`finished`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,12 @@ from typing import Any
 import ml_collections
 
 CONFIG_FILE = "config.json"
+FINAL_EVAL_FILE = "final_eval.json"      # written when a run reaches train.total_steps
+
+
+def finished(run_dir: str | Path) -> bool:
+    """Whether the run in ``run_dir`` reached its ``train.total_steps`` (its final evaluation exists)."""
+    return (Path(run_dir) / FINAL_EVAL_FILE).is_file()
 
 
 def merge_config(

@@ -163,7 +163,8 @@ def _truncate_after(path: Path, step: int) -> None:
 
 def is_volatile(key: str) -> bool:
     """Whether a metrics.jsonl key differs between runs of the same seed (times and rates)."""
-    return key in ("wall_time", "train/steps_per_second") or key.startswith("train/seconds/")
+    return (key in ("wall_time", "train/steps_per_second") or key.startswith("train/seconds/")
+            or key.endswith("/run_seconds"))
 
 
 class Timings(defaultdict):

@@ -94,27 +94,28 @@ class RunCheckpoints:
     def all_steps(self) -> list[int]:
         return self.checkpointer.all_steps()
 
-    def host_state(self, step: int, episodes: int, latest: dict) -> dict:
+    def host_state(self, step: int, episodes: int, latest: dict, run_seconds: float) -> dict:
         """What is saved beside the agent state, with the loop's counters (`latest`: the latest
-        returns shown by the progress bar)."""
+        returns shown by the progress bar; `run_seconds`: wall seconds the run has trained)."""
         updater = self.updater.state_dict()
         counters = {"step": step, "updates": updater["updates"], "episodes": episodes,
                     "pretrain_updates": updater["pretrain_updates"], "latest": latest,
-                    "backend": self.collector.name}
+                    "run_seconds": run_seconds, "backend": self.collector.name}
         return {"replay": self.collector.replay.state_dict(), "key": updater["key"],
                 "counters": json.dumps(counters),
                 "config": self.config.to_json_best_effort(sort_keys=True),
                 **self.collector.state_dict()}
 
-    def save(self, step: int, episodes: int, latest: dict) -> None:
+    def save(self, step: int, episodes: int, latest: dict, run_seconds: float) -> None:
         """Checkpoints the run at `step`, unless a checkpoint of that step exists."""
         if self.checkpointer.latest_step() != step:
-            self.checkpointer.save(step, self.updater.state, self.host_state(step, episodes, latest),
-                                   self.info)
+            self.checkpointer.save(step, self.updater.state,
+                                   self.host_state(step, episodes, latest, run_seconds), self.info)
 
     def restore(self, total_steps: int) -> tuple[dict, dict[str, tuple]]:
         """Restores the latest checkpoint into the updater, the replay and the collector; returns
-        the loop's counters (``step``, ``episodes``, ``latest``) and the config changes the resumed
+        the loop's counters (``step``, ``episodes``, ``latest``, ``run_seconds`` where the checkpoint
+        has it) and the config changes the resumed
         run honours. ValueError names a refused config change or a budget below the checkpoint."""
         step, agent_state, host = self.checkpointer.restore(self.updater.state)
         changes = check_changes(str(host["config"]), self.config, self.run_dir)

@@ -31,7 +31,8 @@ import ml_collections
 
 from jax_interp_drive import algorithms, evaluation, sharding
 from jax_interp_drive.collector import make_collector
-from jax_interp_drive.config import CONFIG_FILE, load_config, save_config, write_atomic  # noqa: F401 (re-exported)
+from jax_interp_drive.config import (CONFIG_FILE, FINAL_EVAL_FILE, load_config, save_config,  # noqa: F401
+                                     write_atomic)                                         # (re-exported)
 from jax_interp_drive.experiment import EnvSpec, add_policy_observations, validate_config
 from jax_interp_drive.logger import Progress, RunLog, Timings, make_run_dir
 from jax_interp_drive.resume import RunCheckpoints, has_checkpoint
@@ -60,6 +61,9 @@ class Trainer:
         self.run_dir = Path(run_dir) if run_dir else make_run_dir(config.train.log_dir,
                                                                   config.train.name)
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        # Wall seconds this run has trained: this process's since it started, plus the earlier
+        # processes' up to the checkpoint it resumed (None: a checkpoint that did not record them).
+        self._process_start, self._seconds_before = time.perf_counter(), 0.0
         if not resume:
             save_config(config, self.run_dir)
         # The step whose later metric lines a resumed (or restarted) run drops: see logger.py.
@@ -92,6 +96,7 @@ class Trainer:
                 self.close()         # Orbax's threads would print pages at interpreter exit
                 raise
             self.step, self.episodes, self.latest = counters["step"], counters["episodes"], counters["latest"]
+            self._seconds_before = counters.get("run_seconds")
             resumed_step = self.step
         self.log = RunLog(self.run_dir, resume_step=resumed_step)
 
@@ -99,6 +104,19 @@ class Trainer:
     def state(self):
         """The agent state that acts next."""
         return self.updater.state
+
+    @property
+    def run_seconds(self) -> float | None:
+        """Wall seconds the run has trained to this step, over its processes: the time between a
+        stop and its resume, and steps redone after a resume, do not count (None: unknown)."""
+        if self._seconds_before is None:
+            return None
+        return self._seconds_before + time.perf_counter() - self._process_start
+
+    def _timed(self, metrics: dict) -> dict:
+        """``metrics`` with ``run_seconds`` added where it is known."""
+        seconds = self.run_seconds
+        return metrics if seconds is None else {**metrics, "run_seconds": round(seconds, 1)}
 
     @property
     def updates(self) -> int:
@@ -112,7 +130,7 @@ class Trainer:
     def save(self) -> None:
         """Checkpoints everything the loop owns at the current step (once per step)."""
         with self.timings("checkpoint"):
-            self.checkpointer.save(self.step, self.episodes, self.latest)
+            self.checkpointer.save(self.step, self.episodes, self.latest, self.run_seconds)
 
     def collect_step(self) -> dict[str, float] | None:
         """Stores the collector's records until one environment step arrived; returns episode
@@ -150,14 +168,14 @@ class Trainer:
                 metrics.update(self.collector.metrics())                             # e.g. actor restarts
                 metrics.update({f"seconds/{phase}": seconds                          # wall s per loop
                                 for phase, seconds in self.timings.items()})         # phase, so far
-                self.log.write(step, metrics, prefix="train/")
+                self.log.write(step, self._timed(metrics), prefix="train/")
 
     def evaluate(self) -> dict[str, float]:
         """Evaluation episodes (no action repeat) with the figures written under eval/<step>/."""
         self._check_pending()
         with self.timings("evaluate"):
             summary = self.evaluator(self.state, self.step)
-        self.log.write(self.step, summary, prefix="eval/")
+        self.log.write(self.step, self._timed(summary), prefix="eval/")
         self.latest["eval_return"] = summary["return"]
         return summary
 
@@ -191,7 +209,7 @@ class Trainer:
         The collector starts here and is closed (every thread, process or Ray actor stopped)
         before it returns or raises; steps actors sent beyond `total_steps` are not stored.
         """
-        total, final = self.schedule.total_steps, self.run_dir / "final_eval.json"
+        total, final = self.schedule.total_steps, self.run_dir / FINAL_EVAL_FILE
         if self.step >= total and final.exists():
             print(f"{self.run_dir} already finished at step {self.step} (train.total_steps={total}); "
                   f"extend it with --config.train.total_steps=N", flush=True)

@@ -93,6 +93,11 @@ def test_learning_wall_time_skips_the_gap_between_a_stop_and_its_resume(tmp_path
     os.utime(run / "config.json", (89880.0, 89880.0))  # the resume wrote it 120 s before its log opened
     rows = plot.learning_rows(tmp_path / "grid")
     assert [r["wall_s"] for r in rows] == [300.0, 600.0, 820.0, 1120.0]
+    with open(run / "metrics.jsonl", "w") as f:        # the run's own count wins where it logged one
+        for (step, wall), seconds in zip(evals, (310.0, 620.0, 650.0, 950.0)):
+            f.write(json.dumps({"step": step, "wall_time": wall, "eval/return": 1.0,
+                                "eval/run_seconds": seconds}) + "\n")
+    assert [r["wall_s"] for r in plot.learning_rows(tmp_path / "grid")] == [310.0, 620.0, 650.0, 950.0]
 
 
 def test_compare_cell_command_new_and_resumed(tmp_path):

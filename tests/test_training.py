@@ -60,10 +60,16 @@ def test_run_directory_has_every_output(finished_run):
 def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path):
     first = training.Trainer(tiny_config(tmp_path / "a", total_steps=20))
     first.run()
+    time.sleep(3.0)                                # stopped: this pause is not the run's time
+    started = time.perf_counter()
     resumed = training.Trainer(tiny_config(tmp_path / "a", total_steps=40), run_dir=first.run_dir,
                                resume=True)
     assert resumed.step == 20 and len(resumed.replay) == len(first.replay)
     resumed.run()
+    resumed_for = time.perf_counter() - started
+    seconds = [r["eval/run_seconds"] for r in read_metrics(first.run_dir / "metrics.jsonl")
+               if "eval/return" in r]
+    assert len(seconds) == 2 and 0 < seconds[0] < seconds[1] <= seconds[0] + resumed_for + 0.5
     straight = training.Trainer(tiny_config(tmp_path / "b", total_steps=40))
     straight.run()
     assert int(straight.state.step) > int(first.state.step) > 0
