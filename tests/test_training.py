@@ -477,7 +477,8 @@ def _poisoned_copy(finished_run, tmp_path, format_version, monkeypatch):
     run_dir = tmp_path / f"poisoned{format_version}"
     shutil.copytree(finished_run.run_dir, run_dir)
     trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
-    host = {**trainer.checkpointer.host_state(trainer.step, trainer.episodes, trainer.latest), "env": payload}
+    host = {**trainer.checkpointer.host_state(trainer.step, trainer.episodes, trainer.latest,
+                                                  trainer.run_seconds), "env": payload}
     host["stepper"]["env"] = payload
     trainer.close()
     shutil.rmtree(run_dir / "checkpoints")
@@ -513,7 +514,8 @@ def test_a_checkpoint_whose_counters_disagree_with_its_step_is_refused(finished_
     run_dir = tmp_path / "mismatched"
     shutil.copytree(finished_run.run_dir, run_dir)
     trainer = training.Trainer(training.load_config(run_dir), run_dir=run_dir, resume=True)
-    host = trainer.checkpointer.host_state(trainer.step - 1, trainer.episodes, trainer.latest)
+    host = trainer.checkpointer.host_state(trainer.step - 1, trainer.episodes, trainer.latest,
+                                              trainer.run_seconds)
     state, info = trainer.state, trainer.checkpointer.info
     trainer.close()
     shutil.rmtree(run_dir / "checkpoints")
