@@ -94,7 +94,7 @@ class RunCheckpoints:
     def all_steps(self) -> list[int]:
         return self.checkpointer.all_steps()
 
-    def host_state(self, step: int, episodes: int, latest: dict, run_seconds: float) -> dict:
+    def host_state(self, step: int, episodes: int, latest: dict, run_seconds: float | None) -> dict:
         """What is saved beside the agent state, with the loop's counters (`latest`: the latest
         returns shown by the progress bar; `run_seconds`: wall seconds the run has trained)."""
         updater = self.updater.state_dict()
@@ -106,7 +106,7 @@ class RunCheckpoints:
                 "config": self.config.to_json_best_effort(sort_keys=True),
                 **self.collector.state_dict()}
 
-    def save(self, step: int, episodes: int, latest: dict, run_seconds: float) -> None:
+    def save(self, step: int, episodes: int, latest: dict, run_seconds: float | None) -> None:
         """Checkpoints the run at `step`, unless a checkpoint of that step exists."""
         if self.checkpointer.latest_step() != step:
             self.checkpointer.save(step, self.updater.state,
