@@ -236,6 +236,7 @@ def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
     })
     for name in REWARD_TERMS:
         summary[f"reward/{name}"] = float(np.mean([ep.reward_terms.get(name, 0.0) for ep in episodes]))
+    summary.update(approach_metrics(episodes, gamma))
     if all(ep.q_values for ep in episodes):   # critic's estimate vs what the policy then got
         q = np.concatenate([ep.q_values for ep in episodes])
         returns = np.concatenate([ep.returns_to_go(gamma) for ep in episodes])
@@ -245,6 +246,33 @@ def summarize(episodes: list[Episode], gamma: float = 0.99) -> dict[str, float]:
         summary["q_first"] = float(np.mean([ep.q_values[0] for ep in episodes]))
         summary["return_to_go_first"] = float(np.mean([ep.returns_to_go(gamma)[0] for ep in episodes]))
     return summary
+
+
+def approach_metrics(episodes: list[Episode], gamma: float) -> dict[str, float]:
+    """What the policy and its critic did in the last ``mask_metrics.COLLISION_FRAMES`` steps
+    before each collision, beside all steps: the share of steps that braked (acceleration action
+    < 0); the share of collisions with a braking step among them (``collision_braked_rate``); the
+    mean acceleration action, over those steps and over all; the mean speed [m/s] at the last
+    decision before impact; and, for agents with a critic, its Q minus the discounted
+    return-to-go over those steps (near 0: the critic foresaw the impact's cost)."""
+    frames = mask_metrics.COLLISION_FRAMES
+    collided = [ep for ep in episodes if ep.collision and ep.acceleration]
+    steps = np.concatenate([ep.acceleration for ep in episodes])
+    metrics = {"brake_rate": float(np.mean(steps < 0)), "acceleration_mean": float(np.mean(steps))}
+    if not collided:
+        return metrics
+    last = [np.asarray(ep.acceleration[-frames:]) for ep in collided]
+    metrics.update({
+        "collision_braked_rate": float(np.mean([np.any(a < 0) for a in last])),
+        "collision_brake_rate": float(np.mean(np.concatenate(last) < 0)),
+        "collision_acceleration_mean": float(np.mean(np.concatenate(last))),
+        "collision_speed_mean": float(np.mean([ep.speeds[-2] if len(ep.speeds) > 1 else ep.speeds[-1]
+                                               for ep in collided]))})
+    if all(ep.q_values for ep in collided):
+        metrics["collision_q_bias"] = float(np.mean(np.concatenate(
+            [np.asarray(ep.q_values[-frames:]) - ep.returns_to_go(gamma)[-frames:]
+             for ep in collided])))
+    return metrics
 
 
 def episode_rows(episodes: list[Episode]) -> list[dict]:

@@ -92,6 +92,36 @@ def test_returns_to_go_and_diagnostics_hand_computed():
     assert summary["length_ticks"] == 8.0
 
 
+
+def test_what_the_policy_did_before_a_collision_hand_computed():
+    def episode(acceleration, collision, q=None, rewards=None):
+        n = len(acceleration)
+        ep = evaluation.Episode(0.0, 0.0, n, collision, False, 0.5, [], {}, {}, [], [])
+        ep.acceleration, ep.steering = list(acceleration), [0.0] * n
+        ep.speeds, ep.lateral_offsets = [float(i) for i in range(n)], [0.0] * n
+        ep.rewards = list(rewards) if rewards is not None else [0.0] * n
+        ep.q_values = list(q) if q is not None else []
+        return ep
+
+    # 5 steps, the last 4 before impact: one brake (-0.5) among them; speed 3 m/s at the last decision.
+    braked = episode([-1.0, 0.5, -0.5, 1.0, 1.0], True)
+    floored = episode([1.0, 1.0, 1.0], True)          # 3 steps, never braked; 1 m/s at the last decision
+    clean = episode([-1.0, -1.0], False)
+    metrics = evaluation.approach_metrics([braked, floored, clean], gamma=1.0)
+    assert metrics["collision_braked_rate"] == 0.5
+    np.testing.assert_allclose(metrics["collision_brake_rate"], 1 / 7)
+    np.testing.assert_allclose(metrics["collision_acceleration_mean"], (0.5 - 0.5 + 1 + 1 + 3) / 7)
+    np.testing.assert_allclose(metrics["collision_speed_mean"], (3.0 + 1.0) / 2)
+    np.testing.assert_allclose(metrics["brake_rate"], 4 / 10)
+    np.testing.assert_allclose(metrics["acceleration_mean"], (1.0 + 3.0 - 2.0) / 10)
+    assert "collision_q_bias" not in metrics                  # no critic
+    assert set(evaluation.approach_metrics([clean], 1.0)) == {"brake_rate", "acceleration_mean"}
+    # A critic that foresaw nothing: Q = 0 while the last reward is -10 (γ = 1: G = -10 on every step).
+    critic = episode([1.0, 1.0], True, q=[0.0, 0.0], rewards=[0.0, -10.0])
+    np.testing.assert_allclose(evaluation.approach_metrics([critic], 1.0)["collision_q_bias"], 10.0)
+    assert evaluation.summarize([critic], gamma=1.0)["collision_braked_rate"] == 0.0
+
+
 def test_vehicle_frames_spread_over_the_frames_with_a_vehicle_and_give_their_iou():
     k = mask_metrics.REPORTED.index("vehicle")
 
