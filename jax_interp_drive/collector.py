@@ -164,6 +164,15 @@ class Collector(abc.ABC):
         """Stops collecting (every actor it started); idempotent."""
 
 
+def terminal_sampling(config) -> dict[str, Any]:
+    """The replay's terminal oversampling: ``replay.terminal_fraction`` over the window steps whose
+    rewards the agent's transitions read (its last ``sac_transitions + n_step - 1``; the last step
+    for agents that train on one transition per window)."""
+    agent = config[config.agent]
+    span = agent.get("sac_transitions", 1) + agent.get("n_step", 1) - 1
+    return {"terminal_fraction": config.replay.terminal_fraction, "terminal_span": span}
+
+
 class InlineCollector(Collector):
     """The loop's own environment: one environment step per :meth:`steps`, acting with the
     loop's current state and keys; resumes exactly."""
@@ -182,7 +191,7 @@ class InlineCollector(Collector):
     def _make_replay(self, config, spec, dtypes, action_dim, rng):
         return SequenceReplay(config.replay.capacity, config[config.agent].seq_len, spec, action_dim,
                               seed=rng, side_fields={"policy_version": np.int32},
-                              observation_dtypes=dtypes)
+                              observation_dtypes=dtypes, **terminal_sampling(config))
 
     def steps(self, timeout: float) -> list[Message]:
         """One environment step (action_repeat ticks), resetting first where an episode ended."""
@@ -233,7 +242,7 @@ class PoolCollector(Collector):
     def _make_replay(self, config, spec, dtypes, action_dim, rng):
         return ActorReplay(self.actors_config.num_actors, config.replay.capacity,
                            config[config.agent].seq_len, spec, action_dim, seed=rng,
-                           observation_dtypes=dtypes)
+                           observation_dtypes=dtypes, **terminal_sampling(config))
 
     def start(self) -> None:
         self.pool = make_pool(self.config, self.actors_config, actors.policy_snapshot(self.loop.state),

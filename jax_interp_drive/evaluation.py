@@ -256,16 +256,17 @@ def approach_metrics(episodes: list[Episode], gamma: float) -> dict[str, float]:
     decision before impact; and, for agents with a critic, its Q minus the discounted
     return-to-go over those steps (near 0: the critic foresaw the impact's cost)."""
     frames = mask_metrics.COLLISION_FRAMES
-    collided = [ep for ep in episodes if ep.collision and ep.acceleration]
+    collided = [ep for ep in episodes if ep.collision]
     steps = np.concatenate([ep.acceleration for ep in episodes])
     metrics = {"brake_rate": float(np.mean(steps < 0)), "acceleration_mean": float(np.mean(steps))}
     if not collided:
         return metrics
     last = [np.asarray(ep.acceleration[-frames:]) for ep in collided]
+    last_steps = np.concatenate(last)
     metrics.update({
         "collision_braked_rate": float(np.mean([np.any(a < 0) for a in last])),
-        "collision_brake_rate": float(np.mean(np.concatenate(last) < 0)),
-        "collision_acceleration_mean": float(np.mean(np.concatenate(last))),
+        "collision_brake_rate": float(np.mean(last_steps < 0)),
+        "collision_acceleration_mean": float(np.mean(last_steps)),
         "collision_speed_mean": float(np.mean([ep.speeds[-2] if len(ep.speeds) > 1 else ep.speeds[-1]
                                                for ep in collided]))})
     if all(ep.q_values for ep in collided):

@@ -17,6 +17,13 @@ for storing each step once. Windows may cross episode boundaries; ``add`` enforc
 step after a terminal or truncated step has ``is_first`` set, so ``is_first`` always marks where
 a window changes episode.
 
+With ``terminal_fraction > 0`` that share of each batch's windows (rounded, at random rows) is
+drawn instead among the windows that hold a terminal step (a collision, a completed route or
+leaving the lane) in their last ``terminal_span`` steps, the steps whose rewards the agent's
+transitions read; the rest stay uniform. The terminal transitions are rare (1-2 collisions per
+1000 steps) and the only ones whose value is not bootstrapped; no importance weight corrects the
+oversampling. At 0 (the default) sampling draws exactly the same numbers as without it.
+
 Optional scalar side fields (``side_fields``, e.g. ``{"policy_version": np.int32}``) are stored
 and sampled like the reward: one value per step, ``(B, L)`` in a batch. An actor run keeps one
 replay shard per actor behind one sampler (:class:`ActorReplay`).
@@ -40,8 +47,8 @@ SIDE_FIELDS = {"policy_version": np.int32, "actor": np.int16}
 
 
 def default_config() -> ml_collections.ConfigDict:
-    """Paper defaults: 1e5 stored steps."""
-    return ml_collections.ConfigDict({"capacity": 100_000})
+    """Paper defaults: 1e5 stored steps, windows drawn uniformly (no terminal oversampling)."""
+    return ml_collections.ConfigDict({"capacity": 100_000, "terminal_fraction": 0.0})
 
 
 def available_memory_bytes() -> int:
@@ -65,6 +72,8 @@ class SequenceReplay:
         seed: int | np.random.Generator,
         side_fields: Mapping[str, Any] | None = None,
         observation_dtypes: Mapping[str, Any] | None = None,
+        terminal_fraction: float = 0.0,
+        terminal_span: int = 1,
     ):
         """Allocates the storage after checking that it fits in available memory.
 
@@ -79,9 +88,13 @@ class SequenceReplay:
             policy version that produced the step); ``add`` then requires them.
           observation_dtypes: observation name -> numpy dtype where it is not uint8 (e.g. the
             float32 privileged ``state`` vector).
+          terminal_fraction: share in [0, 1] of each batch drawn among the windows with a terminal
+            step in their last ``terminal_span`` steps (module docstring).
+          terminal_span: in [1, seq_len]; the agent's ``sac_transitions + n_step - 1``.
 
         Raises:
-          ValueError: a non-positive size, ``capacity < seq_len``, or a bad observation name/shape.
+          ValueError: a non-positive size, a terminal fraction outside [0, 1] or span outside
+            [1, seq_len], ``capacity < seq_len``, or a bad observation name/shape.
           MemoryError: the storage would not fit; states the bytes needed and available.
         """
         if not isinstance(seq_len, int | np.integer) or seq_len < 1:
@@ -92,6 +105,12 @@ class SequenceReplay:
             raise ValueError(f"action_dim must be a positive int, got {action_dim!r}")
         if not observation_spec:
             raise ValueError("observation_spec must name at least one observation")
+        if not 0.0 <= terminal_fraction <= 1.0:
+            raise ValueError(f"replay.terminal_fraction must be in [0, 1], got {terminal_fraction!r}")
+        if not isinstance(terminal_span, int | np.integer) or not 1 <= terminal_span <= seq_len:
+            raise ValueError(f"terminal_span must be an int in [1, seq_len={seq_len}], got {terminal_span!r}")
+        self.terminal_fraction = float(terminal_fraction)
+        self.terminal_span = int(terminal_span)
         self.capacity = int(capacity)
         self.seq_len = int(seq_len)
         self.action_dim = int(action_dim)
@@ -201,6 +220,12 @@ class SequenceReplay:
         batch = self._batch_buffers(batch_size) if out is None else self._checked_out(batch_size, out)
         starts = self._rng.integers(0, num_valid, size=batch_size)  # (B,)
         starts[starts >= excluded_start] += num_excluded  # skip windows spanning the write head
+        num_terminal = round(self.terminal_fraction * batch_size)
+        if num_terminal:
+            candidates = self._terminal_window_starts(excluded_start, num_excluded)
+            if candidates.size:
+                rows = self._rng.choice(batch_size, size=num_terminal, replace=False)
+                starts[rows] = candidates[self._rng.integers(0, candidates.size, size=num_terminal)]
         for key, array in self._storage.items():
             target = batch[key]  # (B, L, ...)
             for row, start in enumerate(starts.tolist()):
@@ -301,6 +326,16 @@ class SequenceReplay:
             )
         return np.asarray(value)
 
+    def _terminal_window_starts(self, excluded_start: int, num_excluded: int) -> np.ndarray:
+        """Starts of the valid windows whose last ``terminal_span`` steps hold a terminal step
+        (a window with two such terminals is listed twice)."""
+        terminals = np.flatnonzero(self._storage["is_terminal"][: self._size])  # (N,)
+        offsets = np.arange(self.seq_len - self.terminal_span, self.seq_len)  # terminal's index in the window
+        starts = (terminals[:, None] - offsets[None, :]).ravel()  # (N * span,)
+        valid = (starts >= 0) & (starts <= self._size - self.seq_len)
+        valid &= ~((starts >= excluded_start) & (starts < excluded_start + num_excluded))
+        return starts[valid]
+
     def _num_windows(self) -> tuple[int, int, int]:
         """(valid window count, first excluded start, excluded count) for the current fill."""
         last_start = self._size - self.seq_len  # windows never wrap the physical array end
@@ -315,12 +350,14 @@ class ActorReplay:
 
     ``capacity`` is split evenly. ``sample`` draws each row's shard with probability proportional
     to the shard's window count (``len − seq_len + 1``; once a shard wraps this overcounts by at
-    most ``seq_len − 1`` windows, the same for every full shard), then the window inside it.
+    most ``seq_len − 1`` windows, the same for every full shard), then the window inside it;
+    each shard applies ``terminal_fraction`` to the rows it draws.
     """
 
     def __init__(self, num_actors: int, capacity: int, seq_len: int,
                  observation_spec: Mapping[str, tuple[int, ...]], action_dim: int,
-                 seed: np.random.Generator, observation_dtypes: Mapping[str, Any] | None = None):
+                 seed: np.random.Generator, observation_dtypes: Mapping[str, Any] | None = None,
+                 terminal_fraction: float = 0.0, terminal_span: int = 1):
         if capacity // num_actors < seq_len:
             raise ValueError(f"replay.capacity={capacity} split over {num_actors} actors leaves "
                              f"{capacity // num_actors} steps per shard, fewer than seq_len={seq_len}")
@@ -328,7 +365,8 @@ class ActorReplay:
         self._rng = seed
         self.shards = [SequenceReplay(capacity // num_actors, seq_len, observation_spec, action_dim,
                                       seed=np.random.default_rng(seed.integers(2**63)),
-                                      side_fields=SIDE_FIELDS, observation_dtypes=observation_dtypes)
+                                      side_fields=SIDE_FIELDS, observation_dtypes=observation_dtypes,
+                                      terminal_fraction=terminal_fraction, terminal_span=terminal_span)
                        for _ in range(num_actors)]
 
     def __len__(self) -> int:

@@ -92,7 +92,6 @@ def test_returns_to_go_and_diagnostics_hand_computed():
     assert summary["length_ticks"] == 8.0
 
 
-
 def test_what_the_policy_did_before_a_collision_hand_computed():
     def episode(acceleration, collision, q=None, rewards=None):
         n = len(acceleration)

@@ -127,6 +127,35 @@ def test_windows_mark_every_episode_change_with_is_first():
     np.testing.assert_array_equal(ended, changes)
 
 
+def test_terminal_fraction_draws_that_share_of_windows_ending_near_a_terminal():
+    replay = SequenceReplay(97, 6, SPEC, action_dim=2, seed=2, terminal_fraction=0.25, terminal_span=2)
+    fill_episodes(replay, 350)  # wraps the ring: terminals also near the write head and row 0
+    uniform = SequenceReplay(97, 6, SPEC, action_dim=2, seed=2)
+    uniform.load_state_dict(replay.state_dict())
+    near = lambda batch: batch["is_terminal"][:, -2:].any(axis=1)  # (B,) terminal in the last 2 steps
+    for _ in range(50):
+        batch = replay.sample(16)
+        step_ids = decode_ids(batch["camera"])[0]
+        np.testing.assert_array_equal(np.diff(step_ids, axis=1), 1)  # valid windows only
+        assert near(batch).sum() >= 4  # round(0.25 * 16) rows drawn near a terminal, more by chance
+    uniform_share = near(uniform.sample(20_000)).mean()
+    assert 0.0 < uniform_share < 0.2
+    # a quarter of the rows near a terminal, the other three quarters uniform
+    assert abs(near(replay.sample(20_000)).mean() - (0.25 + 0.75 * uniform_share)) < 0.02
+    everything = SequenceReplay(97, 6, SPEC, action_dim=2, seed=2, terminal_fraction=1.0, terminal_span=1)
+    everything.load_state_dict(replay.state_dict())
+    assert everything.sample(64)["is_terminal"][:, -1].all()
+
+
+def test_terminal_fraction_without_terminals_samples_uniformly():
+    replays = [SequenceReplay(50, 4, SPEC, action_dim=2, seed=7, terminal_fraction=f, terminal_span=3)
+               for f in (0.0, 0.5)]
+    for replay in replays:
+        for i in range(40):
+            replay.add(make_step(i, 0, i == 0))  # one long episode, no terminal yet
+    np.testing.assert_array_equal(replays[0].sample(32)["camera"], replays[1].sample(32)["camera"])
+
+
 def test_same_seed_same_batches():
     batches = []
     for _ in range(2):
@@ -226,6 +255,10 @@ def test_constructor_rejects_bad_arguments():
         SequenceReplay(20, 2, {"reward": (2, 2, 3)}, 2, seed=0)
     with pytest.raises(ValueError, match="positive ints"):
         SequenceReplay(20, 2, {"camera": (0, 2, 3)}, 2, seed=0)
+    with pytest.raises(ValueError, match=r"terminal_fraction must be in \[0, 1\], got 1.5"):
+        SequenceReplay(20, 2, SPEC, 2, seed=0, terminal_fraction=1.5)
+    with pytest.raises(ValueError, match=r"terminal_span must be an int in \[1, seq_len=2\]"):
+        SequenceReplay(20, 2, SPEC, 2, seed=0, terminal_span=3)
 
 
 def test_sample_into_out_matches_fresh_sample_and_validates():

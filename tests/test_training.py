@@ -415,6 +415,19 @@ def test_speedometer_measurement_trains_through_the_same_loop(tmp_path):
     assert np.isfinite(summary["route_progress"])
 
 
+def test_terminal_oversampling_reaches_the_loops_replay(tmp_path):
+    config = tiny_config(tmp_path, total_steps=20)
+    config.replay.terminal_fraction = 0.5
+    trainer = training.Trainer(config)
+    trainer.run()
+    replay = trainer.replay
+    # the steps whose rewards the tiny config's transitions read: sac_transitions 2 + n_step 2 - 1
+    assert (replay.terminal_fraction, replay.terminal_span) == (0.5, 3)
+    stored = replay.state_dict()["data"]["is_terminal"]
+    if stored[replay.seq_len - 1:].any():  # a terminal that ends a window
+        assert replay.sample(8)["is_terminal"][:, -3:].any(axis=1).sum() >= 4
+
+
 def _listing(directory):
     return sorted((str(p), p.stat().st_mtime_ns) for p in directory.rglob("*"))
 
