@@ -20,9 +20,9 @@ a window changes episode.
 With ``terminal_fraction > 0`` that share of each batch's windows (rounded, at random rows) is
 drawn instead among the windows that hold a terminal step (a collision, a completed route or
 leaving the lane) in their last ``terminal_span`` steps, the steps whose rewards the agent's
-transitions read; the rest stay uniform. The terminal transitions are rare (1-2 collisions per
-1000 steps) and the only ones whose value is not bootstrapped; no importance weight corrects the
-oversampling. At 0 (the default) sampling draws exactly the same numbers as without it.
+transitions read; the rest stay uniform. The terminal transitions are the only ones whose value
+is not bootstrapped; no importance weight corrects the oversampling. At 0 (the default) sampling
+draws exactly the same numbers as without it.
 
 Optional scalar side fields (``side_fields``, e.g. ``{"policy_version": np.int32}``) are stored
 and sampled like the reward: one value per step, ``(B, L)`` in a batch. An actor run keeps one
