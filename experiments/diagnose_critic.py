@@ -29,13 +29,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax_interp_drive import latent, load_policy, mask_metrics, sac
+from jax_interp_drive.evaluation import discounted_returns
+from jax_interp_drive.replay import collision_threshold
 from jax_interp_drive.checkpoint import Checkpointer
 
 
 def collision_ends(data: Mapping[str, np.ndarray], seq_len: int, r_collision: float) -> np.ndarray:
-    """Indices j of the stored collisions (terminal, reward < −r_collision / 2) that end a window
-    of ``seq_len`` steps inside the storage (j >= seq_len − 1)."""
-    hit = np.asarray(data["is_terminal"]) & (np.asarray(data["reward"]) < -r_collision / 2)
+    """Indices j of the stored collisions (terminal, reward < ``collision_threshold``) that end a
+    window of ``seq_len`` steps inside the storage (j >= seq_len − 1)."""
+    hit = np.asarray(data["is_terminal"]) & (np.asarray(data["reward"]) < collision_threshold(r_collision))
     ends = np.flatnonzero(hit)
     return ends[ends >= seq_len - 1]
 
@@ -44,17 +46,6 @@ def windows(data: Mapping[str, np.ndarray], ends: np.ndarray, seq_len: int) -> d
     """The windows ``[j − seq_len + 1, j]`` of every field: (N, seq_len, ...)."""
     rows = ends[:, None] + np.arange(1 - seq_len, 1)[None, :]  # (N, L)
     return {key: np.asarray(value)[rows] for key, value in data.items()}
-
-
-def returns_to_go(reward: np.ndarray, gamma: float, frames: int) -> np.ndarray:
-    """(N, L) rewards of windows that end their episode -> (N, frames) discounted returns of the
-    last ``frames`` steps, G_t = Σ_{i>=0} γ^i reward[t + i]."""
-    out = np.zeros(reward.shape[:1] + (frames,), np.float64)
-    running = np.zeros(reward.shape[0], np.float64)
-    for k in range(frames):
-        running = reward[:, -1 - k] + gamma * running
-        out[:, frames - 1 - k] = running
-    return out
 
 
 def same_episode_to_end(is_first: np.ndarray, frames: int) -> np.ndarray:
@@ -106,7 +97,7 @@ def diagnose(run_dir: str | Path, step: int | None = None, random_windows: int =
     if len(ends):
         batch = windows(data, ends, seq_len)
         q = critic_on_windows(policy.agent_state, batch, key_collision)["q"][:, -frames:]  # (N, K)
-        bias = q - returns_to_go(batch["reward"].astype(np.float64), gamma, frames)  # (N, K)
+        bias = q - discounted_returns(batch["reward"], gamma)[:, -frames:]  # (N, K)
         same_episode = same_episode_to_end(batch["is_first"], frames)  # (N, K)
         result.update({
             "collision_q_bias": float(bias[same_episode].mean()),

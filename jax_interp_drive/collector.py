@@ -30,7 +30,7 @@ import numpy as np
 from jax_interp_drive import acting, actor_processes, actors, algorithms, envs
 from jax_interp_drive.config import merge_config
 from jax_interp_drive.networks import CONV_BACKENDS
-from jax_interp_drive.replay import ActorReplay, SequenceReplay
+from jax_interp_drive.replay import ActorReplay, SequenceReplay, collision_threshold
 from jax_interp_drive.schedule import Schedule
 
 if TYPE_CHECKING:
@@ -167,10 +167,23 @@ class Collector(abc.ABC):
 def terminal_sampling(config) -> dict[str, Any]:
     """The replay's terminal oversampling: ``replay.terminal_fraction`` over the window steps whose
     rewards the agent's transitions read (its last ``sac_transitions + n_step - 1``; the last step
-    for agents that train on one transition per window)."""
+    for agents that train on one transition per window); with ``replay.terminal_collisions_only``
+    only the collisions (a terminal reward below ``replay.collision_threshold``).
+
+    Raises:
+      ValueError: ``terminal_collisions_only`` with a collision cost that is not positive.
+    """
     agent = config[config.agent]
     span = agent.get("sac_transitions", 1) + agent.get("n_step", 1) - 1
-    return {"terminal_fraction": config.replay.terminal_fraction, "terminal_span": span}
+    below = None
+    if config.replay.terminal_collisions_only:
+        cost = config.env.reward.r_collision
+        if not cost > 0:
+            raise ValueError(f"replay.terminal_collisions_only needs env.reward.r_collision > 0 (a "
+                             f"collision's reward is told apart by its cost), got {cost!r}")
+        below = collision_threshold(cost)
+    return {"terminal_fraction": config.replay.terminal_fraction, "terminal_span": span,
+            "terminal_reward_below": below}
 
 
 class InlineCollector(Collector):

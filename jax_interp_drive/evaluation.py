@@ -91,12 +91,19 @@ class Episode:
     collision_kind: str = ""                       # envs.urban.COLLISION_KINDS entry ("": none)
 
     def returns_to_go(self, gamma: float) -> np.ndarray:
-        """(length,) discounted return from each step to the episode's end, G_t = r_t + γ G_{t+1}."""
-        returns, running = np.zeros(len(self.rewards)), 0.0
-        for t in range(len(self.rewards) - 1, -1, -1):
-            running = self.rewards[t] + gamma * running
-            returns[t] = running
-        return returns
+        """(length,) discounted return from each step to the episode's end."""
+        return discounted_returns(np.asarray(self.rewards, np.float64), gamma)
+
+
+def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """(..., T) rewards of sequences that end their episode -> (..., T) float64 returns-to-go,
+    G_t = r_t + γ G_{t+1} along the last axis."""
+    returns = np.zeros(rewards.shape, np.float64)
+    running = np.zeros(rewards.shape[:-1], np.float64)
+    for t in range(rewards.shape[-1] - 1, -1, -1):
+        running = rewards[..., t] + gamma * running
+        returns[..., t] = running
+    return returns
 
 
 def run_episode(algo, state, env, key: jax.Array, seed: int, *,

@@ -22,7 +22,9 @@ drawn instead among the windows that hold a terminal step (a collision, a comple
 leaving the lane) in their last ``terminal_span`` steps, the steps whose rewards the agent's
 transitions read; the rest stay uniform. The terminal transitions are the only ones whose value
 is not bootstrapped; no importance weight corrects the oversampling. At 0 (the default) sampling
-draws exactly the same numbers as without it.
+draws exactly the same numbers as without it. With ``terminal_reward_below`` set only the terminal
+steps whose reward is below it count (the collisions, where the reward carries the collision
+cost).
 
 Optional scalar side fields (``side_fields``, e.g. ``{"policy_version": np.int32}``) are stored
 and sampled like the reward: one value per step, ``(B, L)`` in a batch. An actor run keeps one
@@ -47,8 +49,19 @@ SIDE_FIELDS = {"policy_version": np.int32, "actor": np.int16}
 
 
 def default_config() -> ml_collections.ConfigDict:
-    """Paper defaults: 1e5 stored steps, windows drawn uniformly (no terminal oversampling)."""
-    return ml_collections.ConfigDict({"capacity": 100_000, "terminal_fraction": 0.0})
+    """Paper defaults: 1e5 stored steps, windows drawn uniformly (no terminal oversampling).
+
+    ``terminal_collisions_only`` restricts ``terminal_fraction`` to the windows ending near a
+    collision (a terminal reward below half the collision cost, ``collector.terminal_sampling``).
+    """
+    return ml_collections.ConfigDict({"capacity": 100_000, "terminal_fraction": 0.0,
+                                      "terminal_collisions_only": False})
+
+
+def collision_threshold(r_collision: float) -> float:
+    """The reward below which a terminal step is a collision: −r_collision / 2 (the collision
+    cost outweighs what one step can otherwise earn or lose)."""
+    return -0.5 * float(r_collision)
 
 
 def available_memory_bytes() -> int:
@@ -74,6 +87,7 @@ class SequenceReplay:
         observation_dtypes: Mapping[str, Any] | None = None,
         terminal_fraction: float = 0.0,
         terminal_span: int = 1,
+        terminal_reward_below: float | None = None,
     ):
         """Allocates the storage after checking that it fits in available memory.
 
@@ -91,6 +105,8 @@ class SequenceReplay:
           terminal_fraction: share in [0, 1] of each batch drawn among the windows with a terminal
             step in their last ``terminal_span`` steps (module docstring).
           terminal_span: in [1, seq_len]; the agent's ``sac_transitions + n_step - 1``.
+          terminal_reward_below: where set, only terminal steps with a reward below it count
+            for ``terminal_fraction`` (e.g. ``-r_collision / 2``: the collisions); None: all.
 
         Raises:
           ValueError: a non-positive size, a terminal fraction outside [0, 1] or span outside
@@ -109,8 +125,11 @@ class SequenceReplay:
             raise ValueError(f"replay.terminal_fraction must be in [0, 1], got {terminal_fraction!r}")
         if not isinstance(terminal_span, int | np.integer) or not 1 <= terminal_span <= seq_len:
             raise ValueError(f"terminal_span must be an int in [1, seq_len={seq_len}], got {terminal_span!r}")
+        if terminal_reward_below is not None and not np.isfinite(terminal_reward_below):
+            raise ValueError(f"terminal_reward_below must be a finite float or None, got {terminal_reward_below!r}")
         self.terminal_fraction = float(terminal_fraction)
         self.terminal_span = int(terminal_span)
+        self.terminal_reward_below = None if terminal_reward_below is None else float(terminal_reward_below)
         self.capacity = int(capacity)
         self.seq_len = int(seq_len)
         self.action_dim = int(action_dim)
@@ -328,8 +347,12 @@ class SequenceReplay:
 
     def _terminal_window_starts(self, excluded_start: int, num_excluded: int) -> np.ndarray:
         """Starts of the valid windows whose last ``terminal_span`` steps hold a terminal step
-        (a window with two such terminals is listed twice)."""
-        terminals = np.flatnonzero(self._storage["is_terminal"][: self._size])  # (N,)
+        (below ``terminal_reward_below`` where set; a window with two such terminals is listed
+        twice)."""
+        is_terminal = self._storage["is_terminal"][: self._size]  # (size,)
+        if self.terminal_reward_below is not None:
+            is_terminal = is_terminal & (self._storage["reward"][: self._size] < self.terminal_reward_below)
+        terminals = np.flatnonzero(is_terminal)  # (N,)
         offsets = np.arange(self.seq_len - self.terminal_span, self.seq_len)  # terminal's index in the window
         starts = (terminals[:, None] - offsets[None, :]).ravel()  # (N * span,)
         valid = (starts >= 0) & (starts <= self._size - self.seq_len)
@@ -357,7 +380,8 @@ class ActorReplay:
     def __init__(self, num_actors: int, capacity: int, seq_len: int,
                  observation_spec: Mapping[str, tuple[int, ...]], action_dim: int,
                  seed: np.random.Generator, observation_dtypes: Mapping[str, Any] | None = None,
-                 terminal_fraction: float = 0.0, terminal_span: int = 1):
+                 terminal_fraction: float = 0.0, terminal_span: int = 1,
+                 terminal_reward_below: float | None = None):
         if capacity // num_actors < seq_len:
             raise ValueError(f"replay.capacity={capacity} split over {num_actors} actors leaves "
                              f"{capacity // num_actors} steps per shard, fewer than seq_len={seq_len}")
@@ -366,7 +390,8 @@ class ActorReplay:
         self.shards = [SequenceReplay(capacity // num_actors, seq_len, observation_spec, action_dim,
                                       seed=np.random.default_rng(seed.integers(2**63)),
                                       side_fields=SIDE_FIELDS, observation_dtypes=observation_dtypes,
-                                      terminal_fraction=terminal_fraction, terminal_span=terminal_span)
+                                      terminal_fraction=terminal_fraction, terminal_span=terminal_span,
+                                      terminal_reward_below=terminal_reward_below)
                        for _ in range(num_actors)]
 
     def __len__(self) -> int:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from experiments import diagnose_critic as dc
+from jax_interp_drive.evaluation import discounted_returns
 
 
 def hand_replay():
@@ -24,7 +25,7 @@ def test_collision_windows_and_their_returns_hand_computed():
     batch = dc.windows(data, ends, 3)
     np.testing.assert_array_equal(batch["reward"], [[1, 2, -199], [0, 3, -198]])
     # G = reward[t] + 0.5 G[t+1]: [2 - 99.5, -199] and [3 - 99, -198]
-    np.testing.assert_allclose(dc.returns_to_go(batch["reward"], 0.5, 2), [[-97.5, -199.0], [-96.0, -198.0]])
+    np.testing.assert_allclose(discounted_returns(batch["reward"], 0.5)[:, -2:], [[-97.5, -199.0], [-96.0, -198.0]])
     # the second window starts its episode at its first step: no transition into it
     np.testing.assert_array_equal(dc.same_episode_to_end(batch["is_first"], 3), [[1, 1, 1], [0, 1, 1]])
     np.testing.assert_array_equal(dc.same_episode_to_end(batch["is_first"], 2), [[1, 1], [1, 1]])

@@ -147,6 +147,42 @@ def test_terminal_fraction_draws_that_share_of_windows_ending_near_a_terminal():
     assert everything.sample(64)["is_terminal"][:, -1].all()
 
 
+def fill_terminal_kinds(replay, num_episodes, collisions=True):
+    """Episodes of 3-7 steps; every third ends in a collision (reward -300) where ``collisions``,
+    the others in a terminal with reward -1 (leaving the lane)."""
+    step = 0
+    for episode in range(num_episodes):
+        length = 3 + episode % 5
+        for i in range(length):
+            values = make_step(step, episode, i == 0, is_terminal=i == length - 1)
+            if i == length - 1:
+                values["reward"] = np.float32(-300.0 if collisions and episode % 3 == 0 else -1.0)
+            replay.add(values)
+            step += 1
+
+
+def test_terminal_reward_below_draws_only_windows_ending_near_a_collision():
+    collisions = SequenceReplay(200, 5, SPEC, action_dim=2, seed=3, terminal_fraction=1.0,
+                                terminal_span=2, terminal_reward_below=-100.0)
+    fill_terminal_kinds(collisions, 40)
+    batch = collisions.sample(64)
+    last = np.where(batch["is_terminal"][:, -2:], batch["reward"][:, -2:], 0.0)  # (B, 2)
+    assert (last == -300.0).any(axis=1).all()  # a collision in every window's last 2 steps
+    anything = SequenceReplay(200, 5, SPEC, action_dim=2, seed=3, terminal_fraction=1.0, terminal_span=2)
+    anything.load_state_dict(collisions.state_dict())
+    batch = anything.sample(2000)
+    last = np.where(batch["is_terminal"][:, -2:], batch["reward"][:, -2:], 0.0)
+    assert 0.5 < (last == -1.0).any(axis=1).mean() < 0.85  # without the threshold: mostly the others
+
+
+def test_terminal_reward_below_without_collisions_samples_uniformly():
+    replays = [SequenceReplay(120, 4, SPEC, action_dim=2, seed=7, terminal_fraction=f, terminal_span=2,
+                              terminal_reward_below=-100.0) for f in (0.0, 0.5)]
+    for replay in replays:
+        fill_terminal_kinds(replay, 20, collisions=False)
+    np.testing.assert_array_equal(replays[0].sample(32)["camera"], replays[1].sample(32)["camera"])
+
+
 def test_terminal_fraction_without_terminals_samples_uniformly():
     replays = [SequenceReplay(50, 4, SPEC, action_dim=2, seed=7, terminal_fraction=f, terminal_span=3)
                for f in (0.0, 0.5)]
@@ -259,6 +295,8 @@ def test_constructor_rejects_bad_arguments():
         SequenceReplay(20, 2, SPEC, 2, seed=0, terminal_fraction=1.5)
     with pytest.raises(ValueError, match=r"terminal_span must be an int in \[1, seq_len=2\]"):
         SequenceReplay(20, 2, SPEC, 2, seed=0, terminal_span=3)
+    with pytest.raises(ValueError, match="terminal_reward_below must be a finite float or None, got nan"):
+        SequenceReplay(20, 2, SPEC, 2, seed=0, terminal_reward_below=float("nan"))
 
 
 def test_sample_into_out_matches_fresh_sample_and_validates():

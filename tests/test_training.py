@@ -14,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from jax_interp_drive import evaluation, training, viz
+from jax_interp_drive import collector, evaluation, training, viz
 from jax_interp_drive.logger import is_volatile, read_metrics
 from tiny import tiny_config
 
@@ -426,6 +426,18 @@ def test_terminal_oversampling_reaches_the_loops_replay(tmp_path):
     stored = replay.state_dict()["data"]["is_terminal"]
     if stored[replay.seq_len - 1:].any():  # a terminal that ends a window
         assert replay.sample(8)["is_terminal"][:, -3:].any(axis=1).sum() >= 4
+
+
+def test_collision_only_oversampling_takes_its_threshold_from_the_collision_cost(tmp_path):
+    config = tiny_config(tmp_path)
+    config.replay.terminal_fraction = 0.5
+    config.replay.terminal_collisions_only = True
+    config.env.reward.r_collision = 300.0
+    assert collector.terminal_sampling(config)["terminal_reward_below"] == -150.0
+    assert collector.terminal_sampling(tiny_config(tmp_path))["terminal_reward_below"] is None
+    config.env.reward.r_collision = 0.0
+    with pytest.raises(ValueError, match="terminal_collisions_only needs env.reward.r_collision > 0"):
+        training.Trainer(config)
 
 
 def _listing(directory):
