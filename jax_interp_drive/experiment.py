@@ -40,7 +40,8 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             raise ValueError(f"{field} must be a positive int, got {value!r}")
     collector.validate_config(merge_config(collector.default_config(), config.train.get("actors"),
                                            "train.actors"))
-    collector.terminal_sampling(config)   # the oversampling's collision threshold
+    if config.replay.get("terminal_collisions_only"):  # absent from runs saved before the field
+        collector.terminal_sampling(config)             # its collision threshold
     level = config.train.get("transfer_guard", "disallow")
     if level not in TRANSFER_GUARD_LEVELS:
         raise ValueError(f"train.transfer_guard must be one of {TRANSFER_GUARD_LEVELS}, got '{level}'")

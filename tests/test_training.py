@@ -11,10 +11,11 @@ import time
 
 import imageio.v3 as iio
 import jax
+import ml_collections
 import numpy as np
 import pytest
 
-from jax_interp_drive import collector, evaluation, training, viz
+from jax_interp_drive import collector, evaluation, experiment, training, viz
 from jax_interp_drive.logger import is_volatile, read_metrics
 from tiny import tiny_config
 
@@ -438,6 +439,9 @@ def test_collision_only_oversampling_takes_its_threshold_from_the_collision_cost
     config.env.reward.r_collision = 0.0
     with pytest.raises(ValueError, match="terminal_collisions_only needs env.reward.r_collision > 0"):
         training.Trainer(config)
+    saved_before = tiny_config(tmp_path)  # a run saved before the field still loads
+    saved_before.replay = ml_collections.ConfigDict({"capacity": 64, "terminal_fraction": 0.0})
+    experiment.validate_config(saved_before)
 
 
 def _listing(directory):
