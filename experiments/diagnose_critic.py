@@ -29,9 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax_interp_drive import latent, load_policy, mask_metrics, sac
+from jax_interp_drive.checkpoint import Checkpointer
 from jax_interp_drive.evaluation import discounted_returns
 from jax_interp_drive.replay import collision_threshold
-from jax_interp_drive.checkpoint import Checkpointer
 
 
 def collision_ends(data: Mapping[str, np.ndarray], seq_len: int, r_collision: float) -> np.ndarray:

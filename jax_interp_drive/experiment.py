@@ -41,7 +41,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     collector.validate_config(merge_config(collector.default_config(), config.train.get("actors"),
                                            "train.actors"))
     if config.replay.get("terminal_collisions_only"):  # absent from runs saved before the field
-        collector.terminal_sampling(config)             # its collision threshold
+        collector.terminal_sampling(config)             # refuses a collision cost <= 0
     level = config.train.get("transfer_guard", "disallow")
     if level not in TRANSFER_GUARD_LEVELS:
         raise ValueError(f"train.transfer_guard must be one of {TRANSFER_GUARD_LEVELS}, got '{level}'")
