@@ -42,6 +42,9 @@ def default_config() -> ml_collections.ConfigDict:
         gamma=0.99, tau=0.005, init_log_alpha=0.0,
         target_entropy=None,  # None: −action_dim
         log_std_min=-20.0, log_std_max=2.0,
+        # Multiplies the initial weights of the actor's last layer (networks.Actor): 1 is Flax's
+        # default init; 0 starts the policy at tanh N(0, 1) in every state.
+        actor_output_scale=1.0,
         # SAC windows per train step; the ELBO uses the first model_batch of them (the paper's
         # 256 and 32).
         batch_size=256, model_batch=32, seq_len=11,
@@ -72,7 +75,7 @@ def check_config(config: ml_collections.ConfigDict) -> None:
                          f"{config.batch_size}")
     if config.seq_len < 2:
         raise ValueError(f"seq_len must be >= 2 (a window needs one transition), got {config.seq_len}")
-    sac.check_window(config)
+    sac.check_config(config)
 
 
 def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,

@@ -121,8 +121,11 @@ def check_channels(name: str, channels: Any, length: int) -> tuple[int, ...]:
     return tuple(int(c) for c in values)
 
 
-def _dense(features: int, dtype: Any, name: str | None = None) -> nn.Dense:
-    return nn.Dense(features, dtype=dtype, dot_general=_f32_dot, name=name)
+def _dense(features: int, dtype: Any, name: str | None = None, init_scale: float = 1.0) -> nn.Dense:
+    """A Dense layer with float32 accumulation; ``init_scale`` multiplies its initial kernel."""
+    init = nn.linear.default_kernel_init
+    kernel_init = init if init_scale == 1.0 else lambda key, shape, dtype=jnp.float32: init_scale * init(key, shape, dtype)
+    return nn.Dense(features, dtype=dtype, dot_general=_f32_dot, name=name, kernel_init=kernel_init)
 
 
 def encoder_conv(x: jax.Array, kernel: jax.Array, dtype: Any, backend: str = "auto") -> jax.Array:
@@ -404,13 +407,18 @@ def tanh_gaussian(mean: jax.Array, log_std: jax.Array) -> distrax.Distribution:
 
 
 class Actor(nn.Module):
-    """z (..., z) -> tanh-squashed Gaussian policy (state-dependent, clipped log-std)."""
+    """z (..., z) -> tanh-squashed Gaussian policy (state-dependent, clipped log-std).
+
+    ``output_scale`` multiplies the initial weights of the last layer (1: Flax's default init;
+    0: the fresh policy is tanh N(0, 1) in every state, whatever the input's scale).
+    """
 
     action_dim: int
     hidden_dim: int = 256
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     dtype: Any = jnp.float32
+    output_scale: float = 1.0
 
     @nn.compact
     def __call__(self, latent: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -418,7 +426,7 @@ class Actor(nn.Module):
         x = latent.astype(self.dtype)
         for _ in range(2):
             x = nn.relu(_dense(self.hidden_dim, self.dtype)(x)).astype(self.dtype)
-        out = _dense(2 * self.action_dim, self.dtype)(x).astype(jnp.float32)
+        out = _dense(2 * self.action_dim, self.dtype, init_scale=self.output_scale)(x).astype(jnp.float32)
         mean, log_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 

@@ -110,10 +110,11 @@ def step_metrics(metrics: Mapping[str, jax.Array], losses: tuple[str, ...]) -> d
 @functools.cache
 def networks(config: ml_collections.FrozenConfigDict, action_dim: int) -> Networks:
     """The actor and twin critic of a SAC config (``hidden_dim``, ``log_std_min`` /
-    ``log_std_max``, ``compute_dtype``), built once per (config, action_dim)."""
+    ``log_std_max``, ``actor_output_scale``, ``compute_dtype``), built once per (config, action_dim)."""
     dtype = compute_dtype(config.compute_dtype)
     return Networks(
-        actor=Actor(action_dim, config.hidden_dim, config.log_std_min, config.log_std_max, dtype),
+        actor=Actor(action_dim, config.hidden_dim, config.log_std_min, config.log_std_max, dtype,
+                    config.actor_output_scale),
         critic=TwinCritic(config.hidden_dim, 2, dtype))
 
 
@@ -122,12 +123,16 @@ def target_entropy(config: ml_collections.FrozenConfigDict, action_dim: int) -> 
     return -float(action_dim) if config.target_entropy is None else float(config.target_entropy)
 
 
-def check_window(config: ml_collections.ConfigDict) -> None:
-    """The SAC transitions of a window fit in it: ``sac_transitions + n_step <= seq_len``."""
+def check_config(config: ml_collections.ConfigDict) -> None:
+    """The SAC fields of a merged config: a window's transitions fit in it (``sac_transitions +
+    n_step <= seq_len``) and ``actor_output_scale`` is a finite number >= 0."""
     if config.sac_transitions < 1 or config.n_step < 1 or (
             config.sac_transitions + config.n_step > config.seq_len):
         raise ValueError(f"sac_transitions + n_step <= seq_len is required (each >= 1); got "
                          f"{config.sac_transitions} + {config.n_step} and seq_len {config.seq_len}")
+    scale = config.actor_output_scale
+    if isinstance(scale, bool) or not isinstance(scale, int | float) or not 0.0 <= scale < float("inf"):
+        raise ValueError(f"actor_output_scale must be a finite number >= 0, got {scale!r}")
 
 
 def new_state(key: jax.Array, config: ml_collections.ConfigDict,

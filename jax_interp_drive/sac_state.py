@@ -38,7 +38,7 @@ def default_config() -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(dict(
         inputs=(STATE,), hidden_dim=256, compute_dtype="float32",
         actor_lr=3e-4, critic_lr=3e-4, alpha_lr=3e-4, gamma=0.99, tau=0.005, init_log_alpha=0.0,
-        target_entropy=None, log_std_min=-20.0, log_std_max=2.0,
+        target_entropy=None, log_std_min=-20.0, log_std_max=2.0, actor_output_scale=1.0,
         batch_size=256, seq_len=2, sac_transitions=1, n_step=1,
     ))
 
@@ -48,7 +48,7 @@ def check_config(config: ml_collections.ConfigDict) -> None:
     if tuple(config.inputs) != (STATE,):
         raise ValueError(f"inputs must be ('{STATE}',): sac_state reads only the '{STATE}' "
                          f"observation, got {tuple(config.inputs)}")
-    sac.check_window(config)
+    sac.check_config(config)
 
 
 def init(key: jax.Array, config: ml_collections.ConfigDict | Mapping | None,

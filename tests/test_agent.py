@@ -224,6 +224,24 @@ def test_sac_transitions_and_n_step_must_fit_the_window():
     assert float(metrics["loss/finite"]) == 1.0
 
 
+def test_actor_output_scale_zero_starts_the_policy_centred_in_every_state():
+    rng = np.random.default_rng(0)
+    observation = {name: rng.integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8) for name in SENSOR_NAMES}
+    actions = {}
+    for scale in (1.0, 0.0):
+        state = latent_sac.init(jax.random.PRNGKey(0), dict(TINY, actor_output_scale=scale), SPEC, A)
+        filter_state = latent_sac.initial_filter_state(state)
+        actions[scale] = np.asarray(latent_sac.act(state, filter_state, observation, np.zeros(A, np.float32),
+                                                   True, jax.random.PRNGKey(1), deterministic=True)[0])
+    assert np.abs(actions[1.0]).max() > 0.0
+    np.testing.assert_array_equal(actions[0.0], np.zeros(A, np.float32))  # tanh of a zero mean
+    state, metrics = latent_sac.train_step(state, make_batch(), jax.random.PRNGKey(2))
+    assert float(metrics["loss/finite"]) == 1.0
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="actor_output_scale must be a finite number >= 0"):
+            latent_sac.init(jax.random.PRNGKey(0), dict(TINY, actor_output_scale=bad), SPEC, A)
+
+
 def test_model_train_step_changes_only_the_model_and_raises_the_elbo():
     state = new_state()
     actor, critic = jax.tree.map(np.asarray, (state.actor.params, state.critic.params))  # donated

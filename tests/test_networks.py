@@ -199,3 +199,27 @@ def test_actor_clips_log_std():
     _, log_std = actor.apply(actor.init(KEY, latent), latent)
     assert float(log_std.min()) >= -1.0 and float(log_std.max()) <= 0.5
     assert float(log_std.min()) == -1.0 or float(log_std.max()) == 0.5
+
+
+def test_actor_output_scale_multiplies_the_last_layers_initial_weights():
+    latent = 3.0 * jax.random.normal(KEY, (64, 8))  # large inputs: the default head saturates tanh
+    default = Actor(2, 16)
+    params = default.init(KEY, latent)
+    same = Actor(2, 16, output_scale=1.0).init(KEY, latent)
+    assert all(bool(jnp.array_equal(a, b)) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(same)))
+    mean, log_std = default.apply(params, latent)
+    assert float(jnp.abs(mean).max()) > 0.5  # (the default: a state-dependent offset)
+    half = Actor(2, 16, output_scale=0.5)
+    half_params = half.init(KEY, latent)
+    head = sorted(half_params["params"])[-1]  # the last Dense layer
+    np.testing.assert_array_equal(half_params["params"][head]["kernel"], 0.5 * params["params"][head]["kernel"])
+    for layer in sorted(params["params"])[:-1]:  # the hidden layers keep their init
+        np.testing.assert_array_equal(half_params["params"][layer]["kernel"], params["params"][layer]["kernel"])
+    half_mean, half_log_std = half.apply(half_params, latent)
+    np.testing.assert_allclose(half_mean, 0.5 * mean, rtol=1e-5, atol=1e-6)
+    unclipped = np.asarray(log_std) < default.log_std_max
+    np.testing.assert_allclose(np.asarray(half_log_std)[unclipped], 0.5 * np.asarray(log_std)[unclipped],
+                               rtol=1e-5, atol=1e-6)
+    zero = Actor(2, 16, output_scale=0.0)
+    zero_mean, zero_log_std = zero.apply(zero.init(KEY, latent), latent)
+    assert float(jnp.abs(zero_mean).max()) == 0.0 and float(jnp.abs(zero_log_std).max()) == 0.0
