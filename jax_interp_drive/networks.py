@@ -122,9 +122,10 @@ def check_channels(name: str, channels: Any, length: int) -> tuple[int, ...]:
 
 
 def _dense(features: int, dtype: Any, name: str | None = None, init_scale: float = 1.0) -> nn.Dense:
-    """A Dense layer with float32 accumulation; ``init_scale`` multiplies its initial kernel."""
-    init = nn.linear.default_kernel_init
-    kernel_init = init if init_scale == 1.0 else lambda key, shape, dtype=jnp.float32: init_scale * init(key, shape, dtype)
+    """A Dense layer with float32 accumulation; ``init_scale`` multiplies its initial kernel
+    (1.0 leaves Flax's default init bit for bit)."""
+    def kernel_init(key, shape, dtype=jnp.float32):
+        return init_scale * nn.linear.default_kernel_init(key, shape, dtype)
     return nn.Dense(features, dtype=dtype, dot_general=_f32_dot, name=name, kernel_init=kernel_init)
 
 

@@ -201,12 +201,25 @@ def test_actor_clips_log_std():
     assert float(log_std.min()) == -1.0 or float(log_std.max()) == 0.5
 
 
+class _PlainMLP(nn.Module):
+    """The actor's layers (16, 16, 4) as plain ``nn.Dense`` with Flax's default init."""
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.relu(nn.Dense(16)(x))
+        x = nn.relu(nn.Dense(16)(x))
+        return nn.Dense(4)(x)
+
+
 def test_actor_output_scale_multiplies_the_last_layers_initial_weights():
     latent = 3.0 * jax.random.normal(KEY, (64, 8))  # large inputs: the default head saturates tanh
     default = Actor(2, 16)
     params = default.init(KEY, latent)
     same = Actor(2, 16, output_scale=1.0).init(KEY, latent)
     assert all(bool(jnp.array_equal(a, b)) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(same)))
+    flax_default = _PlainMLP().init(KEY, latent)["params"]  # the same layers with Flax's own init
+    for layer, plain in flax_default.items():
+        np.testing.assert_array_equal(params["params"][layer]["kernel"], plain["kernel"])
     mean, log_std = default.apply(params, latent)
     assert float(jnp.abs(mean).max()) > 0.5  # (the default: a state-dependent offset)
     half = Actor(2, 16, output_scale=0.5)
