@@ -75,6 +75,14 @@ METHODS = {
     "latent_sac_updates2": ("latent_sac", ["train.updates_per_step=2"]),   # 2 train iterations per env step
     # The lever that decoded the cars best at 4000 steps, trained as long as the grid's latent SAC.
     "latent_sac_updates2_6000": ("latent_sac", ["train.updates_per_step=2", "train.total_steps=6000"]),
+    # Two updates per step among 60 training vehicles (30 rising to 60 over the random phase; the
+    # evaluations stay at 30): the lever that decoded the cars best with the one that gave the
+    # critic the most collisions.
+    "latent_sac_updates2_train60v_6000": ("latent_sac", ["train.updates_per_step=2", "train.curriculum_vehicles=60",
+                                                         "train.curriculum_steps=1000", "train.total_steps=6000"]),
+    # The cheapest step measured for the preset: 2 of 8 frames reconstructed, 24 SAC windows.
+    "latent_sac_df2b24_6000": ("latent_sac", ["latent_sac.decode_frames=2", "latent_sac.batch_size=24",
+                                              "train.total_steps=6000"]),
     # Levers for the other vehicles in the latent: vehicle pixels weighted 1x (every pixel alike, as
     # in the paper) and 10x in the mask likelihood instead of the preset's 30x; DreamerV3's KL
     # balance and free nats; a view reaching 20 m ahead (24 m at 0.75 m/px).
