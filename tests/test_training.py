@@ -204,20 +204,32 @@ def test_sigterm_from_outside_then_resume_through_the_cli(finished_run, tmp_path
     assert 10 <= stopped < 40
     assert f"SIGTERM at step {stopped}: checkpoint written; continue with python -m experiments.run " \
            f"--resume {run_dir}" in output
-    # Two SIGINTs 0.1 s apart: the second exits at once, whatever the main thread is doing.
-    process = subprocess.Popen([sys.executable, "-m", "experiments.run", "--resume", str(run_dir),
-                                "--config.train.checkpoint_every=10"], stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True)
-    while not any(r["step"] > stopped for r in read_metrics(run_dir)):
-        assert process.poll() is None and time.monotonic() < deadline
-        time.sleep(0.2)
-    process.send_signal(signal.SIGINT)
-    time.sleep(0.1)
-    process.send_signal(signal.SIGINT)
-    output, _ = process.communicate(timeout=600)
-    assert process.returncode == 130, output
-    assert output.strip().splitlines()[-1] == "SIGINT again: exiting at once with 130", output
-    assert "resume with train.checkpoint_every: 20 -> 10" in output
+    # Two SIGINTs 0.1 s apart: the second exits at once, whatever the main thread is doing. On a
+    # fast machine the first may reach its safe point and stop before the second arrives (which
+    # then lands in the interpreter's exit): that stop must be a clean one, and the pair is sent
+    # again (closer) on the next resume.
+    outputs = []
+    for gap in (0.1, 0.05, 0.02):
+        process = subprocess.Popen([sys.executable, "-m", "experiments.run", "--resume", str(run_dir),
+                                    "--config.train.checkpoint_every=10"], stdout=subprocess.PIPE,
+                                   stderr=subprocess.STDOUT, text=True)
+        while not any(r["step"] > stopped for r in read_metrics(run_dir)):
+            assert process.poll() is None and time.monotonic() < deadline
+            time.sleep(0.2)
+        process.send_signal(signal.SIGINT)
+        time.sleep(gap)
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=600)
+        outputs.append(output)
+        assert process.returncode == 130, output
+        last = output.strip().splitlines()[-1]
+        if last == "SIGINT again: exiting at once with 130":
+            break
+        stopped = max(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
+        assert f"SIGINT at step {stopped}: checkpoint written; continue with python -m experiments.run " \
+               f"--resume {run_dir}\n" in output, output
+    assert last == "SIGINT again: exiting at once with 130", outputs
+    assert "resume with train.checkpoint_every: 20 -> 10" in outputs[0]
     assert max(r["step"] for r in read_metrics(run_dir)) > stopped   # lines the resume must drop
     result = _run_cli("--resume", str(run_dir))
     assert result.returncode == 0, result.stderr
