@@ -184,6 +184,11 @@ def test_signals_at_several_instants_then_resume_exactly(finished_run, tmp_path,
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers
 
 
+def _newest_checkpoint(run_dir) -> int:
+    """The highest step among the run's checkpoint directories, read off the file system."""
+    return max(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
+
+
 def test_sigterm_from_outside_then_resume_through_the_cli(finished_run, tmp_path):
     config_file = tmp_path / "tiny.py"
     config_file.write_text("from tests.tiny import tiny_config\n\n\ndef get_config():\n"
@@ -200,7 +205,7 @@ def test_sigterm_from_outside_then_resume_through_the_cli(finished_run, tmp_path
     process.send_signal(signal.SIGTERM)
     output, _ = process.communicate(timeout=600)
     assert process.returncode == 143, output
-    stopped = max(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
+    stopped = _newest_checkpoint(run_dir)
     assert 10 <= stopped < 40
     assert f"SIGTERM at step {stopped}: checkpoint written; continue with python -m experiments.run " \
            f"--resume {run_dir}" in output
@@ -225,7 +230,7 @@ def test_sigterm_from_outside_then_resume_through_the_cli(finished_run, tmp_path
         last = output.strip().splitlines()[-1]
         if last == "SIGINT again: exiting at once with 130":
             break
-        stopped = max(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
+        stopped = _newest_checkpoint(run_dir)
         assert f"SIGINT at step {stopped}: checkpoint written; continue with python -m experiments.run " \
                f"--resume {run_dir}\n" in output, output
     assert last == "SIGINT again: exiting at once with 130", outputs
