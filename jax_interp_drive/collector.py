@@ -150,8 +150,8 @@ class Collector(abc.ABC):
         return {}
 
     def restore(self, host: Mapping[str, Any]) -> None:
-        """Restores :meth:`state_dict`'s entries of ``host`` (after the loop's counters); ValueError
-        naming what is bad."""
+        """Restores :meth:`state_dict`'s entries of ``host`` (whose ``counters`` are the loop's at the
+        checkpoint; the loop takes them after this returns); ValueError naming what is bad."""
 
     def check_resumable(self, backend: str) -> None:
         """Raises ValueError if a checkpoint written with ``backend`` stores another replay layout."""
@@ -232,8 +232,9 @@ class InlineCollector(Collector):
     def restore(self, host: Mapping[str, Any]) -> None:
         """The episode under way: replayed from plain data (at its density), then checked."""
         try:
+            step = json.loads(str(host["counters"]))["step"]       # the checkpoint's, not the loop's yet
             episode_steps = json.loads(str(host["stepper"]["counters"]))["episode_length"]
-            self._set_density(self.loop.step - episode_steps)     # as when its episode began
+            self._set_density(step - episode_steps)                 # as when its episode began
             self.stepper.load_state_dict(host["stepper"])
         except (ValueError, KeyError, TypeError) as error:
             raise ValueError(f"bad environment state: {error}") from None

@@ -1,5 +1,6 @@
 """The traffic curriculum: the density each training episode starts with, by environment step."""
 
+import numpy as np
 import pytest
 
 from jax_interp_drive import collector, training
@@ -37,6 +38,28 @@ def test_each_training_episode_starts_at_the_current_density(tmp_path):
         assert trainer.evaluator.env.unwrapped.traffic.num_vehicles == 8      # evaluation keeps env's
     finally:
         trainer.close()
+
+
+def test_resume_mid_episode_replays_it_at_the_density_it_began_with(tmp_path):
+    config = curriculum_config(tmp_path, vehicles=20, steps=4)    # 8 -> 20 vehicles, ramp done early
+    trainer = training.Trainer(config)
+    try:
+        while not (trainer.step >= 12 and trainer.collector.stepper.episode_length >= 2):
+            trainer.collect_step()                               # stop inside an episode after the ramp
+        began = trainer.step - trainer.collector.stepper.episode_length
+        observation = trainer.collector.stepper.obs
+        trainer.save()
+    finally:
+        trainer.close()
+    resumed = training.Trainer(config, run_dir=trainer.run_dir, resume=True)   # the replay is checked
+    try:
+        assert resumed.step == trainer.step
+        assert resumed.collector.stepper.env.unwrapped.traffic.num_vehicles == \
+            collector.curriculum_vehicles(config, began) == 20
+        for name, value in observation.items():
+            np.testing.assert_array_equal(resumed.collector.stepper.obs[name], value)
+    finally:
+        resumed.close()
 
 
 @pytest.mark.parametrize("field, value, match", [
