@@ -4,7 +4,7 @@ Loads the policy of the newest valid checkpoint (or `--step`) with `jax_interp_d
 (the agent alone: no trainer, replay or training environment; nothing is written into the run
 directory), runs the first `--episodes` scenarios of `--split` (`envs/scenarios.py`: `validation`,
 what training evaluates on, or `test`, read by this final evaluation only; by default the split's
-size, 25 / 60, five route types in turn), more until `--frames` frames have a decoded mask (the
+size, 25 / 60, five route types in turn; `--first N` starts at scenario N), more until `--frames` frames have a decoded mask (the
 paper's metric e over e.g. 10^4 frames), among `--num_vehicles` vehicles (default: the run's; the
 paper drives among 100), and prints the summary; `--out DIR` also writes it with one row per
 episode (seed, route type, completion, collision, progress, e) as `summary.json`, and the figures
@@ -30,6 +30,9 @@ def main(argv: list[str] | None = None) -> dict:
                         help="the scenarios (envs/scenarios.py)")
     parser.add_argument("--episodes", type=int, default=None,
                         help="evaluation episodes (at least; default: the split's size)")
+    parser.add_argument("--first", type=int, default=0,
+                        help="skip the split's first scenarios (a multiple of 5): a block no earlier "
+                             "evaluation read, e.g. a fresh held-out check after a test read")
     parser.add_argument("--num_vehicles", type=int, default=None,
                         help="vehicles in the town (default: the run's env.num_vehicles)")
     parser.add_argument("--frames", type=int, default=0,
@@ -44,6 +47,8 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.record is not None and args.record < 0:
         parser.error(f"--record must be >= 0, got {args.record}")
+    if args.first < 0 or args.first % 5:
+        parser.error(f"--first must be a non-negative multiple of 5 (the route types), got {args.first}")
     from jax_interp_drive import envs, evaluation, load_policy
     from jax_interp_drive.envs import scenarios
 
@@ -70,8 +75,9 @@ def main(argv: list[str] | None = None) -> dict:
         deterministic=cfg.deterministic, gamma=config[config.agent].gamma,
         record_episodes=(cfg.record_episodes if args.record is None else args.record) if args.out else 0,
         keep_last=cfg.failure_frames,
-        min_mask_frames=args.frames)
-    summary = {**summary, "split": args.split, "num_vehicles": config.env.num_vehicles, "step": policy.step,
+        min_mask_frames=args.frames, first=args.first)
+    summary = {**summary, "split": args.split, "first_scenario": args.first,
+               "num_vehicles": config.env.num_vehicles, "step": policy.step,
                "rows": evaluation.episode_rows(episodes)}
     print(json.dumps({k: v for k, v in summary.items() if k != "rows"}, indent=2))
     if args.out:

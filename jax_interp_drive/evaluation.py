@@ -297,26 +297,31 @@ def episode_rows(episodes: list[Episode]) -> list[dict]:
 
 def evaluate(algo, state, env, key: jax.Array, *, episodes: int,
              split: str = "validation", deterministic: bool = False, gamma: float = 0.99,
-             record_episodes: int = 0, keep_last: int = 8, min_mask_frames: int = 0
+             record_episodes: int = 0, keep_last: int = 8, min_mask_frames: int = 0, first: int = 0
              ) -> tuple[dict[str, float], list[Episode]]:
     """Runs `episodes` episodes (more if needed to reach `min_mask_frames` frames for e).
 
-    Episode i is scenario i of `split` (``scenarios.split_seeds``: "validation" or "test"), so
-    every evaluation sees the same scenarios, the first 5·n of them n of each route type.
+    Episode i is scenario ``first + i`` of `split` (``scenarios.split_seeds``: "validation" or
+    "test"), so every evaluation sees the same scenarios, the first 5·n of them n of each route
+    type. ``first`` (a multiple of the 5 route types, so the block stays stratified) skips the
+    scenarios before it: a block of the split no earlier evaluation has read.
     Returns the summary and the episodes (frames kept for the first `record_episodes`).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if isinstance(first, bool) or not isinstance(first, int) or first < 0 or first % len(scenarios.ROUTE_TYPES):
+        raise ValueError(f"first scenario must be a non-negative multiple of {len(scenarios.ROUTE_TYPES)} "
+                         f"(the route types), got {first!r}")
     results: list[Episode] = []
     index = 0
-    seeds = scenarios.split_seeds(split, episodes, env.unwrapped.config)
+    seeds = scenarios.split_seeds(split, first + episodes, env.unwrapped.config)
     while index < episodes or (
             results and results[0].mask_errors and
             sum(len(ep.mask_errors) for ep in results) < min_mask_frames):
         key, episode_key = jax.random.split(key)
-        if index == len(seeds):            # more episodes for e: the split's stream goes on
-            seeds = scenarios.split_seeds(split, 2 * index, env.unwrapped.config)
-        results.append(run_episode(algo, state, env, episode_key, seeds[index], deterministic=deterministic,
+        if first + index == len(seeds):    # more episodes for e: the split's stream goes on
+            seeds = scenarios.split_seeds(split, 2 * (first + index), env.unwrapped.config)
+        results.append(run_episode(algo, state, env, episode_key, seeds[first + index], deterministic=deterministic,
                                    gamma=gamma, record=index < record_episodes,
                                    keep_last=keep_last))
         index += 1

@@ -152,3 +152,18 @@ def test_final_evaluation_on_test_at_another_density(finished_run, tmp_path):
         assert 0.0 <= row["mask_error_e"] <= 1.0
     with pytest.raises(SystemExit, match="env.num_vehicles=100000 is more than the town holds"):
         evaluate.main(["--run", str(finished_run.run_dir), "--num_vehicles", "100000"])
+
+
+def test_evaluation_from_a_later_block_of_the_split(finished_run, tmp_path):
+    from experiments import evaluate
+
+    result = evaluate.main(["--run", str(finished_run.run_dir), "--split", "test", "--episodes", "5",
+                            "--first", "5", "--num_vehicles", "4"])
+    config = training.load_config(finished_run.run_dir).env
+    assert [row["seed"] for row in result["rows"]] == list(scenarios.split_seeds("test", 10, config)[5:])
+    assert [row["route_type"] for row in result["rows"]] == list(scenarios.ROUTE_TYPES)
+    assert result["first_scenario"] == 5
+    with pytest.raises(SystemExit):                      # a block that would not hold each type once
+        evaluate.main(["--run", str(finished_run.run_dir), "--split", "test", "--first", "3"])
+    with pytest.raises(ValueError, match="multiple of 5"):
+        evaluation.evaluate(None, None, None, None, episodes=1, first=-5)
