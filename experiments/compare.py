@@ -80,6 +80,9 @@ METHODS = {
     # critic the most collisions.
     "latent_sac_updates2_train60v_6000": ("latent_sac", ["train.updates_per_step=2", "train.curriculum_vehicles=60",
                                                          "train.curriculum_steps=1000", "train.total_steps=6000"]),
+    # The same, trained to 8000 steps: it completed fewer routes than the preset at 6000.
+    "latent_sac_updates2_train60v_8000": ("latent_sac", ["train.updates_per_step=2", "train.curriculum_vehicles=60",
+                                                         "train.curriculum_steps=1000", "train.total_steps=8000"]),
     # The cheapest step measured for the preset: 2 of 8 frames reconstructed, 24 SAC windows.
     "latent_sac_df2b24_6000": ("latent_sac", ["latent_sac.decode_frames=2", "latent_sac.batch_size=24",
                                               "train.total_steps=6000"]),

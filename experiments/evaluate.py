@@ -31,8 +31,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--episodes", type=int, default=None,
                         help="evaluation episodes (at least; default: the split's size)")
     parser.add_argument("--first", type=int, default=0,
-                        help="skip the split's first scenarios (a multiple of 5): a block no earlier "
-                             "evaluation read, e.g. a fresh held-out check after a test read")
+                        help="skip the split's first scenarios (a multiple of 5): a block no choice so far "
+                             "has seen, e.g. to check a setting chosen after a test read")
     parser.add_argument("--num_vehicles", type=int, default=None,
                         help="vehicles in the town (default: the run's env.num_vehicles)")
     parser.add_argument("--frames", type=int, default=0,

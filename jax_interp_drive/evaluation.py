@@ -304,7 +304,7 @@ def evaluate(algo, state, env, key: jax.Array, *, episodes: int,
     Episode i is scenario ``first + i`` of `split` (``scenarios.split_seeds``: "validation" or
     "test"), so every evaluation sees the same scenarios, the first 5·n of them n of each route
     type. ``first`` (a multiple of the 5 route types, so the block stays stratified) skips the
-    scenarios before it: a block of the split no earlier evaluation has read.
+    scenarios before it: a block of the split that no choice so far has seen.
     Returns the summary and the episodes (frames kept for the first `record_episodes`).
     """
     if episodes < 1:

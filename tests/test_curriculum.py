@@ -75,3 +75,16 @@ def test_bad_curriculum_is_refused_by_name(tmp_path, field, value, match):
     config.train.actors.backend = "thread"
     with pytest.raises(ValueError, match="curriculum_vehicles needs train.actors.backend='inline'"):
         training.validate_config(config)
+
+
+def test_the_traffic_preset_is_the_cpu_preset_with_its_four_switches():
+    from experiments import urban_cpu, urban_cpu_traffic
+    from jax_interp_drive.config import flatten_named
+
+    base, traffic = (flatten_named(c.get_config().to_dict(), ".") for c in (urban_cpu, urban_cpu_traffic))
+    changed = {k: (base[k], traffic[k]) for k in base if base[k] != traffic[k]}
+    assert changed == {"train.name": ("urban_cpu", "urban_cpu_traffic"), "train.updates_per_step": (1, 2),
+                       "train.curriculum_vehicles": (0, 60), "train.curriculum_steps": (0, 1000),
+                       "train.total_steps": (4000, 8000)}
+    training.validate_config(urban_cpu_traffic.get_config())
+    assert collector.curriculum_vehicles(urban_cpu_traffic.get_config(), 500) == 45
