@@ -44,6 +44,7 @@ METHODS = {
     "sac_state_12000": ("sac_state", ["train.total_steps=12000"]),
     # The CPU preset trained 1.5x longer than the README's 4000 steps.
     "latent_sac_6000": ("latent_sac", ["train.total_steps=6000"]),
+    "latent_sac_8000": ("latent_sac", ["train.total_steps=8000"]),    # beside the 8000-step levers
     # A cheaper train step: 6 model windows instead of 8, on oneDNN's convolutions (0.056 s against
     # the XLA preset's 0.083-0.089 s in one interleaved run, benchmarks/README.md), 6000 steps;
     # drives as the preset, decodes the cars ahead worse (docs/results.md).
