@@ -127,6 +127,23 @@ def test_episode_record_replays_the_episode_bit_exactly_in_a_fresh_env():
     assert recorded.state_dict()["rng"] == fresh.state_dict()["rng"]
 
 
+def test_episode_record_refuses_a_replay_that_reaches_other_traffic():
+    config = {"num_vehicles": 8, "max_ticks": 30, "sensors": {"image_size": 16}}
+    recorded = envs.EpisodeRecord(envs.make_env(config, 4))
+    recorded.reset(seed=3)
+    _drive(recorded, np.random.default_rng(0), 3)
+    state = recorded.state_dict()
+    assert state["digest"] == recorded.unwrapped.state_digest() and len(state["digest"]) == 64
+    fresh = envs.EpisodeRecord(envs.make_env(config, 4))
+    fresh.load_state_dict(state)                                    # the same traffic: accepted
+    assert fresh.unwrapped.state_digest() == state["digest"]
+    denser = envs.EpisodeRecord(envs.make_env(dict(config, num_vehicles=20), 4))
+    with pytest.raises(ValueError, match="reached another world state"):
+        denser.load_state_dict(state)                               # cars out of view count too
+    older = {k: v for k, v in state.items() if k != "digest"}       # a state written before the digest
+    assert envs.EpisodeRecord(envs.make_env(dict(config, num_vehicles=20), 4)).load_state_dict(older) is not None
+
+
 def test_episode_record_refuses_what_is_not_its_plain_data():
     env = envs.EpisodeRecord(envs.make_env({"num_vehicles": 0, "sensors": {"image_size": 16}}))
     with pytest.raises(ValueError, match="an environment state is a dict with a JSON 'rng' string"):

@@ -22,6 +22,7 @@ of the bumper gap ``g`` to the nearest vehicle in the ego's path below the headw
 from __future__ import annotations
 
 import functools
+import hashlib
 
 import gymnasium as gym
 import ml_collections
@@ -251,6 +252,14 @@ class UrbanEnv(gym.Env):
     def ticks(self) -> int:
         """Simulator ticks since the last reset (an episode's length, whatever the action repeat)."""
         return self._ticks
+
+    def state_digest(self) -> str:
+        """A hash of the world's moving state: the tick count and every vehicle's position,
+        heading and speed (the ego's and the traffic's, seen by the sensors or not). Two replays
+        of one episode end with the same digest; a different traffic gives another."""
+        vehicles = self.traffic.road.vehicles if self.traffic.road is not None else []
+        state = np.array([[*v.position, v.heading, v.speed] for v in vehicles], np.float64).reshape(-1, 4)
+        return hashlib.sha256(np.int64(self._ticks).tobytes() + state.tobytes()).hexdigest()
 
     # --- episode ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -114,15 +114,21 @@ class EpisodeRecord(gym.Wrapper):
 
     def state_dict(self) -> dict[str, Any]:
         """``{"rng": JSON text ("" before the first reset), "seed": int (-1: none), "actions":
-        float64 (N, A)}``: the last reset and the N actions stepped since."""
+        float64 (N, A), "digest": text}``: the last reset and the N actions stepped since, and the
+        environment's ``state_digest()`` now ("" where it has none or before the first reset)."""
         shape = self.action_space.shape
         actions = np.stack(self._actions) if self._actions else np.zeros((0, *shape), np.float64)
         return {"rng": self._rng_state or "", "seed": -1 if self._seed is None else self._seed,
-                "actions": actions}
+                "actions": actions, "digest": self._digest() if self._rng_state else ""}
+
+    def _digest(self) -> str:
+        digest = getattr(self.env.unwrapped, "state_digest", None)
+        return digest() if digest is not None else ""
 
     def load_state_dict(self, state: Mapping[str, Any]):
         """Replays a :meth:`state_dict` (the reset, then every action); returns the observation
-        the environment is at then (None before the first reset)."""
+        the environment is at then (None before the first reset). ValueError where the replay
+        ends in another :meth:`state_dict` digest than the saved one."""
         if not isinstance(state, Mapping) or not isinstance(state.get("rng"), str):
             raise ValueError(f"an environment state is a dict with a JSON 'rng' string, 'seed' and "
                              f"'actions'; got {type(state).__name__} {_keys(state)}")
@@ -140,6 +146,12 @@ class EpisodeRecord(gym.Wrapper):
         observation, _ = self.reset(seed=None if seed < 0 else seed)
         for action in actions:
             observation, *_ = self.step(action)
+        saved = str(state.get("digest", ""))         # absent in states written before the digest
+        if saved and self._digest() != saved:
+            raise ValueError(f"replaying the episode ({len(actions)} actions) reached another world "
+                             f"state (vehicle positions, headings, speeds) than the saved one: the "
+                             f"environment's code or config (e.g. its traffic density) differs from "
+                             f"the one that wrote it")
         return observation
 
 
