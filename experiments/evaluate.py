@@ -4,8 +4,8 @@ Loads the policy of the newest valid checkpoint (or `--step`) with `jax_interp_d
 (the agent alone: no trainer, replay or training environment; nothing is written into the run
 directory), runs the first `--episodes` scenarios of `--split` (`envs/scenarios.py`: `validation`,
 what training evaluates on, or `test`, read by this final evaluation only; by default the split's
-size, 25 / 60, five route types in turn; `--first N` starts at scenario N), more until `--frames` frames have a decoded mask (the
-paper's metric e over e.g. 10^4 frames), among `--num_vehicles` vehicles (default: the run's; the
+size, 25 / 60, five route types in turn; `--first N` starts at scenario N), more until `--frames`
+frames have a decoded mask (the paper's metric e over e.g. 10^4 frames), among `--num_vehicles` vehicles (default: the run's; the
 paper drives among 100), and prints the summary; `--out DIR` also writes it with one row per
 episode (seed, route type, completion, collision, progress, e) as `summary.json`, and the figures
 (frames, video, prediction, collisions) into DIR.

@@ -321,9 +321,9 @@ def evaluate(algo, state, env, key: jax.Array, *, episodes: int,
         key, episode_key = jax.random.split(key)
         if first + index == len(seeds):    # more episodes for e: the split's stream goes on
             seeds = scenarios.split_seeds(split, 2 * (first + index), env.unwrapped.config)
-        results.append(run_episode(algo, state, env, episode_key, seeds[first + index], deterministic=deterministic,
-                                   gamma=gamma, record=index < record_episodes,
-                                   keep_last=keep_last))
+        results.append(run_episode(algo, state, env, episode_key, seeds[first + index],
+                                   deterministic=deterministic, gamma=gamma,
+                                   record=index < record_episodes, keep_last=keep_last))
         index += 1
     return summarize(results, gamma), results
 
