@@ -87,6 +87,8 @@ METHODS = {
     # The cheapest step measured for the preset: 2 of 8 frames reconstructed, 24 SAC windows.
     "latent_sac_df2b24_6000": ("latent_sac", ["latent_sac.decode_frames=2", "latent_sac.batch_size=24",
                                               "train.total_steps=6000"]),
+    # One encoder over camera and lidar stacked along channels instead of one per sensor (summed).
+    "latent_sac_fused_inputs_6000": ("latent_sac", ["latent_sac.fuse_inputs=True", "train.total_steps=6000"]),
     # Levers for the other vehicles in the latent: vehicle pixels weighted 1x (every pixel alike, as
     # in the paper) and 10x in the mask likelihood instead of the preset's 30x; DreamerV3's KL
     # balance and free nats; a view reaching 20 m ahead (24 m at 0.75 m/px).

@@ -33,6 +33,10 @@ def default_config() -> ml_collections.ConfigDict:
     """The paper's latent-model settings (proposed variant)."""
     return ml_collections.ConfigDict(dict(
         inputs=("camera", "lidar"),
+        # False: each of ``inputs`` has its own encoder and their features are summed (the paper).
+        # True: one encoder reads the inputs stacked along channels (one conv stack, not one per
+        # sensor; its parameters under ``encoders[fused_encoder_name(config)]``).
+        fuse_inputs=False,
         reconstruct=SENSOR_NAMES,
         image_size=64,
         z1_dim=32,
@@ -137,6 +141,11 @@ def measurement_decoder(config: ml_collections.ConfigDict, size: int) -> Measure
     return MeasurementDecoder(size, config.hidden_dim, compute_dtype(config.compute_dtype))
 
 
+def fused_encoder_name(config: ml_collections.ConfigDict) -> str:
+    """The key of the one encoder of ``fuse_inputs``: the inputs' names joined, e.g. "camera+lidar"."""
+    return "+".join(config.inputs)
+
+
 def latent_dim(config: ml_collections.ConfigDict) -> int:
     return config.z1_dim + config.z2_dim
 
@@ -151,9 +160,18 @@ def init_params(key: jax.Array, config: ml_collections.ConfigDict,
     keys = iter(jax.random.split(key, 5 + len(config.inputs) + len(config.reconstruct) + 2 * len(config.measurements)))
     z1, z2 = jnp.zeros((1, config.z1_dim)), jnp.zeros((1, config.z2_dim))
     feature, action = jnp.zeros((1, config.feature_dim)), jnp.zeros((1, action_dim))
+    if config.fuse_inputs:
+        shapes = [tuple(observation_spec[name]) for name in config.inputs]
+        if len({shape[:-1] for shape in shapes}) != 1:
+            raise ValueError(f"config.fuse_inputs stacks {tuple(config.inputs)} along channels: their images must "
+                             f"share (H, W), got {shapes}")
+        stacked = shapes[0][:-1] + (sum(shape[-1] for shape in shapes),)
+        encoders = {fused_encoder_name(config): m.encoder.init(next(keys), jnp.zeros((1,) + stacked, jnp.uint8))}
+    else:
+        encoders = {name: m.encoder.init(next(keys), jnp.zeros((1,) + tuple(observation_spec[name]), jnp.uint8))
+                    for name in config.inputs}
     params = {
-        "encoders": {name: m.encoder.init(next(keys), jnp.zeros((1,) + tuple(observation_spec[name]), jnp.uint8))
-                     for name in config.inputs},
+        "encoders": encoders,
         "decoders": {name: m.decoder.init(next(keys), jnp.zeros((1, latent_dim(config))))
                      for name in config.reconstruct},
         "z1_post_first": m.z1_post_first.init(next(keys), feature),
@@ -174,14 +192,18 @@ def init_params(key: jax.Array, config: ml_collections.ConfigDict,
 
 
 def encode(params: dict, config: ml_collections.ConfigDict, observation: Mapping[str, jax.Array]) -> jax.Array:
-    """Σ over ``config.inputs`` of the per-sensor features, uint8 (..., S, S, C) -> (..., feature_dim),
-    plus Σ over ``config.measurements`` of theirs, float32 (..., M) -> (..., feature_dim)."""
+    """Σ over ``config.inputs`` of the per-sensor features, uint8 (..., S, S, C) -> (..., feature_dim)
+    (with ``fuse_inputs``, one encoder's feature of the inputs stacked along channels), plus Σ over
+    ``config.measurements`` of theirs, float32 (..., M) -> (..., feature_dim)."""
     m = modules(config)
-    feature = sum(m.encoder.apply(params["encoders"][name], observation[name]) for name in config.inputs)
+    if config.fuse_inputs:
+        stacked = jnp.concatenate([observation[name] for name in config.inputs], axis=-1)  # (..., S, S, ΣC)
+        feature = m.encoder.apply(params["encoders"][fused_encoder_name(config)], stacked)
+    else:
+        feature = sum(m.encoder.apply(params["encoders"][name], observation[name]) for name in config.inputs)
     for name in config.measurements:
         feature = feature + m.measurement_encoder.apply(params["measurement_encoders"][name], observation[name])
     return feature
-
 
 
 def decode(params: dict, config: ml_collections.ConfigDict, latent: jax.Array) -> dict[str, jax.Array]:

@@ -73,6 +73,33 @@ def test_params_follow_config_variants():
         latent.init_params(jax.random.PRNGKey(0), tiny_config(inputs=("radar",)), SPEC, A)
 
 
+def test_fused_inputs_read_the_sensors_stacked_in_the_order_of_inputs():
+    """One encoder over (camera, lidar) stacked along channels: with the lidar's first-layer rows
+    zeroed it computes what the same weights give on the camera alone, and it sees the lidar once
+    those rows are not zero. Bad settings are refused by name."""
+    fused_config = tiny_config(fuse_inputs=True)
+    params = latent.init_params(jax.random.PRNGKey(0), fused_config, SPEC, A)
+    assert set(params["encoders"]) == {"camera+lidar"}
+    first = params["encoders"]["camera+lidar"]["params"]["Conv_0"]["kernel"]  # (5, 5, 6, C)
+    assert first.shape[2] == 6
+    camera_only = tiny_config(inputs=("camera",))
+    camera_params = latent.init_params(jax.random.PRNGKey(1), camera_only, SPEC, A)
+    encoder = params["encoders"]["camera+lidar"]
+    with_kernel = lambda kernel: {"params": {**encoder["params"], "Conv_0": {**encoder["params"]["Conv_0"],
+                                                                             "kernel": kernel}}}
+    camera_params["encoders"] = {"camera": with_kernel(first[:, :, :3])}
+    batch = random_batch(3)
+    blind = latent.encode({**params, "encoders": {"camera+lidar": with_kernel(first.at[:, :, 3:].set(0.0))}},
+                          fused_config, batch)  # (B, T, F)
+    assert blind.shape == (B, T, TINY["feature_dim"])
+    np.testing.assert_allclose(blind, latent.encode(camera_params, camera_only, batch), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(latent.encode(params, fused_config, batch), blind, atol=1e-3)
+    with pytest.raises(ValueError, match="fuse_inputs"):
+        latent.init_params(jax.random.PRNGKey(0), tiny_config(fuse_inputs=1), SPEC, A)
+    with pytest.raises(ValueError, match="must share"):
+        latent.init_params(jax.random.PRNGKey(0), fused_config, {**SPEC, "lidar": (8, 8, 3)}, A)
+
+
 def test_posterior_shapes_and_first_step_priors(setup):
     _, params, jitted = setup
     batch = random_batch()
