@@ -325,9 +325,7 @@ def posterior(params: dict, config: ml_collections.ConfigDict, features: jax.Arr
 
     init = jnp.zeros((batch, latent_dim(config)), jnp.float32)
     time_major = jax.tree.map(lambda x: x.swapaxes(0, 1), (first_mean, first_std, post_in, prior_in, z2_in, is_first))
-    # Unrolled: a window is a few steps (8 in the CPU preset, 11 in the paper), and straight-line
-    # code spares XLA's CPU loop its per-iteration cost (the same ops, bit-identical results).
-    _, (latents, stats) = jax.lax.scan(step, init, time_major + (keys,), unroll=True)
+    _, (latents, stats) = jax.lax.scan(step, init, time_major + (keys,))
     return latents.swapaxes(0, 1), jax.tree.map(lambda x: x.swapaxes(0, 1), stats)
 
 
