@@ -288,8 +288,7 @@ class SubPixelConvTranspose(nn.Module):
 
 class VectorConvTranspose(nn.Module):
     """Exactly ``nn.ConvTranspose(features, (k, k), padding="VALID")`` on a 1×1 input, i.e. a
-    vector (..., C_in) -> (N, k, k, features), computed as k·k matmuls batched over the taps (the
-    kernel is read in its stored layout: no transposed copy of it, nor of its gradient, per step)."""
+    vector (..., C_in) -> (N, k, k, features), computed as one matmul."""
 
     features: int
     kernel_size: int
@@ -300,12 +299,9 @@ class VectorConvTranspose(nn.Module):
         k = self.kernel_size
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        taps = kernel.reshape(k * k, x.shape[-1], self.features).astype(self.dtype)  # (k·k, C_in, F)
-        inputs = jnp.broadcast_to(x.astype(self.dtype), (k * k,) + x.shape)  # (k·k, N, C_in)
-        y = jax.lax.dot_general(inputs, taps, (((2,), (1,)), ((0,), (0,))),
-                                preferred_element_type=jnp.float32)  # (k·k, N, F)
-        y = y.reshape(k, k, *y.shape[1:])[::-1, ::-1]  # a 1×1 input sees the kernel reversed
-        return jnp.moveaxis(y, 2, 0) + bias  # (N, k, k, F)
+        flipped = kernel[::-1, ::-1].astype(self.dtype)  # a 1×1 input sees the kernel reversed
+        y = jnp.einsum("nc,hwcf->nhwf", x.astype(self.dtype), flipped, preferred_element_type=jnp.float32)
+        return y + bias
 
 
 class Decoder64(nn.Module):
