@@ -2,7 +2,8 @@
 
 Each commit (a git revision, or ``.`` for the working tree as it is) is extracted with ``git
 archive`` and runs in its own worker process, which imports that commit's package, builds the
-config's ``latent_sac`` group (``--set FIELD=VALUE`` overrides it, in every commit alike), a
+config's ``latent_sac`` group (``--set FIELD=VALUE`` overrides it in every commit alike,
+``--commit REV:FIELD=VALUE;...`` in that one only), a
 random batch from that commit's own ``benchmarks/train_step.random_batch``, compiles the train
 step and warms it up. Then the workers are timed in turn, one step each per round (the others
 wait on a pipe, so only one computes at a time), with a dense fp32 4096² matmul of this process
@@ -13,7 +14,7 @@ older one in today's code.
 GFLOP per step is XLA's cost analysis of each commit's compiled step (the oneDNN kernels' FLOPs
 are not counted). The first commit is the reference of the ``× first`` column.
 
-    python benchmarks/train_step_commits.py --commits REV[,REV...] [--config urban_cpu.py]
+    python benchmarks/train_step_commits.py --commit REV[:FIELD=VALUE;...] --commit ... [--config urban_cpu.py]
         [--set FIELD=VALUE ...] [--steps 20] [--json PATH]
 """
 
@@ -124,7 +125,8 @@ def parse_set(items: list[str]) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--commits", required=True, help="comma-separated git revisions; '.' is the working tree")
+    parser.add_argument("--commit", action="append", required=True, metavar="REV[:FIELD=VALUE;...]",
+                        help="a git revision ('.': the working tree), with latent_sac fields of its own")
     parser.add_argument("--config", default="urban_cpu.py", help="experiment config file under experiments/")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="a latent_sac field changed in every commit (e.g. conv_backend=onednn)")
@@ -138,16 +140,19 @@ def main() -> None:
     overrides = parse_set(args.set)
     cache = pathlib.Path(tempfile.gettempdir()) / "jid_commits"
     runs = []
-    for rev in args.commits.split(","):
+    for spec in args.commit:
+        rev, _, own = spec.partition(":")
         root, sha, subject = checkout(rev, cache)
-        child = subprocess.Popen([sys.executable, __file__, "--config", args.config, "--commits", rev,
-                                  "--worker", root, json.dumps(overrides)],
+        fields = {**overrides, **parse_set([item for item in own.split(";") if item])}
+        child = subprocess.Popen([sys.executable, __file__, "--config", args.config, "--commit", rev,
+                                  "--worker", root, json.dumps(fields)],
                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         ready = child.stdout.readline()
         if not ready:
-            raise SystemExit(f"the worker of {rev} ({root}) exited before its step compiled")
-        runs.append(dict(rev=rev, sha=sha, subject=subject, child=child, times=[], **json.loads(ready)))
-        print(f"{rev}: compiled in {runs[-1]['compile_seconds']:.1f} s from {runs[-1]['package']}", flush=True)
+            raise SystemExit(f"the worker of {spec} ({root}) exited before its step compiled")
+        runs.append(dict(rev=spec, sha=sha, subject=subject, overrides=fields, child=child, times=[],
+                         **json.loads(ready)))
+        print(f"{spec}: compiled in {runs[-1]['compile_seconds']:.1f} s from {runs[-1]['package']}", flush=True)
     matmul = []
     for step in range(args.steps):
         for run in runs:
