@@ -48,7 +48,7 @@ def worker(root: str, config_module: str, overrides: dict) -> None:
     import jax_interp_drive
     from jax_interp_drive import train_state
     from jax_interp_drive.envs.sensors import SENSOR_NAMES
-    from train_step import random_batch   # this commit's benchmarks/train_step.py
+    from train_step import flops_of, random_batch   # this commit's benchmarks/train_step.py
     name = "latent_sac" if os.path.exists(os.path.join(root, "jax_interp_drive", "latent_sac.py")) else "agent"
     agent = importlib.import_module(f"jax_interp_drive.{name}")   # "agent" before it was named latent_sac
     if not agent.__file__.startswith(root):
@@ -67,13 +67,11 @@ def worker(root: str, config_module: str, overrides: dict) -> None:
     start = time.perf_counter()
     compiled = agent._train_step_jit.lower(state, batch, jax.random.PRNGKey(1)).compile()
     compile_seconds = time.perf_counter() - start
-    analysis = compiled.cost_analysis()
-    analysis = analysis[0] if isinstance(analysis, list | tuple) else analysis
     for step in range(2):   # warm-up
         state, metrics = compiled(state, batch, jax.random.PRNGKey(step))
         jax.block_until_ready(metrics)
     params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.model.params))
-    print(json.dumps(dict(package=os.path.dirname(jax_interp_drive.__file__), flops=float(analysis.get("flops", 0)),
+    print(json.dumps(dict(package=os.path.dirname(jax_interp_drive.__file__), flops=flops_of(compiled),
                           compile_seconds=compile_seconds, model_params=params,
                           loss_finite=float(metrics["loss/finite"]))), flush=True)
     for line in sys.stdin:
@@ -97,17 +95,6 @@ def checkout(rev: str, into: pathlib.Path) -> tuple[str, str, str]:
         archive = subprocess.run(["git", "-C", str(REPO), "archive", sha], check=True, capture_output=True).stdout
         subprocess.run(["tar", "-x", "-C", str(root)], input=archive, check=True)
     return str(root), sha, git("log", "-1", "--format=%s", sha)[:80]
-
-
-def matmul_seconds(size: int = 4096) -> float:
-    import jax
-    import jax.numpy as jnp
-    a = jnp.ones((size, size), jnp.float32)
-    f = jax.jit(lambda x: x @ x)
-    jax.block_until_ready(f(a))
-    start = time.perf_counter()
-    jax.block_until_ready(f(a))
-    return time.perf_counter() - start
 
 
 def parse_set(items: list[str]) -> dict:
@@ -137,6 +124,7 @@ def main() -> None:
     config_module = args.config.removesuffix(".py")
     if args.worker:
         return worker(args.worker[0], config_module, json.loads(args.worker[1]))
+    from train_step import matmul_seconds   # imported here: a worker imports its own commit's
     overrides = parse_set(args.set)
     cache = pathlib.Path(tempfile.gettempdir()) / "jid_commits"
     runs = []
