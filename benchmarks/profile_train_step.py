@@ -9,6 +9,9 @@ each compute dtype asked for, and, with ``--compare``, as XLA's plain
 encoder layers the lowerings tried (im2col + dot, space-to-depth) and, for the decoder layers, the
 former oneDNN lowering (``subpixel``: a oneDNN convolution with the sub-pixel kernel, zero taps
 included, then depth-to-space), so before/after come from one run. Times are medians; GFLOP/s counts the nominal MACs of the layer (2 FLOPs each).
+With every layer timed, the last line is the paper step's convolutions as arithmetic: their nominal
+GFLOP (each layer and pass times the 2 encoders or 3 decoders that run it) and the seconds they
+take at the fp32 rate of a dense 4096² matmul timed in the same run.
 
 ``--step`` times instead the whole paper-config train step on oneDNN fp32, as the library computes
 it and with the former lowerings swapped in (decoders as oneDNN sub-pixel convs; the posterior as a
@@ -37,6 +40,7 @@ from jax_interp_drive.ops import onednn
 
 ENC_SHAPES = ((64, 3, 5, 32), (32, 32, 3, 64), (16, 64, 3, 128), (8, 128, 3, 256))  # (H_in, C_in, k, C_out)
 DEC_SHAPES = ((4, 256, 3, 128), (8, 128, 3, 64), (16, 64, 3, 32), (32, 32, 5, 3))  # stride-2 transposed
+ENCODERS, DECODERS = 2, 3   # the paper config encodes camera and lidar and decodes them and the mask
 
 
 def timed(fn, *args, repeats: int) -> float:
@@ -237,6 +241,13 @@ def layer_rows(frames: int, sac_frames: int, dtype, backends: tuple[str, ...], r
     return rows
 
 
+def conv_gflop(rows: list[dict]) -> float:
+    """GFLOP of the paper step's convolutions, nominal MACs (no zero taps, no padding): each layer and
+    pass timed here once, times the encoders or decoders that run it."""
+    work = {(row["layer"], row["pass_"], row["frames"]): row["seconds"] * row["gflops"] for row in rows}
+    return sum(gflop * (ENCODERS if layer.startswith("enc") else DECODERS) for (layer, _, _), gflop in work.items())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dtypes", default="float32,bfloat16", help="comma list of compute dtypes")
@@ -273,9 +284,17 @@ def main() -> None:
         total = sum(r["seconds"] for r in rows if (r["variant"], r["dtype"]) == key or
                     (library and (r["variant"], r["dtype"]) == ("matmul", key[1])))
         print(f"sum of {key[0]} {key[1]} rows{' (with the matmul rows)' if library else ''}: {total:.2f} s")
+    arithmetic = {}
+    if not layers:   # every layer timed: the paper step's convolutions at the machine's matmul rate
+        gflop = conv_gflop(rows)
+        matmul = step_bench.matmul_gflops(jnp.float32)
+        arithmetic = dict(conv_gflop=gflop, matmul_gflops_per_second=matmul,
+                          conv_seconds_at_matmul_rate=gflop / matmul)
+        print(f"paper step's convolutions: {gflop:.1f} GFLOP of nominal MACs (x{ENCODERS} encoders, x{DECODERS} "
+              f"decoders), {gflop / matmul:.2f} s at this run's fp32 matmul rate ({matmul:.1f} GFLOP/s)")
     if args.json:
         with open(args.json, "w") as file:
-            json.dump(dict(rows=rows, jax=jax.__version__, onednn=onednn.status()), file, indent=2)
+            json.dump(dict(rows=rows, **arithmetic, jax=jax.__version__, onednn=onednn.status()), file, indent=2)
 
 
 if __name__ == "__main__":

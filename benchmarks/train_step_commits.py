@@ -11,8 +11,9 @@ in every round, so that the machine's drift falls on every commit alike. So a co
 measured against another's with the code and the config each had, not a reconstruction of the
 older one in today's code.
 
-GFLOP per step is XLA's cost analysis of each commit's compiled step (the oneDNN kernels' FLOPs
-are not counted). The first commit is the reference of the ``× first`` column.
+GFLOP per step is XLA's cost analysis of each commit's step compiled with ``conv_backend="xla"``
+(XLA counts nothing inside oneDNN's custom calls), so a oneDNN row's GFLOP/s counts the same work
+as its XLA twin's. The first commit is the reference of the ``× first`` column.
 
     python benchmarks/train_step_commits.py --commit REV[:FIELD=VALUE;...] --commit ... [--config urban_cpu.py]
         [--set FIELD=VALUE ...] [--steps 20] [--json PATH]
@@ -67,11 +68,17 @@ def worker(root: str, config_module: str, overrides: dict) -> None:
     start = time.perf_counter()
     compiled = agent._train_step_jit.lower(state, batch, jax.random.PRNGKey(1)).compile()
     compile_seconds = time.perf_counter() - start
+    flops = flops_of(compiled)
+    if group.get("conv_backend", "xla") != "xla":
+        xla_group = group.copy_and_resolve_references()
+        xla_group.conv_backend = "xla"
+        xla_state = agent.init(jax.random.PRNGKey(0), xla_group, spec, 2)
+        flops = flops_of(agent._train_step_jit.lower(xla_state, batch, jax.random.PRNGKey(1)).compile())
     for step in range(2):   # warm-up
         state, metrics = compiled(state, batch, jax.random.PRNGKey(step))
         jax.block_until_ready(metrics)
     params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.model.params))
-    print(json.dumps(dict(package=os.path.dirname(jax_interp_drive.__file__), flops=flops_of(compiled),
+    print(json.dumps(dict(package=os.path.dirname(jax_interp_drive.__file__), flops=flops,
                           compile_seconds=compile_seconds, model_params=params,
                           loss_finite=float(metrics["loss/finite"]))), flush=True)
     for line in sys.stdin:

@@ -1,5 +1,5 @@
 """The benchmark scripts' options and timing: ``train_step.py --variant`` builds the config it names,
-and its runs are timed round-robin."""
+its runs are timed round-robin, and ``profile_train_step.py`` counts the paper step's conv work."""
 
 import sys
 from pathlib import Path
@@ -50,3 +50,15 @@ def test_runs_are_timed_round_robin_with_their_state_carried_on(monkeypatch):
         assert len(run["seconds_all"]) == 3 and run["seconds_per_step"] >= 0
         assert run["loss_finite"] == 1.0
         assert not {"compiled", "state", "batch"} & set(run)   # device buffers released
+
+
+def test_paper_conv_arithmetic_counts_each_layer_once_per_network_that_runs_it():
+    """Two variants of one encoder layer are one layer's work, counted for both encoders; a decoder
+    layer counts for the three decoders; passes and frame counts are separate work."""
+    import profile_train_step
+
+    row = lambda layer, variant, pass_, frames, seconds, gflops: dict(
+        layer=layer, variant=variant, dtype="float32", frames=frames, pass_=pass_, seconds=seconds, gflops=gflops)
+    rows = [row("enc2 3x3/2", "xla", "fwd", 2464, 0.5, 4.0), row("enc2 3x3/2", "onednn", "fwd", 2464, 0.25, 8.0),
+            row("enc2 3x3/2", "xla", "fwd+bwd", 352, 0.1, 10.0), row("dec1 3x3T", "onednn", "fwd+bwd", 352, 0.2, 5.0)]
+    assert profile_train_step.conv_gflop(rows) == pytest.approx(2 * 2.0 + 2 * 1.0 + 3 * 1.0)
