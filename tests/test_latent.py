@@ -100,6 +100,27 @@ def test_fused_inputs_read_the_sensors_stacked_in_the_order_of_inputs():
         latent.init_params(jax.random.PRNGKey(0), fused_config, {**SPEC, "lidar": (8, 8, 3)}, A)
 
 
+def test_the_fast_preset_is_the_cpu_preset_with_one_encoder_on_onednn():
+    """``urban_cpu_fast.py`` changes the preset's name, encoder sharing and conv backend, nothing
+    else, and its model holds one encoder of the preset's widths over the 6 stacked channels."""
+    from experiments import urban_cpu, urban_cpu_fast
+    from jax_interp_drive import latent_sac, training
+    from jax_interp_drive.config import flatten_named
+
+    base, fast = (flatten_named(c.get_config().to_dict(), ".") for c in (urban_cpu, urban_cpu_fast))
+    assert {k: (base[k], fast[k]) for k in base if base[k] != fast[k]} == {
+        "train.name": ("urban_cpu", "urban_cpu_fast"), "latent_sac.fuse_inputs": (False, True),
+        "latent_sac.conv_backend": ("xla", "onednn")}
+    config = urban_cpu_fast.get_config()
+    training.validate_config(config)
+    group = config.latent_sac
+    spec = {name: (group.image_size, group.image_size, 3) for name in SENSOR_NAMES}
+    spec.update({name: (1,) for name in group.measurements})
+    params = latent_sac.init(jax.random.PRNGKey(0), group, spec, A).model.params
+    assert set(params["encoders"]) == {"camera+lidar"}
+    assert params["encoders"]["camera+lidar"]["params"]["Conv_0"]["kernel"].shape == (5, 5, 6, 16)
+
+
 def test_posterior_shapes_and_first_step_priors(setup):
     _, params, jitted = setup
     batch = random_batch()
